@@ -1,0 +1,202 @@
+"""The GoalEnv contract: goal-conditioned environments as pure functions on MJX.
+
+Every environment follows brax's ``Env`` interface (``reset(rng) -> State``,
+``step(state, action) -> State``, ``observation_size``, ``action_size``), so brax's
+wrappers and trainers run on it unchanged, and adds what goal-conditioned learning
+needs (see ``GoalEnv``). Physics is ``mujoco.mjx`` used directly; brax contributes
+only its interface and ``State`` container.
+
+Conventions shared by all environments:
+
+* Actions are real vectors in ``[-1, 1]^action_size``. An env with a discrete
+  action space says so with ``action_bins`` (bins per dimension); bin ``k`` of
+  ``n`` is the value ``2 k / (n - 1) - 1`` (see ``bins_to_action``).
+* The observation is ``[state features, goal]``: its last ``goal_size`` entries are
+  the desired goal, so ``relabel`` only rewrites that slice.
+* ``state.info`` carries ``goal``, ``achieved_goal``, ``success`` (float 0/1),
+  ``steps`` (int32, steps taken in this episode) and ``truncation`` (float 0/1:
+  the episode hit its time limit without success). ``state.done`` is
+  ``max(success, truncation)``: success terminates, the time limit truncates.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+from brax.envs.base import Env, State
+from flax import struct
+from mujoco import mjx
+
+__all__ = ["Env", "GoalEnv", "Snapshot", "State", "bins_to_action", "load_mjx_model"]
+
+
+@struct.dataclass
+class Snapshot:
+    """What is needed to restart an episode from a physical state.
+
+    Attributes:
+      qpos: generalised positions, ``[nq]``.
+      qvel: generalised velocities, ``[nv]``.
+      extra: env-specific task fields (a pytree; empty dict if none).
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    extra: Any = struct.field(default_factory=dict)
+
+
+def bins_to_action(bins: jax.Array, num_bins: int) -> jax.Array:
+    """Maps integer bin indices ``[..., A]`` to values in ``[-1, 1]``."""
+    return bins.astype(jnp.float32) * (2.0 / (num_bins - 1)) - 1.0
+
+
+def load_mjx_model(xml_path: str) -> tuple[mujoco.MjModel, mjx.Model]:
+    """Loads an MJCF file and puts it on the default device (JAX implementation)."""
+    mj_model = mujoco.MjModel.from_xml_path(xml_path)
+    return mj_model, mjx.put_model(mj_model, impl="jax")
+
+
+class GoalEnv(Env, abc.ABC):
+    """A goal-conditioned, sparse-reward environment on MJX.
+
+    Subclasses set the class attributes and implement the abstract methods; the
+    episode bookkeeping (time limit, success, done, info) lives in ``finish_step``
+    and ``initial_state`` so that every env shares one definition of it.
+    """
+
+    #: registry name
+    name: str = ""
+    #: size of the desired / achieved goal vectors
+    goal_size: int = 0
+    #: size of the vector that ``reset_task`` takes as ``start``
+    start_size: int = 0
+    #: time limit in env steps
+    episode_length: int = 0
+    #: bins per action dimension, or None for a continuous action space
+    action_bins: int | None = None
+    #: success threshold on ``distance(achieved_goal, goal)``
+    success_threshold: float = 0.0
+    #: named tasks: name -> (start, goal) as nested tuples of floats
+    tasks: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+
+    # ----------------------------------------------------------------- brax API
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    @property
+    def observation_size(self) -> int:
+        return int(jax.eval_shape(self.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+
+    def reset(self, rng: jax.Array, task_params: Any = None) -> State:
+        """Starts an episode on a freshly sampled task.
+
+        ``task_params`` parameterises the task distribution (a curriculum's level
+        probabilities, say); ``None`` means ``default_task_params()``.
+        """
+        rng_task, rng_reset = jax.random.split(rng)
+        start, goal = self.sample_task(rng_task, task_params)
+        return self.reset_task(rng_reset, start, goal)
+
+    # ------------------------------------------------------------ the contract
+    def default_task_params(self) -> Any:
+        """Traced parameters of the task distribution (a pytree; ``{}`` if none).
+
+        A curriculum changes them between iterations inside the compiled program;
+        the auto-reset wrapper passes them to ``reset`` for every new episode.
+        """
+        return {}
+
+    @abc.abstractmethod
+    def sample_task(self, rng: jax.Array, task_params: Any = None) -> tuple[jax.Array, jax.Array]:
+        """Draws ``(start [start_size], goal [goal_size])`` from the task distribution."""
+
+    @abc.abstractmethod
+    def reset_task(self, rng: jax.Array, start: jax.Array, goal: jax.Array) -> State:
+        """Starts an episode at ``start`` toward ``goal`` (``rng`` for any other noise)."""
+
+    @abc.abstractmethod
+    def snapshot(self, state: State) -> Snapshot:
+        """The physical state of ``state``, enough to restart an episode from it."""
+
+    @abc.abstractmethod
+    def restore(self, snapshot: Snapshot, goal: jax.Array) -> State:
+        """Starts a new episode (step count 0) from ``snapshot`` toward ``goal``."""
+
+    @abc.abstractmethod
+    def imagine(self, state: State, subgoal: jax.Array) -> jax.Array:
+        """The observation of ``state`` as if its goal object stood at ``subgoal``.
+
+        The desired goal in the returned observation is ``state.info['goal']``.
+        """
+
+    @abc.abstractmethod
+    def subgoal_bounds(self, state: State) -> tuple[jax.Array, jax.Array]:
+        """Box ``(low, high)`` of the sub-goal search space, each ``[goal_size]``."""
+
+    def project_subgoal(self, state: State, subgoal: jax.Array) -> jax.Array:
+        """Moves a sub-goal into the feasible set (default: clip to the bounds)."""
+        low, high = self.subgoal_bounds(state)
+        return jnp.clip(subgoal, low, high)
+
+    def goal_distance(self, achieved_goal: jax.Array, goal: jax.Array) -> jax.Array:
+        """Distance used for success (default: Euclidean over the last axis)."""
+        return jnp.linalg.norm(achieved_goal - goal, axis=-1)
+
+    def reward(self, achieved_goal: jax.Array, goal: jax.Array) -> jax.Array:
+        """The sparse 0/1 reward (1 exactly when the goal is reached); any batch shape."""
+        return (self.goal_distance(achieved_goal, goal) < self.success_threshold).astype(
+            jnp.float32
+        )
+
+    def relabel(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+        """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
+        return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)
+
+    def task(self, name: str) -> tuple[jax.Array, jax.Array]:
+        """The named task ``(start, goal)``; raises with the known names if unknown."""
+        if name not in self.tasks:
+            raise KeyError(
+                f"env {self.name!r} has no task {name!r}; known tasks: {sorted(self.tasks)}"
+            )
+        start, goal = self.tasks[name]
+        return jnp.asarray(start, jnp.float32), jnp.asarray(goal, jnp.float32)
+
+    # ---------------------------------------------------- shared bookkeeping
+    def initial_state(
+        self, data: mjx.Data, obs: jax.Array, goal: jax.Array, achieved_goal: jax.Array
+    ) -> State:
+        """The ``State`` at the start of an episode (no reward, not done)."""
+        zero = jnp.zeros((), jnp.float32)
+        info = {
+            "goal": goal,
+            "achieved_goal": achieved_goal,
+            "success": zero,
+            "steps": jnp.zeros((), jnp.int32),
+            "truncation": zero,
+        }
+        return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics={}, info=info)
+
+    def finish_step(
+        self, state: State, data: mjx.Data, obs: jax.Array, achieved_goal: jax.Array
+    ) -> State:
+        """Success, reward, time limit and done after one env step."""
+        goal = state.info["goal"]
+        success = self.reward(achieved_goal, goal)
+        steps = state.info["steps"] + 1
+        truncation = jnp.where(
+            (steps >= self.episode_length) & (success < 0.5), 1.0, 0.0
+        ).astype(jnp.float32)
+        info = {
+            **state.info,
+            "achieved_goal": achieved_goal,
+            "success": success,
+            "steps": steps,
+            "truncation": truncation,
+        }
+        done = jnp.maximum(success, truncation)
+        return state.replace(pipeline_state=data, obs=obs, reward=success, done=done, info=info)

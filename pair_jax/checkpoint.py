@@ -1,0 +1,146 @@
+"""Checkpoints: orbax saves of the whole training state plus the config as JSON.
+
+Each checkpoint directory ``runs/<name>/checkpoints/<step>/`` holds ``state``
+(every array of the run: parameters, optimiser state, env states, RNG, counters)
+and ``meta`` (format version, config, counters). Orbax writes to a temporary
+directory and renames it on completion, so a run killed mid-save leaves the last
+complete checkpoint intact. Restoring checks the format version and that the
+saved config is compatible with the requested one, and says what differs.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import orbax.checkpoint as ocp
+
+from pair_jax.config import TrainConfig
+
+FORMAT_VERSION = 1
+
+# config fields that may change between a run and its resumption
+RESUMABLE_FIELDS = {
+    "run.total_env_steps",
+    "run.checkpoint_every",
+    "run.keep_checkpoints",
+    "run.eval_episodes",
+    "run.eval_every",
+    "run.progress",
+    "run.runs_dir",
+}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used for the requested run."""
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def config_differences(saved: dict[str, Any], current: TrainConfig) -> list[str]:
+    """Human-readable lines for each non-resumable field that differs."""
+    a, b = _flatten(saved), _flatten(current.to_dict())
+    lines = []
+    for key in sorted(set(a) | set(b)):
+        if key in RESUMABLE_FIELDS:
+            continue
+        va, vb = a.get(key, "<missing>"), b.get(key, "<missing>")
+        if va != vb:
+            lines.append(f"  {key}: checkpoint has {va!r}, this run asks for {vb!r}")
+    return lines
+
+
+class Checkpointer:
+    """Saves and restores one run's training state under ``directory``."""
+
+    def __init__(self, directory: str, keep: int):
+        self.directory = os.path.abspath(directory)
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep, create=True, enable_async_checkpointing=False
+            ),
+        )
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: Any, config: TrainConfig, counters: dict[str, Any]) -> None:
+        meta = {"format_version": FORMAT_VERSION, "config": config.to_dict(), **counters}
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta)
+            ),
+        )
+        self._manager.wait_until_finished()
+
+    def restore(self, step: int, abstract_state: Any, config: TrainConfig):
+        """Returns ``(state, meta)``; raises CheckpointError if unusable."""
+        where = os.path.join(self.directory, str(step))
+        try:
+            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))[
+                "meta"
+            ]
+        except Exception as e:  # orbax raises several types for unreadable files
+            raise CheckpointError(f"checkpoint {where} has no readable metadata: {e}") from e
+        if meta.get("format_version") != FORMAT_VERSION:
+            raise CheckpointError(
+                f"checkpoint {where} has format version {meta.get('format_version')!r}; "
+                f"this pair-jax reads version {FORMAT_VERSION}"
+            )
+        diffs = config_differences(meta["config"], config)
+        if diffs:
+            raise CheckpointError(
+                f"checkpoint {where} was written by a run with a different config:\n"
+                + "\n".join(diffs)
+                + "\nUse another run name (run.name) to start a new run, or the same "
+                "settings to resume; the checkpoint was left untouched."
+            )
+        try:
+            restored = self._manager.restore(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardRestore(_pack(abstract_state))),
+            )
+        except Exception as e:
+            raise CheckpointError(f"checkpoint {where} could not be read: {e}") from e
+        packed = restored["state"]
+        _check_shapes(packed, _pack(abstract_state), where)
+        return _unpack(packed, abstract_state), meta
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def _pack(state: Any) -> dict[str, Any]:
+    """The non-empty leaves of ``state`` keyed by their tree path (orbax can't save empties)."""
+    leaves = jax.tree_util.tree_flatten_with_path(state)[0]
+    return {jax.tree_util.keystr(path): x for path, x in leaves if x.size}
+
+
+def _unpack(packed: dict[str, Any], abstract: Any) -> Any:
+    """Inverse of ``_pack``: rebuilds the tree of ``abstract``, empties as zeros."""
+    paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    leaves = [
+        packed[k] if (k := jax.tree_util.keystr(path)) in packed else jnp.zeros(x.shape, x.dtype)
+        for path, x in paths
+    ]
+    return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def _check_shapes(state: Any, abstract: Any, where: str) -> None:
+    got = jax.tree_util.tree_map(lambda x: (x.shape, str(x.dtype)), state)
+    want = jax.tree_util.tree_map(lambda x: (x.shape, str(x.dtype)), abstract)
+    if got != want:
+        raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this run")

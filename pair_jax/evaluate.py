@@ -1,0 +1,66 @@
+"""Success on freshly sampled tasks and on an env's named tasks (e.g. AntMaze 'hard').
+
+``python -m pair_jax.evaluate runs/<name>`` loads a run's last checkpoint and
+prints its success rate; ``make_evaluate`` builds the jitted evaluation that the
+trainer calls between phases.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from envs_mjx.base import GoalEnv
+from pair_jax.networks import Networks
+
+
+def make_evaluate(env: GoalEnv, nets: Networks, num_episodes: int, deterministic: bool = True):
+    """``evaluate(params, rng, task=None) -> {'success', 'episode_length'}``.
+
+    Runs ``num_episodes`` episodes to their end (success or time limit) without
+    auto-reset; ``task`` names one of ``env.tasks`` (every episode then starts on
+    that task), ``None`` samples each episode's task afresh.
+    """
+
+    def evaluate(params, rng, task: str | None = None):
+        k_reset, k_run = jax.random.split(rng)
+        keys = jax.random.split(k_reset, num_episodes)
+        if task is None:
+            state = jax.vmap(env.reset)(keys)
+        else:
+            start, goal = env.task(task)
+            state = jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
+
+        def body(carry, key):
+            state, ended, solved, length = carry
+            _, env_action, _ = nets.act(params, state.obs, key, deterministic)
+            state = jax.vmap(env.step)(state, env_action)
+            live = ~ended
+            solved = solved | (live & (state.info["success"] > 0.5))
+            length = length + live.astype(jnp.int32)
+            ended = ended | (state.done > 0.5)
+            return (state, ended, solved, length), None
+
+        init = (
+            state,
+            jnp.zeros(num_episodes, bool),
+            jnp.zeros(num_episodes, bool),
+            jnp.zeros(num_episodes, jnp.int32),
+        )
+        (_, _, solved, length), _ = jax.lax.scan(
+            body, init, jax.random.split(k_run, env.episode_length)
+        )
+        return {"success": solved.mean(), "episode_length": length.mean()}
+
+    return evaluate
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI: evaluate a run directory's latest checkpoint."""
+    from pair_jax import cli
+
+    cli.main(["evaluate", *(argv if argv is not None else __import__("sys").argv[1:])])
+
+
+if __name__ == "__main__":
+    main()

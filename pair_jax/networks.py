@@ -1,0 +1,182 @@
+"""Goal-conditioned actor and critic networks and their action distributions.
+
+The policy maps an observation (state features + goal) to an action distribution:
+a factorised categorical (``bins`` per action dimension, independent heads, as
+the paper does for Push and stacking) or a diagonal Gaussian with a
+state-independent log-std (AntMaze). The critic is a separate network with two
+value heads: ``total`` fits the return of env + intrinsic reward (PPO's critic)
+and ``sparse`` fits the sparse env reward only (``V_s``, used for the intrinsic
+reward and for task reduction).
+
+Policy actions are what the distribution samples (int32 bins, or unclipped
+floats); ``to_env_action`` turns them into the env's ``[-1, 1]`` actions.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from brax.training.acme import running_statistics
+
+from envs_mjx.base import bins_to_action
+from pair_jax.config import NetworkConfig
+
+_ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu}
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them; orthogonal init."""
+
+    hidden: Sequence[int]
+    out: int
+    activation: str = "tanh"
+    out_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x):
+        act = _ACTIVATIONS[self.activation]
+        for width in self.hidden:
+            x = act(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
+        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class GaussianPolicy(nn.Module):
+    """Mean from an MLP, log-std a free parameter (state independent)."""
+
+    hidden: Sequence[int]
+    action_size: int
+    activation: str
+    init_log_std: float
+
+    @nn.compact
+    def __call__(self, x):
+        mean = MLP(self.hidden, self.action_size, self.activation, out_scale=0.01)(x)
+        log_std = self.param(
+            "log_std", nn.initializers.constant(self.init_log_std), (self.action_size,)
+        )
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+class CategoricalPolicy(nn.Module):
+    """Independent categorical logits per action dimension: ``[..., A, bins]``."""
+
+    hidden: Sequence[int]
+    action_size: int
+    bins: int
+    activation: str
+
+    @nn.compact
+    def __call__(self, x):
+        logits = MLP(self.hidden, self.action_size * self.bins, self.activation, out_scale=0.01)(x)
+        return logits.reshape(logits.shape[:-1] + (self.action_size, self.bins))
+
+
+# --------------------------------------------------------------- distributions
+@dataclass(frozen=True)
+class ActionDist:
+    """Pure functions of a policy's raw output; ``bins=None`` means Gaussian."""
+
+    action_size: int
+    bins: int | None
+
+    def sample(self, out: Any, rng: jax.Array) -> jax.Array:
+        if self.bins is None:
+            mean, log_std = out
+            return mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
+        return jax.random.categorical(rng, out, axis=-1).astype(jnp.int32)
+
+    def mode(self, out: Any) -> jax.Array:
+        if self.bins is None:
+            return out[0]
+        return jnp.argmax(out, axis=-1).astype(jnp.int32)
+
+    def log_prob(self, out: Any, action: jax.Array) -> jax.Array:
+        """Log-probability summed over action dimensions: ``[...]``."""
+        if self.bins is None:
+            mean, log_std = out
+            z = (action - mean) * jnp.exp(-log_std)
+            return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+        logp = jax.nn.log_softmax(out, axis=-1)
+        return jnp.sum(jnp.take_along_axis(logp, action[..., None], axis=-1)[..., 0], axis=-1)
+
+    def entropy(self, out: Any) -> jax.Array:
+        """Entropy summed over action dimensions: ``[...]``."""
+        if self.bins is None:
+            _, log_std = out
+            return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
+        logp = jax.nn.log_softmax(out, axis=-1)
+        return -jnp.sum(jnp.exp(logp) * logp, axis=(-2, -1))
+
+    def to_env_action(self, action: jax.Array) -> jax.Array:
+        """Policy action -> env action in ``[-1, 1]``."""
+        if self.bins is None:
+            return jnp.clip(action, -1.0, 1.0)
+        return bins_to_action(action, self.bins)
+
+    def action_shape_dtype(self) -> tuple[tuple[int, ...], Any]:
+        return (self.action_size,), (jnp.float32 if self.bins is None else jnp.int32)
+
+
+# -------------------------------------------------------------------- networks
+@dataclass(frozen=True)
+class Networks:
+    """The policy and critic modules, the distribution and the normaliser."""
+
+    policy: nn.Module
+    value: nn.Module
+    dist: ActionDist
+    normalize: bool
+
+    def init(self, rng: jax.Array, obs_size: int) -> dict[str, Any]:
+        """Fresh parameters: ``{'policy', 'value', 'obs_stats'}``."""
+        k_pi, k_v = jax.random.split(rng)
+        dummy = jnp.zeros((1, obs_size), jnp.float32)
+        return {
+            "policy": self.policy.init(k_pi, dummy),
+            "value": self.value.init(k_v, dummy),
+            "obs_stats": running_statistics.init_state(
+                jax.ShapeDtypeStruct((obs_size,), jnp.float32)
+            ),
+        }
+
+    def _norm(self, params, obs):
+        if not self.normalize:
+            return obs
+        return running_statistics.normalize(obs, params["obs_stats"])
+
+    def policy_out(self, params, obs):
+        """Raw distribution parameters for ``obs [..., O]``."""
+        return self.policy.apply(params["policy"], self._norm(params, obs))
+
+    def values(self, params, obs):
+        """``(V_total, V_sparse)``, each ``[...]``."""
+        v = self.value.apply(params["value"], self._norm(params, obs))
+        return v[..., 0], v[..., 1]
+
+    def act(self, params, obs, rng, deterministic: bool = False):
+        """``(policy_action, env_action, log_prob)`` for ``obs [..., O]``."""
+        out = self.policy_out(params, obs)
+        action = self.dist.mode(out) if deterministic else self.dist.sample(out, rng)
+        return action, self.dist.to_env_action(action), self.dist.log_prob(out, action)
+
+    def update_obs_stats(self, params, obs):
+        """Running mean / std updated with a batch of observations ``[..., O]``."""
+        if not self.normalize:
+            return params
+        stats = running_statistics.update(params["obs_stats"], obs.reshape(-1, obs.shape[-1]))
+        return {**params, "obs_stats": stats}
+
+
+def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None) -> Networks:
+    """Builds the networks for an env's action space."""
+    if action_bins is None:
+        policy = GaussianPolicy(cfg.policy_hidden, action_size, cfg.activation, cfg.init_log_std)
+    else:
+        policy = CategoricalPolicy(cfg.policy_hidden, action_size, action_bins, cfg.activation)
+    value = MLP(cfg.value_hidden, 2, cfg.activation, out_scale=1.0)
+    return Networks(policy, value, ActionDist(action_size, action_bins), cfg.normalize_observations)

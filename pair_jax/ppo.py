@@ -1,0 +1,170 @@
+"""PPO: GAE with termination vs truncation, the clipped losses, and the update.
+
+All functions are pure; shapes in docstrings use ``T`` (time) and ``B`` (envs).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from pair_jax.config import PPOConfig
+from pair_jax.networks import Networks
+
+
+def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float):
+    """Generalised advantage estimation over a time-major batch.
+
+    Args:
+      rewards: ``[T, B]`` reward of each transition.
+      values: ``[T, B]`` V(s_t).
+      next_values: ``[T, B]`` V(s_{t+1}) of the true next state (before any reset).
+      terminations: ``[T, B]`` 1 where s_{t+1} is terminal (success): no bootstrap.
+      dones: ``[T, B]`` 1 where the episode ended at t (termination or truncation):
+        the advantage recursion is cut there. A truncated step still bootstraps
+        from ``next_values``.
+      gamma, lam: discount and GAE lambda.
+
+    Returns:
+      ``(advantages, returns)``, each ``[T, B]``; returns = advantages + values.
+    """
+    deltas = rewards + gamma * (1.0 - terminations) * next_values - values
+
+    def backward(carry, xs):
+        delta, done = xs
+        adv = delta + gamma * lam * (1.0 - done) * carry
+        return adv, adv
+
+    _, adv = jax.lax.scan(
+        backward, jnp.zeros_like(rewards[0]), (deltas, dones), reverse=True
+    )
+    return adv, adv + values
+
+
+@struct.dataclass
+class Batch:
+    """One PPO batch, flattened or ``[T, B]``-shaped."""
+
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    advantage: jax.Array
+    return_total: jax.Array
+    return_sparse: jax.Array
+    value_total: jax.Array
+    value_sparse: jax.Array
+
+
+def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
+    """Clipped surrogate + clipped value losses (both heads) - entropy bonus.
+
+    Args:
+      batch: a minibatch of ``[N]`` transitions.
+
+    Returns:
+      ``(loss, metrics)``.
+    """
+    out = nets.policy_out(params, batch.obs)
+    log_prob = nets.dist.log_prob(out, batch.action)
+    entropy = nets.dist.entropy(out)
+    adv = batch.advantage
+    if cfg.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    ratio = jnp.exp(log_prob - batch.log_prob)
+    surrogate = jnp.minimum(
+        ratio * adv, jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps) * adv
+    )
+    policy_loss = -surrogate.mean()
+
+    v_total, v_sparse = nets.values(params, batch.obs)
+    value_loss = value_loss_fn(v_total, batch.value_total, batch.return_total, cfg.value_clip_eps)
+    sparse_loss = value_loss_fn(
+        v_sparse, batch.value_sparse, batch.return_sparse, cfg.value_clip_eps
+    )
+    entropy_mean = entropy.mean()
+    loss = (
+        policy_loss
+        + cfg.value_coef * (value_loss + sparse_loss)
+        - cfg.entropy_coef * entropy_mean
+    )
+    metrics = {
+        "loss/total": loss,
+        "loss/policy": policy_loss,
+        "loss/value": value_loss,
+        "loss/value_sparse": sparse_loss,
+        "entropy": entropy_mean,
+        "approx_kl": ((ratio - 1.0) - jnp.log(ratio)).mean(),
+        "clip_frac": (jnp.abs(ratio - 1.0) > cfg.clip_eps).mean(),
+    }
+    return loss, metrics
+
+
+def value_loss_fn(value, old_value, target, clip_eps: float):
+    """0.5 * max((v - R)^2, (v_clipped - R)^2) averaged; no clipping if clip_eps == 0."""
+    unclipped = (value - target) ** 2
+    if clip_eps <= 0:
+        return 0.5 * unclipped.mean()
+    clipped = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
+    return 0.5 * jnp.maximum(unclipped, (clipped - target) ** 2).mean()
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    """Adam after global-norm clipping (not element-wise ``optax.clip``)."""
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.max_grad_norm),
+        optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
+    )
+
+
+def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg: PPOConfig,
+           loss_fn=ppo_loss):
+    """``num_epochs`` x ``num_minibatches`` gradient steps on one batch.
+
+    ``batch`` leaves are ``[N, ...]`` with ``N`` divisible by ``num_minibatches``.
+    ``loss_fn(params, nets, minibatch, cfg) -> (loss, metrics)``.
+    Returns ``(params, opt_state, metrics)`` with metrics averaged over all steps.
+    """
+    n = batch.obs.shape[0]
+    mb = n // cfg.num_minibatches
+
+    def sgd_step(carry, minibatch):
+        params, opt_state = carry
+        params, opt_state, metrics = gradient_step(
+            params, opt_state, lambda p: loss_fn(p, nets, minibatch, cfg), optimizer
+        )
+        return (params, opt_state), metrics
+
+    def epoch(carry, key):
+        perm = jax.random.permutation(key, n)
+        shuffled = jax.tree_util.tree_map(
+            lambda x: x[perm].reshape((cfg.num_minibatches, mb) + x.shape[1:]), batch
+        )
+        return jax.lax.scan(sgd_step, carry, shuffled)
+
+    (params, opt_state), metrics = jax.lax.scan(
+        epoch, (params, opt_state), jax.random.split(rng, cfg.num_epochs)
+    )
+    return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+
+def trainable(params: dict[str, Any]) -> dict[str, Any]:
+    """The learned part of ``params`` (everything but the observation statistics)."""
+    return {k: v for k, v in params.items() if k != "obs_stats"}
+
+
+def gradient_step(params, opt_state, loss_fn, optimizer):
+    """One optimiser step on ``loss_fn(params) -> (loss, metrics)``.
+
+    Only ``trainable(params)`` is differentiated and updated; ``opt_state`` belongs
+    to that subset. Returns ``(params, opt_state, metrics)`` with ``grad_norm``.
+    """
+    learned = trainable(params)
+    rest = {k: v for k, v in params.items() if k not in learned}
+    grads, metrics = jax.grad(lambda p: loss_fn({**p, **rest}), has_aux=True)(learned)
+    updates, opt_state = optimizer.update(grads, opt_state, learned)
+    learned = optax.apply_updates(learned, updates)
+    return {**learned, **rest}, opt_state, {**metrics, "grad_norm": optax.tree.norm(grads)}

@@ -1,0 +1,67 @@
+"""Collecting experience: a ``lax.scan`` over env steps of a batch of envs."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs_mjx.base import State
+from envs_mjx.wrappers import AutoReset
+from pair_jax.networks import Networks
+
+
+@struct.dataclass
+class Transition:
+    """One env step of every env; a rollout stacks them to ``[T, B, ...]``.
+
+    ``next_obs`` is the true next observation (before an auto-reset), ``success``
+    marks termination and ``truncation`` a time-limit end; ``done`` is their max.
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    reward: jax.Array
+    success: jax.Array
+    truncation: jax.Array
+    done: jax.Array
+    next_obs: jax.Array
+    achieved_goal: jax.Array
+
+
+def env_step(env: AutoReset, nets: Networks, params, state: State, rng, deterministic=False):
+    """One policy step in every env of the batch ``state``: ``(state, Transition)``."""
+    action, env_action, log_prob = nets.act(params, state.obs, rng, deterministic)
+    next_state = jax.vmap(env.step)(state, env_action)
+    info = next_state.info
+    transition = Transition(
+        obs=state.obs,
+        action=action,
+        log_prob=log_prob,
+        reward=next_state.reward,
+        success=info["success"],
+        truncation=info["truncation"],
+        done=next_state.done,
+        next_obs=info["final_obs"],
+        achieved_goal=info["achieved_goal"],
+    )
+    return next_state, transition
+
+
+def rollout(env: AutoReset, nets: Networks, params, state: State, rng, length: int):
+    """``length`` steps of the batch: ``(final state, Transition [length, B, ...])``."""
+
+    def body(state, key):
+        return env_step(env, nets, params, state, key)
+
+    return jax.lax.scan(body, state, jax.random.split(rng, length))
+
+
+def episode_stats(tr: Transition) -> dict[str, jax.Array]:
+    """Sums over a rollout: finished episodes, successes, finite-observation flag."""
+    return {
+        "episodes": tr.done.sum(),
+        "successes": (tr.success * tr.done).sum(),
+        "finite_obs": jnp.isfinite(tr.next_obs).all(),
+    }

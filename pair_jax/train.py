@@ -1,0 +1,291 @@
+"""The run: compiled PPO iterations, evaluation, logging, orbax checkpoints, resume.
+
+``Trainer(cfg)`` builds every compiled function once from a config. A PPO
+iteration (rollout scan -> GAE -> epochs x minibatches) is one pure function of
+``TrainState``; ``run.iterations_per_call`` of them are fused into one jitted
+``lax.scan``, and the host only logs, evaluates and checkpoints between calls.
+A run resumed from its last checkpoint continues exactly as if it had not
+stopped: everything that evolves (parameters, optimiser, env states, RNG,
+counters) lives in ``TrainState`` and is saved whole.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+import envs_mjx
+from envs_mjx.wrappers import AutoReset
+from pair_jax import ppo
+from pair_jax.checkpoint import CheckpointError, Checkpointer
+from pair_jax.config import TrainConfig, batch_size
+from pair_jax.evaluate import make_evaluate
+from pair_jax.networks import Networks, make_networks
+from pair_jax.rollout import Transition, episode_stats, rollout
+
+
+class NonFiniteError(FloatingPointError):
+    """NaN or inf appeared in observations, losses or parameters."""
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a run carries from one iteration to the next."""
+
+    params: Any
+    opt_state: Any
+    env_state: Any
+    rng: jax.Array
+    env_steps: jax.Array
+    iteration: jax.Array
+
+
+def ppo_batch(nets: Networks, params, tr: Transition, cfg) -> tuple[ppo.Batch, dict]:
+    """GAE targets for both value heads, with the intrinsic reward on the total head.
+
+    ``tr`` is ``[T, B]``; values are those of the current parameters (the ones
+    that collected ``tr``). Returns a flat ``Batch`` and reward metrics.
+    """
+    v_total, v_sparse = nets.values(params, tr.obs)
+    nv_total, nv_sparse = nets.values(params, tr.next_obs)
+    r_int = cfg.intrinsic_alpha * (nv_sparse - v_sparse)
+    adv, ret_total = ppo.gae(
+        tr.reward + r_int, v_total, nv_total, tr.success, tr.done, cfg.gamma, cfg.gae_lambda
+    )
+    _, ret_sparse = ppo.gae(
+        tr.reward, v_sparse, nv_sparse, tr.success, tr.done, cfg.gamma, cfg.gae_lambda
+    )
+    batch = ppo.Batch(
+        obs=tr.obs,
+        action=tr.action,
+        log_prob=tr.log_prob,
+        advantage=adv,
+        return_total=ret_total,
+        return_sparse=ret_sparse,
+        value_total=v_total,
+        value_sparse=v_sparse,
+    )
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+    return flat, {"reward/env": tr.reward.mean(), "reward/intrinsic": r_int.mean(),
+                  "value/sparse": v_sparse.mean()}
+
+
+class Trainer:
+    """Builds the env, networks and compiled functions of one config."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg.validate()
+        self.env = envs_mjx.make(cfg.env)
+        self.auto_env = AutoReset(self.env)
+        self.nets = make_networks(cfg.network, self.env.action_size, self.env.action_bins)
+        self.optimizer = ppo.make_optimizer(cfg.ppo)
+        self.steps_per_iteration = batch_size(cfg)
+        self.train_call = jax.jit(self._train_call)
+        self.evaluate = jax.jit(
+            make_evaluate(self.env, self.nets, cfg.run.eval_episodes), static_argnames="task"
+        )
+
+    # ------------------------------------------------------------ pure parts
+    def init(self, rng: jax.Array) -> TrainState:
+        """A fresh run: new parameters, optimiser, and ``num_envs`` fresh tasks."""
+        k_params, k_env, k_run = jax.random.split(rng, 3)
+        params = self.nets.init(k_params, self.env.observation_size)
+        opt_state = self.optimizer.init(ppo.trainable(params))
+        env_state = jax.vmap(self.auto_env.reset)(jax.random.split(k_env, self.cfg.ppo.num_envs))
+        return TrainState(
+            params=params,
+            opt_state=opt_state,
+            env_state=env_state,
+            rng=k_run,
+            env_steps=jnp.zeros((), jnp.int32),
+            iteration=jnp.zeros((), jnp.int32),
+        )
+
+    def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
+        """One PPO iteration: collect ``num_envs x unroll_length``, then update."""
+        cfg = self.cfg.ppo
+        rng, k_roll, k_update = jax.random.split(ts.rng, 3)
+        env_state, tr = rollout(
+            self.auto_env, self.nets, ts.params, ts.env_state, k_roll, cfg.unroll_length
+        )
+        batch, reward_metrics = ppo_batch(self.nets, ts.params, tr, cfg)
+        params, opt_state, loss_metrics = ppo.update(
+            ts.params, ts.opt_state, batch, k_update, self.nets, self.optimizer, cfg
+        )
+        params = self.nets.update_obs_stats(params, tr.obs)
+        metrics = {**episode_stats(tr), **reward_metrics, **loss_metrics}
+        metrics["finite_params"] = _all_finite(params)
+        ts = ts.replace(
+            params=params,
+            opt_state=opt_state,
+            env_state=env_state,
+            rng=rng,
+            env_steps=ts.env_steps + self.steps_per_iteration,
+            iteration=ts.iteration + 1,
+        )
+        return ts, metrics
+
+    def _train_call(self, ts: TrainState):
+        ts, metrics = jax.lax.scan(
+            lambda t, _: self.iteration(t), ts, None, length=self.cfg.run.iterations_per_call
+        )
+        return ts, summarize(metrics)
+
+    def abstract_state(self) -> Any:
+        return jax.eval_shape(self.init, jax.random.PRNGKey(0))
+
+
+def summarize(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Per-call metrics from per-iteration ones: counts summed, flags and-ed, rest averaged."""
+    out = {}
+    for k, v in metrics.items():
+        if k in ("episodes", "successes"):
+            out[k] = v.sum()
+        elif k.startswith("finite"):
+            out[k] = v.all()
+        else:
+            out[k] = v.mean()
+    return out
+
+
+def _all_finite(tree) -> jax.Array:
+    leaves = [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(tree)
+              if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.stack(leaves).all()
+
+
+def check_finite(metrics: dict[str, Any], iteration: int) -> None:
+    """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved)."""
+    where = []
+    if not bool(metrics["finite_obs"]):
+        where.append("observations (the physics produced NaN/inf)")
+    bad_losses = [k for k, v in metrics.items() if k.startswith("loss/") and not np.isfinite(v)]
+    if bad_losses:
+        where.append("losses " + ", ".join(bad_losses))
+    if not bool(metrics["finite_params"]):
+        where.append("parameters")
+    if where:
+        raise NonFiniteError(
+            f"NaN/inf in {' and '.join(where)} during the call ending at iteration {iteration}; "
+            "stopping without saving: the last good checkpoint is kept."
+        )
+
+
+# ----------------------------------------------------------------------- the run
+class MetricsLog:
+    """``metrics.csv`` of a run; on resume, rows past the checkpoint are dropped."""
+
+    def __init__(self, path: str, resume_env_steps: int | None):
+        self.path = path
+        self.fields: list[str] | None = None
+        if os.path.exists(path):
+            with open(path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            if rows:
+                self.fields = list(rows[0].keys())
+            keep = [r for r in rows if resume_env_steps is not None
+                    and int(float(r["env_steps"])) <= resume_env_steps]
+            self._write_all(keep)
+
+    def _write_all(self, rows: list[dict]) -> None:
+        with open(self.path, "w", newline="") as f:
+            if self.fields:
+                w = csv.DictWriter(f, self.fields)
+                w.writeheader()
+                w.writerows(rows)
+
+    def append(self, row: dict[str, Any]) -> None:
+        if self.fields is None:
+            self.fields = list(row)
+            self._write_all([])
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
+
+
+def _fmt_time(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def train(cfg: TrainConfig, out=sys.stdout) -> dict[str, Any]:
+    """Runs (or resumes) ``cfg`` to ``run.total_env_steps``; returns the last metrics."""
+    trainer = Trainer(cfg)
+    run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
+    os.makedirs(run_dir, exist_ok=True)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+    try:
+        return _run(cfg, trainer, ckpt, run_dir, out)
+    finally:
+        ckpt.close()
+
+
+def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out) -> dict:
+    step = ckpt.latest_step()
+    if step is None:
+        ts = trainer.init(jax.random.PRNGKey(cfg.run.seed))
+        calls = 0
+        print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
+    else:
+        ts, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
+        calls = int(meta["calls"])
+        print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(ts.env_steps):,} env steps",
+              file=out)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        f.write(cfg.to_json())
+    log = MetricsLog(os.path.join(run_dir, "metrics.csv"), int(ts.env_steps) if step is not None else None)
+
+    steps_per_call = trainer.steps_per_iteration * cfg.run.iterations_per_call
+    last: dict[str, Any] = {}
+    t_start = time.time()
+    steps_at_start = int(ts.env_steps)
+    while int(ts.env_steps) < cfg.run.total_env_steps:
+        t0 = time.time()
+        ts, metrics = trainer.train_call(ts)
+        metrics = jax.device_get(metrics)
+        dt = time.time() - t0
+        calls += 1
+        iteration = int(ts.iteration)
+        check_finite(metrics, iteration)
+        env_steps = int(ts.env_steps)
+        row = {"env_steps": env_steps, "iteration": iteration, "wall_s": time.time() - t_start,
+               "steps_per_s": steps_per_call / dt,
+               "train_success": float(metrics["successes"]) / max(float(metrics["episodes"]), 1.0)}
+        row.update({k: float(v) for k, v in metrics.items()
+                    if k not in ("episodes", "successes") and not k.startswith("finite")})
+        final = env_steps >= cfg.run.total_env_steps
+        if cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final):
+            ev = trainer.evaluate(ts.params, jax.random.fold_in(ts.rng, 1))
+            row["eval_success"] = float(ev["success"])
+            for task in sorted(trainer.env.tasks):
+                row[f"eval_success_{task}"] = float(trainer.evaluate(
+                    ts.params, jax.random.fold_in(ts.rng, 2), task=task)["success"])
+        log.append(row)
+        last = row
+        if cfg.run.progress:
+            done_frac = (env_steps - steps_at_start) / max(cfg.run.total_env_steps - steps_at_start, 1)
+            eta = (time.time() - t_start) * max(1 - done_frac, 0.0) / max(done_frac, 1e-9)
+            ev = f" | eval {row['eval_success']:.3f}" if "eval_success" in row else ""
+            print(
+                f"[{cfg.run_name()}] it {iteration} | steps {env_steps:,} | "
+                f"{row['steps_per_s']:,.0f} steps/s | success {row['train_success']:.3f}{ev} | "
+                f"loss {row['loss/total']:.4f} | ent {row['entropy']:.3f} | ETA {_fmt_time(eta)}",
+                file=out, flush=True,
+            )
+        if calls % cfg.run.checkpoint_every == 0 or final:
+            ckpt.save(calls, ts, cfg, {"calls": calls, "env_steps": env_steps})
+    return {"state": ts, "metrics": last, "run_dir": run_dir}
+
+
+__all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "TrainState", "Trainer", "train"]
