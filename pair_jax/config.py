@@ -243,16 +243,31 @@ def preset(env: str, scale: Literal["cpu", "gpu"] = "cpu") -> TrainConfig:
 def _push(scale: str) -> TrainConfig:
     # Paper: 4 workers x 4096 steps = 16384 transitions per PPO iteration, MLP 400-300.
     if scale == "gpu":
-        ppo = PPOConfig(num_envs=1024, unroll_length=16)
+        ppo = PPOConfig(num_envs=1024, unroll_length=16, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=20_000_000, iterations_per_call=10, eval_episodes=1024)
     else:
         ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=8, num_epochs=4,
-                        learning_rate=1e-3)
+                        learning_rate=1e-3, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
     return TrainConfig(env="push", ppo=ppo, network=NetworkConfig(), run=run)
 
 
-_PRESETS = {"push": _push}
+def _antmaze(scale: str) -> TrainConfig:
+    # Paper: 64 workers x 4096 steps = 262144 transitions per PPO iteration, MLP 256-256,
+    # Gaussian policy with state-independent log-std.
+    net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
+    if scale == "gpu":
+        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=200_000_000, iterations_per_call=4, eval_episodes=1024)
+    else:
+        ppo = PPOConfig(num_envs=16, unroll_length=64, num_minibatches=4, num_epochs=4,
+                        intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=20_480, iterations_per_call=2, eval_every=5,
+                        eval_episodes=8)
+    return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run)
+
+
+_PRESETS = {"push": _push, "antmaze": _antmaze}
 
 
 def register_preset(env: str, fn) -> None:

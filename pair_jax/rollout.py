@@ -44,7 +44,7 @@ def env_step(env: AutoReset, nets: Networks, params, state: State, rng, determin
         truncation=info["truncation"],
         done=next_state.done,
         next_obs=info["final_obs"],
-        achieved_goal=info["achieved_goal"],
+        achieved_goal=info["final_achieved_goal"],
     )
     return next_state, transition
 

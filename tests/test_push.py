@@ -192,4 +192,6 @@ def test_auto_reset_starts_fresh_tasks(env):
     assert np.all(np.asarray(s.info["steps"])[at_limit] == 0)
     # the pre-reset observation still shows the old goal; the new episode has a new one
     np.testing.assert_array_equal(np.asarray(s.info["final_obs"])[at_limit, 4:], first_goal[at_limit])
+    np.testing.assert_array_equal(np.asarray(s.info["final_achieved_goal"]),
+                                  np.asarray(s.info["final_obs"])[:, 2:4])
     assert np.all(np.any(np.asarray(s.info["goal"])[at_limit] != first_goal[at_limit], axis=-1))
