@@ -15,10 +15,11 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
 
+from envs_mjx.antmaze import AntMaze
 from envs_mjx.base import GoalEnv, Snapshot, State
 from envs_mjx.push import Push
 
-registry: dict[str, type[GoalEnv]] = {"push": Push}
+registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze}
 
 
 def make(name: str, **overrides) -> GoalEnv:

@@ -1,0 +1,300 @@
+"""Ant Maze: an ant robot navigating the U-shaped maze of Nachum et al. (2018) on MJX
+(PAIR paper, Appendix B.1.2).
+
+The maze has 8 m cells (``MAZE_LAYOUT``; free space 24 m x 24 m, x and y in
+``[-4, 20]``); its corridor runs (0,0) -> (16,0) -> (16,16) -> (0,16). The ant is
+brax's / gym's: a sphere torso on a free joint and four two-hinge capsule legs,
+driven by 8 torque motors.
+
+* Observation ``[qpos (15), qvel (14), goal (2)]``: qpos holds the torso's xyz
+  position and orientation quaternion, then the 8 joint angles.
+* Action 8-D, continuous, in ``[-1, 1]``; the env sends the torque command
+  ``action_scale * action`` (N m, gear 1). The paper's policy output clipped to
+  ``[-30, 30]`` is our action times 30.
+* Goal: a 2-D xy position; achieved goal: the torso's xy (its centre of mass).
+  Reward 1 and episode end when the two are less than 2 m apart; at most 500 steps
+  (0.1 s each, 50 s of simulated time).
+* Every episode draws a fresh task: the ant and the goal each uniformly over the
+  free space, at least ``start_margin`` / ``goal_margin`` from every wall. The
+  named task ``"hard"`` starts at (0, 0) with the goal at (0, 16), the other end of
+  the maze.
+
+The ant may fall over; nothing rights it (it is physics, and a policy must learn
+to stay up).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import deque
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs_mjx.base import GoalEnv, Snapshot, State
+
+_ASSET = os.path.join(os.path.dirname(__file__), "assets", "antmaze.xml")
+
+#: Nachum et al.'s U maze, row i / column j: 1 wall, 0 free, "r" the start cell.
+#: Row index grows with y (cell (i, j) is centred at ``cell_center(i, j)``).
+MAZE_LAYOUT: tuple[tuple[int | str, ...], ...] = (
+    (1, 1, 1, 1, 1),
+    (1, "r", 0, 0, 1),
+    (1, 1, 1, 0, 1),
+    (1, 0, 0, 0, 1),
+    (1, 1, 1, 1, 1),
+)
+#: side of one maze cell (m); the walls in assets/antmaze.xml are built for it
+CELL_SIZE = 8.0
+
+
+# ------------------------------------------------------------------ the layout
+def maze_walls(layout=MAZE_LAYOUT) -> np.ndarray:
+    """Boolean ``[rows, cols]`` array, True where the layout has a wall."""
+    return np.array([[cell == 1 for cell in row] for row in layout], dtype=bool)
+
+
+def start_cell(layout=MAZE_LAYOUT) -> tuple[int, int]:
+    """``(row, col)`` of the layout's start cell ``"r"``, centred at world (0, 0)."""
+    for i, row in enumerate(layout):
+        for j, cell in enumerate(row):
+            if cell == "r":
+                return i, j
+    raise ValueError("layout has no start cell 'r'")
+
+
+def maze_free_cells(layout=MAZE_LAYOUT) -> np.ndarray:
+    """``[n, 2]`` int array of the ``(row, col)`` of every free cell, row-major."""
+    return np.argwhere(~maze_walls(layout))
+
+
+def cell_center(row, col, layout=MAZE_LAYOUT) -> np.ndarray:
+    """World xy of the centre of cell ``(row, col)``: column -> x, row -> y."""
+    r0, c0 = start_cell(layout)
+    return np.array([(col - c0) * CELL_SIZE, (row - r0) * CELL_SIZE])
+
+
+def xy_to_cell(xy, layout=MAZE_LAYOUT) -> np.ndarray:
+    """``(row, col)`` of the cell containing world point(s) ``xy`` ``[..., 2]``."""
+    r0, c0 = start_cell(layout)
+    xy = np.asarray(xy, dtype=np.float64)
+    col = np.floor(xy[..., 0] / CELL_SIZE + 0.5).astype(int) + c0
+    row = np.floor(xy[..., 1] / CELL_SIZE + 0.5).astype(int) + r0
+    return np.stack([row, col], axis=-1)
+
+
+def free_rectangles(margin: float, layout=MAZE_LAYOUT) -> np.ndarray:
+    """The free space kept ``margin`` away from every wall, as disjoint boxes.
+
+    Returns ``[K, 4]`` rows ``(x_low, y_low, x_high, y_high)`` whose union is the
+    set of points of the free cells at L-infinity distance at least ``margin`` from
+    every wall cell (the free space eroded by a square of half side ``margin``; at
+    a convex wall corner this keeps a square, not a quarter disc, clear). Each free
+    cell is split into 3 x 3 parts (a ``margin`` band along each side, the interior
+    between); a part is kept unless it lies within ``margin`` of a wall, which for
+    walls on the cell grid happens exactly when one of the cells it borders is a
+    wall. Parts of zero area are dropped.
+    """
+    half = CELL_SIZE / 2
+    if not 0.0 <= margin < half:
+        raise ValueError(f"margin must be in [0, {half}), got {margin}")
+    walls = maze_walls(layout)
+    bands = {  # offset toward a neighbour -> the part's span relative to the centre
+        -1: (-half, -half + margin),
+        0: (-half + margin, half - margin),
+        1: (half - margin, half),
+    }
+    rects = []
+    for i, j in maze_free_cells(layout):
+        cx, cy = cell_center(i, j, layout)
+        for di in (-1, 0, 1):  # row offset: y direction
+            for dj in (-1, 0, 1):  # column offset: x direction
+                blocked = any(
+                    walls[i + a, j + b] for a in {0, di} for b in {0, dj} if (a, b) != (0, 0)
+                )
+                (x0, x1), (y0, y1) = bands[dj], bands[di]
+                if not blocked and x1 > x0 and y1 > y0:
+                    rects.append((cx + x0, cy + y0, cx + x1, cy + y1))
+    return np.array(rects, dtype=np.float32)
+
+
+def free_cells_connected(layout=MAZE_LAYOUT) -> bool:
+    """Whether every free cell is reachable from the start cell (4-neighbour BFS)."""
+    walls = maze_walls(layout)
+    seen, queue = {start_cell(layout)}, deque([start_cell(layout)])
+    while queue:
+        i, j = queue.popleft()
+        for a, b in ((i + 1, j), (i - 1, j), (i, j + 1), (i, j - 1)):
+            inside = 0 <= a < walls.shape[0] and 0 <= b < walls.shape[1]
+            if inside and not walls[a, b] and (a, b) not in seen:
+                seen.add((a, b))
+                queue.append((a, b))
+    return len(seen) == len(maze_free_cells(layout))
+
+
+# ------------------------------------------------ sampling and projection (jnp)
+def sample_in_rectangles(rng: jax.Array, rects: jax.Array) -> jax.Array:
+    """A point uniform over the union of disjoint boxes ``rects [K, 4]``: ``[2]``."""
+    k_box, k_pos = jax.random.split(rng)
+    low, high = rects[:, :2], rects[:, 2:]
+    area = jnp.prod(high - low, axis=-1)
+    box = jax.random.choice(k_box, rects.shape[0], p=area / area.sum())
+    return jax.random.uniform(k_pos, (2,), minval=low[box], maxval=high[box])
+
+
+def project_to_rectangles(xy: jax.Array, rects: jax.Array) -> jax.Array:
+    """The point of the union of boxes ``rects [K, 4]`` nearest to ``xy [..., 2]``.
+
+    Points already inside a box come back unchanged.
+    """
+    low, high = rects[:, :2], rects[:, 2:]
+    candidates = jnp.clip(xy[..., None, :], low, high)  # [..., K, 2]
+    dist = jnp.sum(jnp.square(candidates - xy[..., None, :]), axis=-1)
+    best = jnp.argmin(dist, axis=-1)
+    return jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
+
+
+@dataclass(frozen=True)
+class AntMazeConfig:
+    """Ant Maze task parameters (defaults follow the paper and Nachum et al.'s env)."""
+
+    episode_length: int = 500
+    """time limit in control steps"""
+    success_threshold: float = 2.0
+    """torso-goal distance (m) under which the episode succeeds"""
+    action_scale: float = 30.0
+    """joint torque (N m) commanded by action +-1; the paper clips to [-30, 30]"""
+    substeps: int = 5
+    """physics steps per control step (20 ms each: a 0.1 s control period)"""
+    start_margin: float = 1.0
+    """least L-inf distance (m) of the ant's initial xy to any wall (legs reach ~0.95 m)"""
+    goal_margin: float = 0.5
+    """least L-inf distance (m) of goals and projected sub-goals to any wall"""
+    joint_noise: float = 0.1
+    """half width (rad) of the uniform noise on the 8 initial joint angles"""
+    velocity_noise: float = 0.1
+    """standard deviation of the Gaussian noise on the 14 initial velocities"""
+
+
+class AntMaze(GoalEnv):
+    """Ant navigation in the U maze; see the module docstring."""
+
+    name = "antmaze"
+    goal_size = 2
+    start_size = 2
+    action_bins = None
+
+    def __init__(self, config: AntMazeConfig | None = None, **overrides):
+        config = config or AntMazeConfig()
+        if overrides:
+            config = AntMazeConfig(**{**config.__dict__, **overrides})
+        if config.substeps < 1 or config.episode_length < 1:
+            raise ValueError("AntMazeConfig.substeps and episode_length must be >= 1")
+        if config.action_scale <= 0:
+            raise ValueError("AntMazeConfig.action_scale must be > 0")
+        self.config = config
+        self.episode_length = config.episode_length
+        self.success_threshold = config.success_threshold
+        self.mj_model = mujoco.MjModel.from_xml_path(_ASSET)
+        if self.mj_model.nu != 8 or self.mj_model.nq != 15:
+            raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
+        # the motors' ctrlrange (the XML's [-30, 30]) follows action_scale
+        self.mj_model.actuator_ctrlrange[:] = [-config.action_scale, config.action_scale]
+        self.sys = mjx.put_model(self.mj_model, impl="jax")
+        self._data0 = mjx.make_data(self.sys)
+        self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
+        self._start_rects = jnp.asarray(free_rectangles(config.start_margin))
+        self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin))
+        self.tasks = {"hard": ((0.0, 0.0), (0.0, 16.0))}
+
+    @property
+    def action_size(self) -> int:
+        return 8
+
+    @property
+    def dt(self) -> float:
+        """Seconds of simulated time per control step."""
+        return float(self.mj_model.opt.timestep * self.config.substeps)
+
+    # ------------------------------------------------------------------ tasks
+    def sample_task(self, rng, task_params=None):
+        del task_params  # one fixed task distribution
+        k_start, k_goal = jax.random.split(rng)
+        start = sample_in_rectangles(k_start, self._start_rects)
+        goal = sample_in_rectangles(k_goal, self._goal_rects)
+        return start, goal
+
+    def reset_task(self, rng, start, goal):
+        """Stands the ant upright at xy ``start`` with small joint and velocity noise."""
+        c = self.config
+        k_joint, k_vel = jax.random.split(rng)
+        joints = self._home_qpos[7:] + jax.random.uniform(
+            k_joint, (8,), minval=-c.joint_noise, maxval=c.joint_noise
+        )
+        start = jnp.asarray(start, jnp.float32)
+        qpos = jnp.concatenate([start, self._home_qpos[2:7], joints])
+        qvel = c.velocity_noise * jax.random.normal(k_vel, (self.sys.nv,))
+        return self._start(qpos, qvel, goal)
+
+    def _start(self, qpos, qvel, goal) -> State:
+        # no mjx.forward: mjx.step recomputes every derived quantity from qpos/qvel
+        data = self._data0.replace(qpos=qpos, qvel=qvel)
+        goal = jnp.asarray(goal, jnp.float32)
+        return self.initial_state(data, self._obs(qpos, qvel, goal), goal, qpos[:2])
+
+    # ------------------------------------------------------------------- step
+    def step(self, state: State, action: jax.Array) -> State:
+        ctrl = jnp.clip(action, -1.0, 1.0) * self.config.action_scale
+        data = state.pipeline_state.replace(ctrl=ctrl)
+        data = jax.lax.fori_loop(
+            0, self.config.substeps, lambda _, d: mjx.step(self.sys, d), data
+        )
+        obs = self._obs(data.qpos, data.qvel, state.info["goal"])
+        return self.finish_step(state, data, obs, data.qpos[:2])
+
+    @staticmethod
+    def _obs(qpos, qvel, goal):
+        return jnp.concatenate([qpos, qvel, goal])
+
+    # --------------------------------------------------------------- contract
+    def snapshot(self, state: State) -> Snapshot:
+        """qpos and qvel, plus the solver's warm start (``extra['qacc_warmstart']``).
+
+        With one Newton iteration the contact solution depends on the warm start, so
+        restoring it makes a restored episode replay the original one exactly.
+        """
+        d = state.pipeline_state
+        return Snapshot(qpos=d.qpos, qvel=d.qvel, extra={"qacc_warmstart": d.qacc_warmstart})
+
+    def restore(self, snapshot: Snapshot, goal) -> State:
+        """Restarts from ``snapshot``; a snapshot without a warm start gets zeros."""
+        state = self._start(snapshot.qpos, snapshot.qvel, goal)
+        warmstart = snapshot.extra.get("qacc_warmstart") if snapshot.extra else None
+        if warmstart is None:
+            return state
+        data = state.pipeline_state.replace(qacc_warmstart=warmstart)
+        return state.replace(pipeline_state=data)
+
+    def imagine(self, state: State, subgoal):
+        """The observation with the torso's xy moved to ``subgoal`` (pose unchanged)."""
+        d = state.pipeline_state
+        qpos = jnp.concatenate([jnp.asarray(subgoal, d.qpos.dtype), d.qpos[2:]])
+        return self._obs(qpos, d.qvel, state.info["goal"])
+
+    def subgoal_bounds(self, state: State):
+        """Bounding box of the goal region (free space ``goal_margin`` from walls)."""
+        del state
+        return self._goal_rects[:, :2].min(axis=0), self._goal_rects[:, 2:].max(axis=0)
+
+    def project_subgoal(self, state: State, subgoal):
+        """The nearest point of the goal region: sub-goals in or near a wall move out.
+
+        Points of the goal region (where ``sample_task`` draws goals: free space at
+        least ``goal_margin`` from every wall) are returned unchanged; any batch shape.
+        """
+        del state
+        return project_to_rectangles(jnp.asarray(subgoal, jnp.float32), self._goal_rects)
