@@ -1,5 +1,10 @@
 """Every knob of a run, as frozen dataclasses with one-line docs, plus paper presets.
 
+``TrainConfig`` holds the env, the algorithm (``pair_jax.algorithms``), PPO, networks,
+run settings and ``pair``: the PAIR building blocks (N_online, the episode stores,
+relabeling, task reduction with its CEM, the offline BC phase and the SL loss that
+SIL / SIR join to PPO's). The presets carry the paper's Table 2 for every algorithm.
+
 Shapes and loop lengths are static fields; nothing derived is written back into a
 config (see the ``*_per_*`` helper functions). ``TrainConfig.validate()`` rejects
 impossible settings before anything is compiled, naming the offending field.
@@ -15,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import envs_mjx
+from pair_jax import algorithms
 
 
 class ConfigError(ValueError):
@@ -71,6 +77,166 @@ class PPOConfig:
     """standardise advantages within each minibatch"""
     intrinsic_alpha: float = 0.0
     """alpha of the value-difference intrinsic reward alpha*(V_s(s')-V_s(s)); 0 turns it off"""
+    intrinsic_zero_at_episode_end: bool = False
+    """no intrinsic reward on an episode's last step (the authors' code; the paper: False)"""
+
+
+# ------------------------------------------------------------- PAIR building blocks
+COMPOSITIONS = ("product", "min")
+"""how task reduction combines V(s0, sB) and V(sB, g)"""
+RELABEL_STRATEGIES = ("final", "random")
+"""which reached state becomes a relabeled episode's goal"""
+
+
+@dataclass(frozen=True)
+class StoreConfig:
+    """Static capacities (in whole episodes) of the episode stores."""
+
+    demo_capacity: int = 4096
+    """episodes in the demonstration dataset (successes, relabeled, reduced); the newest
+    overwrite the oldest"""
+    failure_capacity: int = 1024
+    """failed online episodes kept (the latest) for relabeling and task reduction"""
+
+    def validate(self, where: str = "stores") -> None:
+        _positive(self, "demo_capacity", "failure_capacity", where=where)
+
+
+@dataclass(frozen=True)
+class RelabelConfig:
+    """Hindsight goal relabeling of failed episodes (paper Eq. 3)."""
+
+    enabled: bool = True
+    """relabel failed episodes (for the algorithms that relabel)"""
+    strategy: Literal["final", "random"] = "final"
+    """which reached state becomes the new goal: the last step's or a random step's"""
+
+    def validate(self, where: str = "relabel") -> None:
+        _one_of(self, "strategy", RELABEL_STRATEGIES, where)
+
+
+@dataclass(frozen=True)
+class CEMConfig:
+    """Cross-entropy maximisation over the sub-goal box."""
+
+    population: int = 1024
+    """candidates scored per iteration"""
+    elite_frac: float = 0.1
+    """fraction of the population that refits the sampling Gaussian"""
+    iterations: int = 1
+    """CEM iterations; 1 with init_std=None is the authors' uniform random shooting"""
+    init_std: float | None = None
+    """None: first population uniform over the box; else Gaussian at the box centre with
+    this std as a fraction of the box width"""
+
+    def validate(self, where: str = "cem") -> None:
+        _positive(self, "population", "iterations", where=where)
+        if not 0.0 < self.elite_frac <= 1.0:
+            raise ConfigError(f"{where}.elite_frac: must be in (0, 1], got {self.elite_frac}")
+        if self.init_std is not None and not self.init_std > 0:
+            raise ConfigError(f"{where}.init_std: must be > 0 or None, got {self.init_std}")
+
+
+@dataclass(frozen=True)
+class ReductionConfig:
+    """Task reduction (paper Eq. 4): sub-goal search and two-segment execution."""
+
+    enabled: bool = True
+    """reduce failed tasks (for the algorithms that reduce); the Push preset turns it off"""
+    composition: Literal["product", "min"] = "product"
+    """how V(s0, sB) and V(sB, g) combine: 'product' (paper) or 'min' (authors' code)"""
+    cem: CEMConfig = field(default_factory=CEMConfig)
+    """the sub-goal search"""
+    horizon: int | None = None
+    """env steps for both segments together; None (or the env's episode_length) only"""
+    chunk: int = 0
+    """failed tasks searched and executed at once (bounds memory); 0 = all at once"""
+    deterministic: bool = False
+    """execute the policy's mode instead of sampling it"""
+
+    def validate(self, where: str = "reduction") -> None:
+        _one_of(self, "composition", COMPOSITIONS, where)
+        if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
+            raise ConfigError(f"{where}.horizon: must be a positive integer or None, "
+                              f"got {self.horizon!r}")
+        if not isinstance(self.chunk, int) or self.chunk < 0:
+            raise ConfigError(f"{where}.chunk: must be an integer >= 0, got {self.chunk!r}")
+        self.cem.validate(f"{where}.cem")
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Advantage-weighted behaviour cloning of the offline phase (own Adam state)."""
+
+    beta: float = 1.0
+    """temperature of the weight exp((R - V) / beta)"""
+    weight_clip: float | None = None
+    """upper bound on the weight; None = no clip (the authors' code)"""
+    ent_coef: float = 0.01
+    """entropy bonus coefficient in the BC loss"""
+    log_prob_floor: float = -14.0
+    """log pi(a|s,g) is floored here before weighting (the authors' code)"""
+    epochs: int = 10
+    """passes over the dataset per offline phase (M_epoch)"""
+    batch_size: int = 64
+    """transitions per BC minibatch (m)"""
+    learning_rate: float = 2.5e-4
+    """Adam learning rate of the offline phase"""
+    adam_eps: float = 1e-5
+    """Adam epsilon of the offline phase"""
+    max_grad_norm: float = 0.5
+    """global-norm gradient clipping of the offline phase"""
+
+    def validate(self, where: str = "bc") -> None:
+        _positive(self, "batch_size", where=where)
+        if not isinstance(self.epochs, int) or self.epochs < 0:
+            raise ConfigError(f"{where}.epochs: must be an integer >= 0, got {self.epochs!r}")
+        for name in ("beta", "learning_rate", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+        if self.weight_clip is not None and not self.weight_clip > 0:
+            raise ConfigError(f"{where}.weight_clip: must be > 0 or None, got {self.weight_clip}")
+        if self.ent_coef < 0:
+            raise ConfigError(f"{where}.ent_coef: must be >= 0, got {self.ent_coef}")
+
+
+@dataclass(frozen=True)
+class PAIRConfig:
+    """Phases, episode stores, relabeling, task reduction, BC and the joint SL loss
+    (every algorithm but ppo; ``pair_jax.algorithms`` says which parts each uses)."""
+
+    online_steps: int = 10 * 2**14
+    """N_online: env steps of the online phase (a multiple of the PPO batch)"""
+    keep_dataset: bool = False
+    """keep the dataset across phases (a ring buffer) instead of rebuilding it each phase"""
+    sl_coef: float = 0.1
+    """c_SL: weight of the SL loss joined to PPO's loss (sil, sir)"""
+    sl_value_coef: float = 0.01
+    """weight of SIL's value loss 0.5 max(R - V_s, 0)^2 on demonstrations (sil, sir)"""
+    stores: StoreConfig = field(default_factory=StoreConfig)
+    """dataset and failure buffer capacities"""
+    relabel: RelabelConfig = field(default_factory=RelabelConfig)
+    """goal relabeling"""
+    reduction: ReductionConfig = field(default_factory=ReductionConfig)
+    """task reduction"""
+    bc: BCConfig = field(default_factory=BCConfig)
+    """offline phase"""
+
+    def validate(self, where: str = "pair") -> None:
+        _positive(self, "online_steps", where=where)
+        for name in ("sl_coef", "sl_value_coef"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{where}.{name}: must be >= 0, got {getattr(self, name)}")
+        self.stores.validate(f"{where}.stores")
+        self.relabel.validate(f"{where}.relabel")
+        self.reduction.validate(f"{where}.reduction")
+        self.bc.validate(f"{where}.bc")
+        chunk = self.reduction.chunk
+        if chunk and self.stores.failure_capacity % chunk:
+            raise ConfigError(
+                f"{where}.reduction.chunk: {chunk} does not divide "
+                f"{where}.stores.failure_capacity = {self.stores.failure_capacity}"
+            )
 
 
 @dataclass(frozen=True)
@@ -86,7 +252,8 @@ class RunConfig:
     total_env_steps: int = 200_000
     """stop once this many env steps (samples) are spent"""
     iterations_per_call: int = 1
-    """PPO iterations fused into one compiled call between logs / checkpoints"""
+    """PPO iterations fused into one compiled call between logs / checkpoints (phasic
+    algorithms: a call is one whole phase)"""
     checkpoint_every: int = 10
     """checkpoint every this many calls (and always at the end)"""
     keep_checkpoints: int = 3
@@ -105,14 +272,18 @@ class TrainConfig:
 
     env: str = "push"
     """environment name (envs_mjx.registry)"""
-    algo: Literal["ppo"] = "ppo"
-    """algorithm"""
+    algo: Literal["pair", "pair_no_rint", "pair_no_reduction", "pair_no_relabel", "ppo",
+                  "sil", "sir", "gcsl", "gcsl_buffer"] = "ppo"
+    """algorithm (pair_jax.algorithms): pair and its ablations; ppo; sil / sir (SL joined
+    to PPO); gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO settings"""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """network settings"""
     run: RunConfig = field(default_factory=RunConfig)
     """run settings"""
+    pair: PAIRConfig = field(default_factory=PAIRConfig)
+    """PAIR and baseline settings (unused by --algo ppo)"""
 
     # ------------------------------------------------------------ derived values
     def run_name(self) -> str:
@@ -152,6 +323,12 @@ class TrainConfig:
         if "/" in self.run_name() or self.run_name() in (".", ".."):
             raise ConfigError(f"run.name: {self.run_name()!r} is not a valid directory name")
         del r
+        if self.algo not in algorithms.ALGORITHMS:
+            raise ConfigError(f"algo: unknown algorithm {self.algo!r}; known: "
+                              f"{sorted(algorithms.ALGORITHMS)}")
+        if self.algo != "ppo":
+            self.pair.validate("pair")
+            algorithms.validate(self, ConfigError)
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -186,6 +363,12 @@ _SUBCONFIGS = {
     (TrainConfig, "ppo"): PPOConfig,
     (TrainConfig, "network"): NetworkConfig,
     (TrainConfig, "run"): RunConfig,
+    (TrainConfig, "pair"): PAIRConfig,
+    (PAIRConfig, "stores"): StoreConfig,
+    (PAIRConfig, "relabel"): RelabelConfig,
+    (PAIRConfig, "reduction"): ReductionConfig,
+    (PAIRConfig, "bc"): BCConfig,
+    (ReductionConfig, "cem"): CEMConfig,
 }
 
 
@@ -195,11 +378,18 @@ def _get(cfg: Any, dotted: str) -> Any:
     return cfg
 
 
-def _positive(cfg: Any, *names: str) -> None:
+def _positive(cfg: Any, *names: str, where: str = "") -> None:
     for name in names:
         v = _get(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ConfigError(f"{name}: must be a positive integer, got {v!r}")
+            label = f"{where}.{name}" if where else name
+            raise ConfigError(f"{label}: must be a positive integer, got {v!r}")
+
+
+def _one_of(cfg: Any, name: str, choices: tuple[str, ...], where: str) -> None:
+    v = getattr(cfg, name)
+    if v not in choices:
+        raise ConfigError(f"{where}.{name}: must be one of {choices}, got {v!r}")
 
 
 def batch_size(cfg: TrainConfig) -> int:
@@ -241,30 +431,45 @@ def preset(env: str, scale: Literal["cpu", "gpu"] = "cpu") -> TrainConfig:
 
 
 def _push(scale: str) -> TrainConfig:
-    # Paper: 4 workers x 4096 steps = 16384 transitions per PPO iteration, MLP 400-300.
+    # Paper: 4 workers x 4096 steps = 16384 transitions per PPO iteration, MLP 400-300,
+    # N_online = 10 * 2^14 (10 PPO iterations per phase). PAIR on Push uses goal
+    # relabeling only (Sec. 6.1): task reduction is off unless asked for.
+    no_reduction = ReductionConfig(enabled=False, chunk=1024 if scale == "gpu" else 0)
     if scale == "gpu":
         ppo = PPOConfig(num_envs=1024, unroll_length=16, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=20_000_000, iterations_per_call=10, eval_episodes=1024)
+        pair = PAIRConfig(online_steps=10 * 2**14, reduction=no_reduction,
+                          stores=StoreConfig(demo_capacity=16384, failure_capacity=4096))
     else:
         ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=8, num_epochs=4,
                         learning_rate=1e-3, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
-    return TrainConfig(env="push", ppo=ppo, network=NetworkConfig(), run=run)
+        pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction,
+                          stores=StoreConfig(demo_capacity=2048, failure_capacity=512))
+    return TrainConfig(env="push", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
 
 
 def _antmaze(scale: str) -> TrainConfig:
     # Paper: 64 workers x 4096 steps = 262144 transitions per PPO iteration, MLP 256-256,
-    # Gaussian policy with state-independent log-std.
+    # Gaussian policy with state-independent log-std; N_online = 20 * 2^18 (20 PPO
+    # iterations per phase); relabeling and task reduction (sub-goal = torso xy).
     net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
     if scale == "gpu":
         ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=200_000_000, iterations_per_call=4, eval_episodes=1024)
+        # >= 5.2M / 500 = 10486 episodes per phase; reduction in 3 chunks of 4096 tasks
+        pair = PAIRConfig(online_steps=20 * 2**18,
+                          stores=StoreConfig(demo_capacity=32768, failure_capacity=12288),
+                          reduction=ReductionConfig(chunk=4096))
     else:
         ppo = PPOConfig(num_envs=16, unroll_length=64, num_minibatches=4, num_epochs=4,
                         intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=20_480, iterations_per_call=2, eval_every=5,
                         eval_episodes=8)
-    return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run)
+        pair = PAIRConfig(online_steps=4 * 1024,
+                          stores=StoreConfig(demo_capacity=64, failure_capacity=16),
+                          reduction=ReductionConfig(cem=CEMConfig(population=256)))
+    return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run, pair=pair)
 
 
 _PRESETS = {"push": _push, "antmaze": _antmaze}

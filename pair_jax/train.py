@@ -25,7 +25,7 @@ from flax import struct
 
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
-from pair_jax import ppo
+from pair_jax import intrinsic, ppo
 from pair_jax.checkpoint import CheckpointError, Checkpointer
 from pair_jax.config import TrainConfig, batch_size
 from pair_jax.evaluate import make_evaluate
@@ -49,15 +49,21 @@ class TrainState:
     iteration: jax.Array
 
 
-def ppo_batch(nets: Networks, params, tr: Transition, cfg) -> tuple[ppo.Batch, dict]:
+def ppo_batch(nets: Networks, params, tr: Transition, cfg, alpha: float | None = None
+              ) -> tuple[ppo.Batch, dict]:
     """GAE targets for both value heads, with the intrinsic reward on the total head.
 
     ``tr`` is ``[T, B]``; values are those of the current parameters (the ones
-    that collected ``tr``). Returns a flat ``Batch`` and reward metrics.
+    that collected ``tr``). The intrinsic reward is ``intrinsic.value_difference`` of
+    the sparse head, scaled by ``alpha`` (``None``: ``cfg.intrinsic_alpha``; an
+    algorithm without it passes 0). Returns a flat ``Batch`` and reward metrics.
     """
     v_total, v_sparse = nets.values(params, tr.obs)
     nv_total, nv_sparse = nets.values(params, tr.next_obs)
-    r_int = cfg.intrinsic_alpha * (nv_sparse - v_sparse)
+    r_int = intrinsic.value_difference(
+        v_sparse, nv_sparse, cfg.intrinsic_alpha if alpha is None else alpha,
+        tr.done if cfg.intrinsic_zero_at_episode_end else None,
+    )
     adv, ret_total = ppo.gae(
         tr.reward + r_int, v_total, nv_total, tr.success, tr.done, cfg.gamma, cfg.gae_lambda
     )
@@ -80,7 +86,19 @@ def ppo_batch(nets: Networks, params, tr: Transition, cfg) -> tuple[ppo.Batch, d
 
 
 class Trainer:
-    """Builds the env, networks and compiled functions of one config."""
+    """Builds the env, networks and compiled functions of one config.
+
+    ``Trainer(cfg)`` is the PPO trainer for ``algo="ppo"``; for every other
+    algorithm it returns a ``pair_jax.phase.PhaseTrainer`` (a subclass whose call is
+    a whole phase), so callers need not know which algorithm a config runs.
+    """
+
+    def __new__(cls, cfg: TrainConfig):
+        if cls is Trainer and cfg.algo != "ppo":
+            from pair_jax.phase import PhaseTrainer  # noqa: PLC0415  (phase imports train)
+
+            cls = PhaseTrainer
+        return super().__new__(cls)
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg.validate()
@@ -90,6 +108,9 @@ class Trainer:
         self.optimizer = ppo.make_optimizer(cfg.ppo)
         self.steps_per_iteration = batch_size(cfg)
         self.train_call = jax.jit(self._train_call)
+        # jitted so that its outputs are committed device arrays like train_call's:
+        # otherwise the first train_call compiles twice (uncommitted vs committed inputs)
+        self.init = jax.jit(self.init)
         self.evaluate = jax.jit(
             make_evaluate(self.env, self.nets, cfg.run.eval_episodes), static_argnames="task"
         )
@@ -123,7 +144,7 @@ class Trainer:
         )
         params = self.nets.update_obs_stats(params, tr.obs)
         metrics = {**episode_stats(tr), **reward_metrics, **loss_metrics}
-        metrics["finite_params"] = _all_finite(params)
+        metrics["finite_params"] = all_finite(params)
         ts = ts.replace(
             params=params,
             opt_state=opt_state,
@@ -157,7 +178,7 @@ def summarize(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
     return out
 
 
-def _all_finite(tree) -> jax.Array:
+def all_finite(tree) -> jax.Array:
     leaves = [jnp.isfinite(x).all() for x in jax.tree_util.tree_leaves(tree)
               if jnp.issubdtype(x.dtype, jnp.inexact)]
     return jnp.stack(leaves).all()
@@ -182,33 +203,41 @@ def check_finite(metrics: dict[str, Any], iteration: int) -> None:
 
 # ----------------------------------------------------------------------- the run
 class MetricsLog:
-    """``metrics.csv`` of a run; on resume, rows past the checkpoint are dropped."""
+    """``metrics.csv`` of a run; on resume, rows past the checkpoint are dropped.
+
+    A row with a column the file lacks (an evaluation, say) rewrites the header.
+    """
 
     def __init__(self, path: str, resume_env_steps: int | None):
         self.path = path
         self.fields: list[str] | None = None
         if os.path.exists(path):
-            with open(path, newline="") as f:
-                rows = list(csv.DictReader(f))
+            rows = self._read()
             if rows:
                 self.fields = list(rows[0].keys())
             keep = [r for r in rows if resume_env_steps is not None
                     and int(float(r["env_steps"])) <= resume_env_steps]
             self._write_all(keep)
 
+    def _read(self) -> list[dict]:
+        with open(self.path, newline="") as f:
+            return list(csv.DictReader(f))
+
     def _write_all(self, rows: list[dict]) -> None:
         with open(self.path, "w", newline="") as f:
             if self.fields:
-                w = csv.DictWriter(f, self.fields)
+                w = csv.DictWriter(f, self.fields, restval="")
                 w.writeheader()
                 w.writerows(rows)
 
     def append(self, row: dict[str, Any]) -> None:
-        if self.fields is None:
-            self.fields = list(row)
-            self._write_all([])
+        new = [k for k in row if k not in (self.fields or [])]
+        if new:
+            rows = self._read() if self.fields else []
+            self.fields = (self.fields or []) + new
+            self._write_all(rows)
         with open(self.path, "a", newline="") as f:
-            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
+            csv.DictWriter(f, self.fields, restval="").writerow(row)
 
 
 def _fmt_time(seconds: float) -> str:
@@ -217,6 +246,29 @@ def _fmt_time(seconds: float) -> str:
     m, s = divmod(int(seconds), 60)
     h, m = divmod(m, 60)
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def progress_line(row: dict[str, Any]) -> str:
+    """One line of a log row; parts whose metric the algorithm lacks are left out."""
+    parts = []
+    if "phase" in row:
+        parts.append(f"phase {int(row['phase'])}")
+    parts += [f"it {row['iteration']}", f"steps {row['env_steps']:,}",
+              f"{row['steps_per_s']:,.0f} steps/s", f"success {row['train_success']:.3f}"]
+    if "eval_success" in row:
+        parts.append(f"eval {row['eval_success']:.3f}")
+    if "data/transitions" in row:
+        counts = "/".join(f"{int(row.get('data/' + k, 0))}"
+                          for k in ("online", "relabeled", "reduction"))
+        parts.append(f"demos {counts}")
+    if "reduction_steps" in row and "reduction/env_steps" in row:
+        parts.append(f"reduction {row['reduction/success_rate']:.2f} "
+                     f"({int(row['reduction_steps']):,} steps)")
+    for key, fmt in (("loss/total", "loss {:.4f}"), ("loss/bc", "bc {:.4f}"),
+                     ("entropy", "ent {:.3f}")):
+        if key in row:
+            parts.append(fmt.format(row[key]))
+    return " | ".join(parts)
 
 
 def train(cfg: TrainConfig, out=sys.stdout) -> dict[str, Any]:
@@ -246,12 +298,12 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         f.write(cfg.to_json())
     log = MetricsLog(os.path.join(run_dir, "metrics.csv"), int(ts.env_steps) if step is not None else None)
 
-    steps_per_call = trainer.steps_per_iteration * cfg.run.iterations_per_call
     last: dict[str, Any] = {}
     t_start = time.time()
     steps_at_start = int(ts.env_steps)
     while int(ts.env_steps) < cfg.run.total_env_steps:
         t0 = time.time()
+        steps_before = int(ts.env_steps)
         ts, metrics = trainer.train_call(ts)
         metrics = jax.device_get(metrics)
         dt = time.time() - t0
@@ -260,7 +312,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         check_finite(metrics, iteration)
         env_steps = int(ts.env_steps)
         row = {"env_steps": env_steps, "iteration": iteration, "wall_s": time.time() - t_start,
-               "steps_per_s": steps_per_call / dt,
+               "steps_per_s": (env_steps - steps_before) / dt,
                "train_success": float(metrics["successes"]) / max(float(metrics["episodes"]), 1.0)}
         row.update({k: float(v) for k, v in metrics.items()
                     if k not in ("episodes", "successes") and not k.startswith("finite")})
@@ -276,13 +328,8 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         if cfg.run.progress:
             done_frac = (env_steps - steps_at_start) / max(cfg.run.total_env_steps - steps_at_start, 1)
             eta = (time.time() - t_start) * max(1 - done_frac, 0.0) / max(done_frac, 1e-9)
-            ev = f" | eval {row['eval_success']:.3f}" if "eval_success" in row else ""
-            print(
-                f"[{cfg.run_name()}] it {iteration} | steps {env_steps:,} | "
-                f"{row['steps_per_s']:,.0f} steps/s | success {row['train_success']:.3f}{ev} | "
-                f"loss {row['loss/total']:.4f} | ent {row['entropy']:.3f} | ETA {_fmt_time(eta)}",
-                file=out, flush=True,
-            )
+            print(f"[{cfg.run_name()}] {progress_line(row)} | ETA {_fmt_time(eta)}", file=out,
+                  flush=True)
         if calls % cfg.run.checkpoint_every == 0 or final:
             ckpt.save(calls, ts, cfg, {"calls": calls, "env_steps": env_steps})
     return {"state": ts, "metrics": last, "run_dir": run_dir}

@@ -1,0 +1,140 @@
+"""PAIR, its ablations and the baselines as one set of switches over the same blocks.
+
+Every algorithm is an ``Algorithm``: which of the shared blocks (PPO updates, the
+intrinsic reward, relabeling, task reduction, the offline BC phase, the SL loss
+joined to PPO's) it uses. ``resolve(cfg)`` ands an algorithm's switches with the
+config's own (``pair.relabel.enabled``, ``pair.reduction.enabled``,
+``pair.keep_dataset``), so a preset can turn a block off for every algorithm (the
+Push preset turns task reduction off, as the paper's Push PAIR does) and the
+ablations turn it off whatever the preset says. ``ppo`` runs the plain PPO trainer
+(``pair_jax.train.Trainer``); every other algorithm runs ``pair_jax.phase``.
+
+========================  ==  ====  =======  ======  =======  =====  ======  ====
+algorithm                 RL  rint  relabel  reduce  offline  w-BC   joint   keep
+========================  ==  ====  =======  ======  =======  =====  ======  ====
+pair                      x   x     x        x       x        x
+pair_no_rint              x         x        x       x        x
+pair_no_reduction         x   x     x                x        x
+pair_no_relabel           x   x              x       x        x
+ppo                       x   x
+sil                       x   x     x                                x       x
+sir                       x   x     x        x                       x       x
+gcsl                                x                x
+gcsl_buffer                         x                x                       x
+========================  ==  ====  =======  ======  =======  =====  ======  ====
+
+(RL: PPO updates in the online phase; rint: value-difference intrinsic reward;
+offline: an offline SL phase after each online phase; w-BC: advantage weights in
+it, else plain BC; joint: SIL's SL loss on the dataset added to PPO's with
+``pair.sl_coef``, augmenting after every PPO iteration; keep: the dataset is a ring
+buffer kept across phases instead of being rebuilt each phase.)
+
+This module reads configs but does not import ``pair_jax.config`` (which imports it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """What one ``--algo`` does, as switches over the shared blocks."""
+
+    name: str
+    """the --algo name"""
+    online_rl: bool = True
+    """PPO updates in the online phase (False: the policy only collects data)"""
+    intrinsic: bool = True
+    """the value-difference intrinsic reward (scale ppo.intrinsic_alpha)"""
+    relabel: bool = False
+    """relabel failed episodes into demonstrations"""
+    reduction: bool = False
+    """reduce failed tasks into demonstrations (costs env steps)"""
+    offline_bc: bool = False
+    """phasic: an offline BC phase after every online phase of pair.online_steps"""
+    weighted_bc: bool = True
+    """BC weights exp((R - V) / beta); False: plain BC (GCSL has no critic)"""
+    joint_sl: bool = False
+    """SIL's SL loss joined to PPO's with pair.sl_coef; augment after every PPO iteration"""
+    keep_dataset: bool = False
+    """the dataset is kept across phases (else rebuilt from the latest phase's data)"""
+
+    @property
+    def phasic(self) -> bool:
+        return self.offline_bc
+
+
+_PAIR = Algorithm("pair", relabel=True, reduction=True, offline_bc=True)
+_SIL = Algorithm("sil", relabel=True, joint_sl=True, keep_dataset=True)
+_GCSL = Algorithm("gcsl", online_rl=False, intrinsic=False, relabel=True, offline_bc=True,
+                  weighted_bc=False)
+
+ALGORITHMS: dict[str, Algorithm] = {
+    a.name: a
+    for a in [
+        _PAIR,
+        dataclasses.replace(_PAIR, name="pair_no_rint", intrinsic=False),
+        dataclasses.replace(_PAIR, name="pair_no_reduction", reduction=False),
+        dataclasses.replace(_PAIR, name="pair_no_relabel", relabel=False),
+        Algorithm("ppo"),
+        _SIL,
+        dataclasses.replace(_SIL, name="sir", reduction=True),
+        _GCSL,
+        dataclasses.replace(_GCSL, name="gcsl_buffer", keep_dataset=True),
+    ]
+}
+"""Every algorithm by name (the choices of ``TrainConfig.algo``)."""
+
+
+def resolve(cfg: Any) -> Algorithm:
+    """The switches ``cfg.algo`` runs with under ``cfg`` (a ``TrainConfig``)."""
+    a = ALGORITHMS[cfg.algo]
+    p = cfg.pair
+    return dataclasses.replace(
+        a,
+        relabel=a.relabel and p.relabel.enabled,
+        reduction=a.reduction and p.reduction.enabled,
+        keep_dataset=a.keep_dataset or p.keep_dataset,
+    )
+
+
+def intrinsic_alpha(cfg: Any) -> float:
+    """The intrinsic reward scale ``cfg.algo`` trains with (0 where it has none)."""
+    return cfg.ppo.intrinsic_alpha if ALGORITHMS[cfg.algo].intrinsic else 0.0
+
+
+def _batch_size(cfg: Any) -> int:
+    """Transitions per PPO iteration (``config.batch_size``, which imports this module)."""
+    return cfg.ppo.num_envs * cfg.ppo.unroll_length
+
+
+def online_iterations(cfg: Any) -> int:
+    """PPO iterations (or collection rounds) per phase: N_online / batch, or 1 for the
+    non-phasic algorithms (sil, sir augment after every iteration)."""
+    return cfg.pair.online_steps // _batch_size(cfg) if resolve(cfg).phasic else 1
+
+
+def phases_per_call(cfg: Any) -> int:
+    """Phases fused into one compiled call: 1 for the phasic algorithms, else
+    ``run.iterations_per_call`` (a phase of sil / sir is one PPO iteration)."""
+    return 1 if resolve(cfg).phasic else cfg.run.iterations_per_call
+
+
+def validate(cfg: Any, error: type[Exception]) -> None:
+    """Raises ``error`` naming the field when ``cfg.algo`` cannot run under ``cfg``."""
+    a, p = resolve(cfg), cfg.pair
+    if a.phasic and p.online_steps % _batch_size(cfg):
+        raise error(
+            f"pair.online_steps: N_online = {p.online_steps} is not a multiple of the PPO "
+            f"batch num_envs x unroll_length = {cfg.ppo.num_envs} x {cfg.ppo.unroll_length} "
+            f"= {_batch_size(cfg)}"
+        )
+    if cfg.algo == "sir" and not a.reduction:
+        raise error(
+            "pair.reduction.enabled: algo 'sir' imitates reduction data, but task reduction "
+            "is off (the Push preset turns it off, as the paper's Push PAIR does); pass "
+            "--pair.reduction.enabled"
+        )
