@@ -12,51 +12,10 @@ sparse-reward head ``V_s``.
 
 from __future__ import annotations
 
-from typing import Callable
-
 import jax
 import jax.numpy as jnp
 
-GaeFn = Callable[..., tuple[jax.Array, jax.Array]]
-"""``gae(rewards, values, next_values, terminations, dones, gamma, lam) -> (adv, ret)``,
-all ``[T, B]``"""
-
-
-def _gae(
-    rewards: jax.Array,
-    values: jax.Array,
-    next_values: jax.Array,
-    terminations: jax.Array,
-    dones: jax.Array,
-    gamma: float | jax.Array,
-    lam: float | jax.Array,
-) -> tuple[jax.Array, jax.Array]:
-    """GAE(lambda) over ``[T, B]`` arrays, scanning backwards in time.
-
-    ``terminations[t]``: the episode terminated after step t (no bootstrap);
-    ``dones[t]``: it ended after step t for any reason (terminated or truncated), so
-    the recursion does not cross into the next episode. Returns ``(advantages,
-    returns = advantages + values)``.
-    """
-    deltas = rewards + gamma * (1.0 - terminations) * next_values - values
-
-    def back(carry, x):
-        delta, done = x
-        adv = delta + gamma * lam * (1.0 - done) * carry
-        return adv, adv
-
-    _, adv = jax.lax.scan(back, jnp.zeros_like(deltas[0]), (deltas, dones), reverse=True)
-    return adv, adv + values
-
-
-def default_gae() -> GaeFn:
-    """The project's ``pair_jax.ppo.gae`` when present, else the local ``_gae``."""
-    try:
-        from pair_jax.ppo import gae  # noqa: PLC0415  (lazy: ppo.py is optional here)
-    except ImportError:
-        return _gae
-    return gae
-
+from pair_jax.ppo import gae
 
 def episode_gae(
     rewards: jax.Array,
@@ -65,9 +24,8 @@ def episode_gae(
     bootstrap: jax.Array,
     gamma: float | jax.Array,
     lam: float | jax.Array,
-    gae_fn: GaeFn | None = None,
 ) -> tuple[jax.Array, jax.Array]:
-    """GAE on stored episodes ``[C, L]``.
+    """GAE on stored episodes ``[C, L]``, by ``pair_jax.ppo.gae`` (time-major).
 
     Each episode's steps are ``t < length`` (``mask``); it terminates at its last
     step if the reward there is positive (success ends an episode) and is truncated
@@ -80,13 +38,10 @@ def episode_gae(
       bootstrap: ``[C]`` value of the state after the last step (used only for
         episodes that did not succeed; pass zeros for demonstrations).
       gamma, lam: discount and GAE lambda.
-      gae_fn: a function with ``pair_jax.ppo.gae``'s signature; ``None`` means
-        ``default_gae()``.
 
     Returns:
       ``(advantages [C, L], returns [C, L])``, zero on padding steps.
     """
-    gae_fn = gae_fn or default_gae()
     mask = mask.astype(bool)
     max_length = mask.shape[1]
     length = jnp.sum(mask, axis=1)
@@ -101,7 +56,7 @@ def episode_gae(
     def time_major(x):  # [C, L] -> [T = L, B = C]
         return x.astype(jnp.float32).T
 
-    adv, ret = gae_fn(
+    adv, ret = gae(
         time_major(rewards),
         time_major(values),
         time_major(next_values),

@@ -555,16 +555,14 @@ def _loop_gae(rewards, values, bootstrap, success, gamma, lam):
     return adv
 
 
-@pytest.mark.parametrize("gae_source", ["local", "default"])
-def test_episode_gae_matches_hand_recursion(gae_source):
+def test_episode_gae_matches_hand_recursion():
     gamma, lam = 0.9, 0.5
     rewards = jnp.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
     values = jnp.array([[0.5, 0.6, 0.8, 7.0], [0.2, 0.3, 9.0, 9.0]])  # padding ignored
     mask = jnp.array([[1, 1, 1, 0], [1, 1, 0, 0]], bool)
     bootstrap = jnp.array([5.0, 0.4])
-    gae_fn = bc._gae if gae_source == "local" else None
-    adv, ret = jax.jit(bc.episode_gae, static_argnums=(4, 5, 6))(
-        rewards, values, mask, bootstrap, gamma, lam, gae_fn
+    adv, ret = jax.jit(bc.episode_gae, static_argnums=(4, 5))(
+        rewards, values, mask, bootstrap, gamma, lam
     )
     a0 = _loop_gae([0, 0, 1], [0.5, 0.6, 0.8], 5.0, True, gamma, lam)
     a1 = _loop_gae([0, 0], [0.2, 0.3], 0.4, False, gamma, lam)
