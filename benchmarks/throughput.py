@@ -2,6 +2,10 @@
 
 Usage (on the GPU machine):
   python benchmarks/throughput.py --env push --num-envs 1024 4096 16384
+  pair-jax bench --env push --num-envs 1024 4096 16384        # the same
+
+``main(argv)`` is the command (``pair-jax bench`` calls it); ``bench_point`` measures
+one point in the calling process.
 
 Each (env, num_envs) point runs in its own process so that its peak GPU memory
 (``device.memory_stats()['peak_bytes_in_use']``) is its own. Physics-only steps
@@ -62,20 +66,28 @@ def _timed(fn, *args, repeats: int):
 
 
 def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
-                epochs: int, repeats: int, physics_steps: int) -> dict:
-    """Measures one (env, num_envs) point in this process."""
+                epochs: int, repeats: int, physics_steps: int, scale: str = "gpu",
+                hidden: tuple[int, ...] | None = None) -> dict:
+    """Measures one (env, num_envs) point in this process.
+
+    The PPO settings are the ``scale`` preset of ``env_name`` with the given batch
+    shape; ``hidden`` (if given) replaces both networks' hidden layer sizes.
+    """
     import jax
     import jax.numpy as jnp
 
     from pair_jax import config
     from pair_jax.train import Trainer
 
-    cfg = config.preset(env_name, "gpu")
-    cfg = config.replace(cfg, **{
+    cfg = config.preset(env_name, scale)
+    changes = {
         "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
         "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
         "run.iterations_per_call": iterations, "run.progress": False,
-    })
+    }
+    if hidden:
+        changes.update({"network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden)})
+    cfg = config.replace(cfg, **changes).validate()
     trainer = Trainer(cfg)
     env = trainer.auto_env
     act = env.action_size
@@ -107,14 +119,15 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
         "e2e_steps_per_s": e2e_sps, "e2e_compile_s": compile_s,
         "e2e_over_physics": e2e_sps / physics_sps,
         "peak_gpu_bytes": _peak_bytes(),
-        "policy_hidden": list(cfg.network.policy_hidden),
+        "policy_hidden": list(cfg.network.policy_hidden), "scale": scale,
         "substeps_per_control_step": getattr(getattr(trainer.env, "config", None), "substeps", None),
         "jnp_dtype": str(jnp.zeros(()).dtype),
     }
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="push")
     p.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 16384])
     p.add_argument("--unroll", type=int, default=16, help="PPO unroll length")
@@ -123,30 +136,58 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--physics-steps", type=int, default=100, help="env steps per physics-only call")
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
+    p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"),
+                   help="preset whose PPO settings are measured (the batch shape is set above)")
+    p.add_argument("--hidden", type=int, nargs="+", default=None,
+                   help="hidden layer sizes of both networks (default: the preset's)")
+    p.add_argument("--in-process", action="store_true",
+                   help="measure every point in this process (faster start; peak memory is then "
+                        "the largest so far, not each point's own)")
+    p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"),
+                   help="directory of the JSON record; '' writes none")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args()
+    return p
+
+
+def _point_args(args, n: int) -> list[str]:
+    argv = ["--env", args.env, "--num-envs", str(n), "--unroll", str(args.unroll),
+            "--iterations", str(args.iterations), "--minibatches", str(args.minibatches),
+            "--epochs", str(args.epochs), "--physics-steps", str(args.physics_steps),
+            "--repeats", str(args.repeats), "--scale", args.scale]
+    if args.hidden:
+        argv += ["--hidden", *map(str, args.hidden)]
+    return argv
+
+
+def _bench(args, n: int) -> dict:
+    return bench_point(args.env, n, args.unroll, args.iterations, args.minibatches, args.epochs,
+                       args.repeats, args.physics_steps, args.scale,
+                       tuple(args.hidden) if args.hidden else None)
+
+
+def main(argv: list[str] | None = None, prog: str | None = None) -> int:
+    """The benchmark command; returns the exit status (1 if any point failed)."""
+    args = build_parser(prog).parse_args(argv)
 
     if args.worker:
-        res = bench_point(args.env, args.num_envs[0], args.unroll, args.iterations,
-                          args.minibatches, args.epochs, args.repeats, args.physics_steps)
-        print("RESULT " + json.dumps(res))
-        return
+        print("RESULT " + json.dumps(_bench(args, args.num_envs[0])))
+        return 0
 
     import jax
 
-    rows = []
+    rows, failed = [], 0
     for n in args.num_envs:
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--env", args.env,
-               "--num-envs", str(n), "--unroll", str(args.unroll), "--iterations", str(args.iterations),
-               "--minibatches", str(args.minibatches), "--epochs", str(args.epochs),
-               "--physics-steps", str(args.physics_steps), "--repeats", str(args.repeats)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if proc.returncode or not lines:
-            print(f"num_envs={n} failed:\n{proc.stderr[-3000:]}", file=sys.stderr)
-            continue
-        rows.append(json.loads(lines[-1][len("RESULT "):]))
+        if args.in_process:
+            rows.append(_bench(args, n))
+        else:
+            cmd = [sys.executable, os.path.abspath(__file__), "--worker", *_point_args(args, n)]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+            if proc.returncode or not lines:
+                print(f"num_envs={n} failed:\n{proc.stderr[-3000:]}", file=sys.stderr)
+                failed += 1
+                continue
+            rows.append(json.loads(lines[-1][len("RESULT "):]))
         r = rows[-1]
         print(f"{args.env:>8} {n:>7} envs | physics {r['physics_steps_per_s']:>12,.0f} steps/s | "
               f"e2e PPO {r['e2e_steps_per_s']:>12,.0f} steps/s ({r['e2e_over_physics']:.0%}) | "
@@ -158,12 +199,14 @@ def main() -> None:
         "device": device.device_kind, "platform": device.platform, "versions": _versions(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
     }
-    os.makedirs(args.out, exist_ok=True)
-    name = f"throughput-{args.env}-{device.device_kind.replace(' ', '_')}-{record['date'][:10]}.json"
-    with open(os.path.join(args.out, name), "w") as f:
-        json.dump(record, f, indent=2)
-    print(f"wrote {os.path.join(args.out, name)}")
+    if args.out and rows:
+        os.makedirs(args.out, exist_ok=True)
+        name = f"throughput-{args.env}-{device.device_kind.replace(' ', '_')}-{record['date'][:10]}.json"
+        with open(os.path.join(args.out, name), "w") as f:
+            json.dump(record, f, indent=2)
+        print(f"wrote {os.path.join(args.out, name)}")
+    return 1 if failed or not rows else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -240,6 +240,50 @@ class MetricsLog:
             csv.DictWriter(f, self.fields, restval="").writerow(row)
 
 
+class TensorBoardLog:
+    """TensorBoard event files (tensorboardX) in the run directory, one scalar per row entry.
+
+    The step of every scalar is the row's ``env_steps`` (samples), the x axis of the
+    paper's curves. A fresh run deletes event files left in its directory by an
+    earlier run (as ``MetricsLog`` empties the CSV); a resumed run opens a new
+    event file whose ``purge_step`` is one past the checkpoint, so TensorBoard hides
+    whatever the interrupted run had logged after its last checkpoint.
+    """
+
+    PREFIX = "events.out.tfevents."
+
+    def __init__(self, run_dir: str, resume_env_steps: int | None, out=sys.stderr):
+        self.writer = None
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:
+            print("warning: tensorboardX is not installed; no TensorBoard event files "
+                  "(pip install tensorboardX)", file=out)
+            return
+        if resume_env_steps is None:
+            for name in os.listdir(run_dir):
+                if name.startswith(self.PREFIX):
+                    os.remove(os.path.join(run_dir, name))
+            purge = None
+        else:
+            purge = resume_env_steps + 1
+        self.writer = SummaryWriter(logdir=run_dir, purge_step=purge, flush_secs=30)
+
+    def append(self, row: dict[str, Any]) -> None:
+        if self.writer is None:
+            return
+        step = int(row["env_steps"])
+        for key, value in row.items():
+            if key != "env_steps" and isinstance(value, (int, float)) and not isinstance(value, bool):
+                self.writer.add_scalar(key, float(value), step)
+        self.writer.flush()  # a killed run keeps what it logged
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
 def _fmt_time(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -248,8 +292,21 @@ def _fmt_time(seconds: float) -> str:
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
+#: row keys read as the curriculum's level, first found wins
+CURRICULUM_KEYS = ("curriculum/level", "curriculum_level", "curriculum/mean_level")
+
+
+def _fmt_level(v: float) -> str:
+    return f"{int(v)}" if float(v).is_integer() else f"{v:.2f}"
+
+
 def progress_line(row: dict[str, Any]) -> str:
-    """One line of a log row; parts whose metric the algorithm lacks are left out."""
+    """One line of a log row; parts whose metric the algorithm lacks are left out.
+
+    Evaluation on an env's named tasks (``eval_success_<task>``, e.g. AntMaze's
+    ``hard``) follows the sampled-task evaluation; a curriculum's level is shown
+    when the row has one of ``CURRICULUM_KEYS``.
+    """
     parts = []
     if "phase" in row:
         parts.append(f"phase {int(row['phase'])}")
@@ -257,6 +314,11 @@ def progress_line(row: dict[str, Any]) -> str:
               f"{row['steps_per_s']:,.0f} steps/s", f"success {row['train_success']:.3f}"]
     if "eval_success" in row:
         parts.append(f"eval {row['eval_success']:.3f}")
+    for key in sorted(k for k in row if k.startswith("eval_success_")):
+        parts.append(f"eval {key[len('eval_success_'):]} {row[key]:.3f}")
+    level = next((k for k in CURRICULUM_KEYS if k in row), None)
+    if level is not None:
+        parts.append(f"level {_fmt_level(row[level])}")
     if "data/transitions" in row:
         counts = "/".join(f"{int(row.get('data/' + k, 0))}"
                           for k in ("online", "relabeled", "reduction"))
@@ -296,8 +358,17 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
               file=out)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         f.write(cfg.to_json())
-    log = MetricsLog(os.path.join(run_dir, "metrics.csv"), int(ts.env_steps) if step is not None else None)
+    resume_steps = int(ts.env_steps) if step is not None else None
+    log = MetricsLog(os.path.join(run_dir, "metrics.csv"), resume_steps)
+    tb = TensorBoardLog(run_dir, resume_steps, out)
+    try:
+        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tb)
+    finally:
+        tb.close()
 
+
+def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
+          calls: int, log: MetricsLog, tb: TensorBoardLog) -> dict:
     last: dict[str, Any] = {}
     t_start = time.time()
     steps_at_start = int(ts.env_steps)
@@ -324,6 +395,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
                 row[f"eval_success_{task}"] = float(trainer.evaluate(
                     ts.params, jax.random.fold_in(ts.rng, 2), task=task)["success"])
         log.append(row)
+        tb.append(row)
         last = row
         if cfg.run.progress:
             done_frac = (env_steps - steps_at_start) / max(cfg.run.total_env_steps - steps_at_start, 1)
