@@ -14,6 +14,45 @@ from envs_mjx.base import GoalEnv
 from pair_jax.networks import Networks
 
 
+def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | None = None):
+    """First states of ``num_episodes`` episodes: fresh tasks, or all on the named ``task``."""
+    keys = jax.random.split(rng, num_episodes)
+    if task is None:
+        return jax.vmap(env.reset)(keys)
+    start, goal = env.task(task)
+    return jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
+
+
+def play(env: GoalEnv, nets: Networks, params, state, rng, steps: int, deterministic: bool = True,
+         record=None):
+    """Steps a batch of episodes ``steps`` times without auto-reset.
+
+    Returns ``(solved [E], length [E], recorded)``: whether each episode reached its
+    goal before it ended, its length, and ``record(state)`` of every step stacked on
+    a leading time axis (``None`` if ``record`` is None).
+    """
+    num_episodes = state.obs.shape[0]
+
+    def body(carry, key):
+        state, ended, solved, length = carry
+        _, env_action, _ = nets.act(params, state.obs, key, deterministic)
+        state = jax.vmap(env.step)(state, env_action)
+        live = ~ended
+        solved = solved | (live & (state.info["success"] > 0.5))
+        length = length + live.astype(jnp.int32)
+        ended = ended | (state.done > 0.5)
+        return (state, ended, solved, length), (None if record is None else record(state))
+
+    init = (
+        state,
+        jnp.zeros(num_episodes, bool),
+        jnp.zeros(num_episodes, bool),
+        jnp.zeros(num_episodes, jnp.int32),
+    )
+    (_, _, solved, length), recorded = jax.lax.scan(body, init, jax.random.split(rng, steps))
+    return solved, length, recorded
+
+
 def make_evaluate(env: GoalEnv, nets: Networks, num_episodes: int, deterministic: bool = True):
     """``evaluate(params, rng, task=None) -> {'success', 'episode_length'}``.
 
@@ -24,32 +63,8 @@ def make_evaluate(env: GoalEnv, nets: Networks, num_episodes: int, deterministic
 
     def evaluate(params, rng, task: str | None = None):
         k_reset, k_run = jax.random.split(rng)
-        keys = jax.random.split(k_reset, num_episodes)
-        if task is None:
-            state = jax.vmap(env.reset)(keys)
-        else:
-            start, goal = env.task(task)
-            state = jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
-
-        def body(carry, key):
-            state, ended, solved, length = carry
-            _, env_action, _ = nets.act(params, state.obs, key, deterministic)
-            state = jax.vmap(env.step)(state, env_action)
-            live = ~ended
-            solved = solved | (live & (state.info["success"] > 0.5))
-            length = length + live.astype(jnp.int32)
-            ended = ended | (state.done > 0.5)
-            return (state, ended, solved, length), None
-
-        init = (
-            state,
-            jnp.zeros(num_episodes, bool),
-            jnp.zeros(num_episodes, bool),
-            jnp.zeros(num_episodes, jnp.int32),
-        )
-        (_, _, solved, length), _ = jax.lax.scan(
-            body, init, jax.random.split(k_run, env.episode_length)
-        )
+        state = start_states(env, k_reset, num_episodes, task)
+        solved, length, _ = play(env, nets, params, state, k_run, env.episode_length, deterministic)
         return {"success": solved.mean(), "episode_length": length.mean()}
 
     return evaluate

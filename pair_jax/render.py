@@ -124,28 +124,13 @@ def make_rollout(env, nets, num_episodes: int, max_steps: int, task: str | None 
     import jax.numpy as jnp
     from mujoco import mjx
 
+    from pair_jax.evaluate import play, start_states
+
     def rollout(params, rng):
         k_reset, k_run = jax.random.split(rng)
-        keys = jax.random.split(k_reset, num_episodes)
-        if task is None:
-            state = jax.vmap(env.reset)(keys)
-        else:
-            start, goal = env.task(task)
-            state = jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
-
-        def body(carry, key):
-            state, ended, solved, length = carry
-            _, env_action, _ = nets.act(params, state.obs, key, deterministic)
-            state = jax.vmap(env.step)(state, env_action)
-            live = ~ended
-            solved = solved | (live & (state.info["success"] > 0.5))
-            length = length + live.astype(jnp.int32)
-            ended = ended | (state.done > 0.5)
-            return (state, ended, solved, length), state.pipeline_state
-
-        init = (state, jnp.zeros(num_episodes, bool), jnp.zeros(num_episodes, bool),
-                jnp.zeros(num_episodes, jnp.int32))
-        (_, _, solved, length), traj = jax.lax.scan(body, init, jax.random.split(k_run, max_steps))
+        state = start_states(env, k_reset, num_episodes, task)
+        solved, length, traj = play(env, nets, params, state, k_run, max_steps, deterministic,
+                                    record=lambda s: s.pipeline_state)
         first = state.pipeline_state
         if hasattr(env, "sys"):  # a reset state may skip mjx.forward (its qM is then empty)
             first = jax.vmap(lambda d: mjx.forward(env.sys, d))(first)
