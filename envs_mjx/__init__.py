@@ -18,8 +18,9 @@ with contextlib.redirect_stdout(io.StringIO()):
 from envs_mjx.antmaze import AntMaze
 from envs_mjx.base import GoalEnv, Snapshot, State
 from envs_mjx.push import Push
+from envs_mjx.stacking import Stacking
 
-registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze}
+registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze, "stacking": Stacking}
 
 
 def make(name: str, **overrides) -> GoalEnv:

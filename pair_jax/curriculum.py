@@ -1,0 +1,244 @@
+"""The curriculum over the number of cubes to stack (PAIR Appendix B.1.3), in-graph.
+
+Levels are ``n_to_stack = 1..n_levels``. The curriculum's output, the vector of
+level probabilities, is the stacking env's ``task_params`` (pass it to
+``env.reset`` / ``AutoReset``): the current level ``n`` gets ``current_prob`` (0.7)
+and the other levels share the rest uniformly. Two advancement rules
+(``CurriculumConfig.variant``):
+
+* ``"paper"``: advance ``n -> n + 1`` when the average success rate reaches 0.6;
+  when it advances and the success rate at ``n + 1`` is below 0.5, raise
+  ``switch_offline`` (the trainer should switch to the offline SL phase).
+* ``"code"`` (the authors' ``onpolicy/ppo/pair.py``): advance when the mean success
+  over the last 1000 episodes is above 0.6 *and* the success over the last 500
+  episodes at level ``n`` is above ``min(0.8, 1 - 1 / (n_levels + 1 - n))``
+  (``1 - 1/(7 - n)`` for 6 cubes); ``switch_offline`` is computed the same way.
+
+Windows are exact ring buffers (the code's ``deque(maxlen=...)``): the last
+``window`` episodes over all levels and the last ``level_window`` episodes of each
+level. By default the all-level window is emptied when the level advances and
+``min_episodes`` fresh episodes are needed before the next decision, so that the
+average describes the current task mixture (with a window that is never emptied, as
+in the authors' code where one PPO iteration of 64 x 4096 steps refills it many
+times over, a trainer updating more often could advance several levels on stale
+statistics); ``clear_on_advance=False, min_episodes=1`` restores the code's rule.
+
+Everything is a pure function of a ``CurriculumState`` pytree (checkpoint it with
+the rest of the run) and static shapes; call ``update`` inside the compiled program
+with the episodes that ended in a batch: their levels, successes and a validity
+mask. Note for the trainer: read an ended episode's level from the state *before*
+the step, since ``AutoReset`` replaces ``info['n_to_stack']`` with the new episode's.
+This module is learning-side code; ``envs_mjx`` never imports it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """Curriculum over the number of cubes to stack (defaults: the paper's rule)."""
+
+    n_levels: int = 6
+    """number of levels (the stacking env's n_cubes)"""
+    variant: Literal["paper", "code"] = "paper"
+    """advancement rule: the paper's (mean success) or the authors' code (mean and per-level)"""
+    current_prob: float = 0.7
+    """probability of the current level; the other levels share the rest uniformly"""
+    advance_threshold: float = 0.6
+    """mean success that advances the level (paper: reaches it; code: exceeds it)"""
+    offline_threshold: float = 0.5
+    """on advancing, raise switch_offline if success at the new level is below this"""
+    window: int = 1000
+    """episodes (all levels) in the mean-success window"""
+    level_window: int = 500
+    """episodes per level in the per-level windows"""
+    level_threshold_cap: float = 0.8
+    """code variant: cap of the per-level threshold min(cap, 1 - 1 / (n_levels + 1 - n))"""
+    min_episodes: int = 1000
+    """episodes the all-level window must hold before the level may advance"""
+    min_level_episodes: int = 1
+    """code variant: episodes at the current level needed before it may advance"""
+    clear_on_advance: bool = True
+    """empty the all-level window when the level advances (the code keeps its deque)"""
+    start_level: int = 1
+    """level to start from"""
+
+    def validate(self) -> None:
+        """Raises ``ValueError`` naming the first impossible field."""
+        if self.n_levels < 1:
+            raise ValueError("CurriculumConfig.n_levels must be >= 1")
+        if self.variant not in ("paper", "code"):
+            raise ValueError(
+                f"CurriculumConfig.variant must be 'paper' or 'code', got {self.variant!r}"
+            )
+        if not 0.0 < self.current_prob <= 1.0:
+            raise ValueError("CurriculumConfig.current_prob must be in (0, 1]")
+        if self.window < 1 or self.level_window < 1:
+            raise ValueError("CurriculumConfig.window and level_window must be >= 1")
+        if not 1 <= self.min_episodes <= self.window:
+            raise ValueError("CurriculumConfig.min_episodes must be in 1..window")
+        if not 1 <= self.min_level_episodes <= self.level_window:
+            raise ValueError("CurriculumConfig.min_level_episodes must be in 1..level_window")
+        if not 1 <= self.start_level <= self.n_levels:
+            raise ValueError("CurriculumConfig.start_level must be in 1..n_levels")
+
+
+@struct.dataclass
+class Ring:
+    """The last ``W`` values of a stream: ``values [W]``, ``count`` (<= W) and ``next``
+    (the slot the next value goes to). Unfilled slots hold 0."""
+
+    values: jax.Array
+    count: jax.Array
+    next: jax.Array
+
+
+def ring_init(size: int, batch: tuple[int, ...] = ()) -> Ring:
+    """An empty ring of ``size`` slots (with leading ``batch`` dims)."""
+    zero = jnp.zeros(batch, jnp.int32)
+    return Ring(values=jnp.zeros(batch + (size,), jnp.float32), count=zero, next=zero)
+
+
+def ring_push(ring: Ring, values: jax.Array, valid: jax.Array) -> Ring:
+    """Appends the valid entries of ``values [N]`` in order; the oldest fall out.
+
+    Static shapes: each valid entry's rank among the valid ones picks its slot, and
+    only the newest ``W`` of them are written (one scatter, no duplicate slots).
+    """
+    size = ring.values.shape[-1]
+    valid = valid.astype(bool)
+    n_valid = jnp.sum(valid, dtype=jnp.int32)
+    rank = jnp.cumsum(valid, dtype=jnp.int32) - 1
+    keep = valid & (rank >= n_valid - size)
+    slot = jnp.where(keep, (ring.next + rank) % size, size)  # size: out of range, dropped
+    return Ring(
+        values=ring.values.at[slot].set(values.astype(jnp.float32), mode="drop"),
+        count=jnp.minimum(ring.count + n_valid, size),
+        next=(ring.next + n_valid) % size,
+    )
+
+
+def ring_mean(ring: Ring) -> jax.Array:
+    """Mean of the values held (0 when empty)."""
+    return jnp.sum(ring.values, axis=-1) / jnp.maximum(ring.count, 1)
+
+
+@struct.dataclass
+class CurriculumState:
+    """The curriculum's state (a pytree; checkpoint it with the run).
+
+    Attributes:
+      level: current level ``n`` (1-based, int32).
+      recent: the all-level success window.
+      per_level: one success window per level (leading axis ``n_levels``).
+      advanced: whether the last ``update`` advanced the level.
+      switch_offline: the paper's signal, raised by the ``update`` that advanced when
+        success at the new level was below ``offline_threshold``.
+    """
+
+    level: jax.Array
+    recent: Ring
+    per_level: Ring
+    advanced: jax.Array
+    switch_offline: jax.Array
+
+
+def init(cfg: CurriculumConfig) -> CurriculumState:
+    """The curriculum at ``start_level`` with empty windows."""
+    cfg.validate()
+    false = jnp.zeros((), bool)
+    return CurriculumState(
+        level=jnp.asarray(cfg.start_level, jnp.int32),
+        recent=ring_init(cfg.window),
+        per_level=ring_init(cfg.level_window, (cfg.n_levels,)),
+        advanced=false,
+        switch_offline=false,
+    )
+
+
+def level_probs(cfg: CurriculumConfig, level: jax.Array) -> jax.Array:
+    """Level probabilities ``[n_levels]``: ``current_prob`` at ``level``, the rest uniform."""
+    n = cfg.n_levels
+    if n == 1:
+        return jnp.ones((1,), jnp.float32)
+    current = jax.nn.one_hot(jnp.asarray(level) - 1, n)
+    return current * cfg.current_prob + (1.0 - current) * (1.0 - cfg.current_prob) / (n - 1)
+
+
+def probs(cfg: CurriculumConfig, state: CurriculumState) -> jax.Array:
+    """The current level probabilities (the env's ``task_params``)."""
+    return level_probs(cfg, state.level)
+
+
+def level_threshold(cfg: CurriculumConfig, level: jax.Array) -> jax.Array:
+    """Code variant: success needed at ``level``: ``min(cap, 1 - 1 / (n_levels + 1 - level))``."""
+    remaining = jnp.maximum(cfg.n_levels + 1 - jnp.asarray(level, jnp.float32), 1.0)
+    return jnp.minimum(cfg.level_threshold_cap, 1.0 - 1.0 / remaining)
+
+
+def record(
+    cfg: CurriculumConfig, state: CurriculumState, levels, successes, valid
+) -> CurriculumState:
+    """Adds finished episodes ``[N]`` (level 1-based, success 0/1, valid mask) to the windows."""
+    levels = jnp.asarray(levels, jnp.int32)
+    successes = jnp.asarray(successes, jnp.float32)
+    valid = jnp.asarray(valid, bool) & (levels >= 1) & (levels <= cfg.n_levels)
+    at_level = valid[None, :] & (levels[None, :] == jnp.arange(1, cfg.n_levels + 1)[:, None])
+    per_level = jax.vmap(ring_push, in_axes=(0, None, 0))(state.per_level, successes, at_level)
+    return state.replace(recent=ring_push(state.recent, successes, valid), per_level=per_level)
+
+
+def update(
+    cfg: CurriculumConfig, state: CurriculumState, levels, successes, valid
+) -> tuple[CurriculumState, jax.Array]:
+    """Records a batch of finished episodes, advances the level if the rule says so.
+
+    Args:
+      levels: ``[N]`` int, each episode's ``n_to_stack``.
+      successes: ``[N]`` 0/1.
+      valid: ``[N]`` bool, which entries are real episodes.
+
+    Returns:
+      the new state (``advanced`` / ``switch_offline`` describe this update) and the
+      new level probabilities ``[n_levels]``.
+    """
+    state = record(cfg, state, levels, successes, valid)
+    n = state.level
+    mean = ring_mean(state.recent)
+    per_level = ring_mean(state.per_level)
+    enough = state.recent.count >= cfg.min_episodes
+    if cfg.variant == "paper":
+        ready = mean >= cfg.advance_threshold
+    else:
+        at_n = per_level[n - 1]
+        counted = state.per_level.count[n - 1] >= cfg.min_level_episodes
+        ready = (mean > cfg.advance_threshold) & (at_n > level_threshold(cfg, n)) & counted
+    advance = enough & ready & (n < cfg.n_levels)
+    level = n + advance.astype(jnp.int32)
+    switch = advance & (per_level[level - 1] < cfg.offline_threshold)
+    recent = state.recent
+    if cfg.clear_on_advance:
+        empty = ring_init(cfg.window)
+        recent = jax.tree.map(lambda e, r: jnp.where(advance, e, r), empty, recent)
+    state = state.replace(level=level, recent=recent, advanced=advance, switch_offline=switch)
+    return state, level_probs(cfg, level)
+
+
+def metrics(cfg: CurriculumConfig, state: CurriculumState) -> dict[str, jax.Array]:
+    """Scalars to log: ``curriculum/level``, the mean success and each level's success."""
+    per_level = ring_mean(state.per_level)
+    out = {
+        "curriculum/level": state.level.astype(jnp.float32),
+        "curriculum/success": ring_mean(state.recent),
+        "curriculum/switch_offline": state.switch_offline.astype(jnp.float32),
+    }
+    for i in range(cfg.n_levels):
+        out[f"curriculum/success_level_{i + 1}"] = per_level[i]
+    return out

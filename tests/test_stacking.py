@@ -1,0 +1,834 @@
+"""Tests of the stacking env (envs_mjx/stacking.py).
+
+MJX programs compile slowly on the CPU, so the physics runs in one compiled rollout
+program (``stacking_helpers.make_rollout``: a scan of env steps over a batch of 4,
+each env driven by the scripted controller, random bins or holding still), and the
+module-scoped fixtures below run it a few times on purpose-built batches that the
+tests then inspect: random play, scripted pick-and-place, constructed states
+(resting 6-cube tower, cube held at the goal, falling target, cube dropped onto the
+goal) and a snapshot/restore pair. Everything else (sampling, relabel, imagine) is
+cheap and runs eagerly or in small jitted programs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs_mjx
+from flax import struct
+
+from envs_mjx.base import Snapshot, bins_to_action
+from envs_mjx.stacking import (
+    CUBE_DIM,
+    CUBE_SYMMETRIES,
+    HALF,
+    PARK,
+    ROBOT_DIM,
+    WORKSPACE_HIGH,
+    WORKSPACE_LOW,
+    Layout,
+    Stacking,
+    StackingConfig,
+    PANDA_HOME,
+    canonical_cube_quat,
+    dls_ik,
+    panda_fk,
+    quat_mul,
+    quat_to_euler,
+    time_limit,
+    tower_height,
+)
+
+
+# ------------------------------------------------ scripted controller, rollout
+# controller phases
+APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RETREAT, DONE = range(9)
+#: modes of the rollout program, per env
+SCRIPTED, RANDOM, HOLD, NOISY = range(4)
+
+
+@struct.dataclass
+class Script:
+    """Scripted controller state: phase, steps spent in a timed phase, eef target."""
+
+    phase: jax.Array
+    timer: jax.Array
+    target: jax.Array
+
+
+def script_init(obs: jax.Array) -> Script:
+    """The controller state at an episode start (the env's eef target is the eef)."""
+    return Script(phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32), target=obs[:3])
+
+
+def _waypoint(env: Stacking, obs: jax.Array, phase: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Where the eef should go in ``phase`` and whether the fingers are open."""
+    goal = obs[-env.goal_size :]
+    tid = env.goal_id(goal)
+    cube = jax.lax.dynamic_slice(obs, (11 + 16 * tid,), (3,))
+    safe = jnp.maximum(0.12, goal[2] + 0.07)
+    way = jnp.stack(
+        [
+            jnp.array([cube[0], cube[1], safe]),  # APPROACH
+            cube,  # DESCEND: eef at the cube centre
+            cube,  # CLOSE
+            jnp.array([cube[0], cube[1], safe]),  # LIFT
+            jnp.array([goal[0], goal[1], safe]),  # CARRY
+            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # LOWER
+            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # OPEN
+            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # RETREAT
+            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # DONE
+        ]
+    )
+    is_open = jnp.array([True, True, False, False, False, False, True, True, True])
+    return way[phase], is_open[phase]
+
+
+def script_step(env: Stacking, obs: jax.Array, s: Script) -> tuple[jax.Array, Script]:
+    """One scripted action as integer bins ``[4]`` and the next controller state.
+
+    Moves its own copy of the env's eef target toward the phase's waypoint (at most
+    ``eef_step`` per axis, quantised to the action bins) and advances when the
+    measured eef is within 6 mm of the waypoint, or after 4 steps in the timed
+    CLOSE and OPEN phases. Phases: above the target cube, down to its centre, close,
+    lift, over the goal, down to 3 mm above the goal, open, up 16 cm, done.
+    """
+    nb = env.action_bins
+    way, is_open = _waypoint(env, obs, s.phase)
+    delta = jnp.clip((way - s.target) / env.config.eef_step, -1.0, 1.0)
+    move_bins = jnp.round((delta + 1.0) * (nb - 1) / 2.0).astype(jnp.int32)
+    finger_bin = jnp.where(is_open, nb - 1, 0)
+    bins = jnp.concatenate([move_bins, finger_bin[None]])
+    a = bins_to_action(bins, nb)
+    target = jnp.clip(
+        s.target + a[:3] * env.config.eef_step,
+        jnp.asarray(WORKSPACE_LOW),
+        jnp.asarray(WORKSPACE_HIGH),
+    )
+    reached = jnp.max(jnp.abs(obs[:3] - way)) < 0.006
+    timed = (s.phase == CLOSE) | (s.phase == OPEN)
+    advance = jnp.where(timed, s.timer >= 3, reached) & (s.phase < DONE)
+    phase = s.phase + advance.astype(jnp.int32)
+    timer = jnp.where(advance, 0, s.timer + 1)
+    return bins, Script(phase=phase, timer=timer, target=target)
+
+
+def make_rollout(env: Stacking, horizon: int):
+    """A jitted batched rollout ``(state, script, mode [B], key) -> (state, script, out)``.
+
+    Each env acts by its mode: the scripted controller, uniform random bins, hold
+    (no movement, the finger target kept on its bin) or the script with 30% random
+    actions. ``out`` holds per step: ``obs``, ``success``, ``at_rest``, ``truncation``,
+    ``done`` and the deepest
+    penetrations (m, >= 0) of the last physics step: ``pen_cubes`` (cube into
+    cube), ``pen_table`` (cube into table) and ``pen_hand`` (finger or palm into cube).
+    """
+    nb = env.action_bins
+    geom = lambda name: env.mj_model.geom(name).id  # noqa: E731
+    cubes = np.array([geom(f"cube{i}") for i in range(env.n_cubes)])
+    hand = np.array([geom(g) for g in ("finger_l", "finger_r", "palm")])
+
+    def penetration(data):
+        """Deepest penetration (m, >= 0) of cube-cube, cube-table and hand-cube contacts."""
+        c = data._impl.contact  # MJX contact arrays of the last physics step
+        g1, g2 = c.geom[:, 0], c.geom[:, 1]
+        cube1, cube2 = jnp.isin(g1, cubes), jnp.isin(g2, cubes)
+        table = (g1 == geom("table")) | (g2 == geom("table"))
+        hand_pair = (jnp.isin(g1, hand) & cube2) | (cube1 & jnp.isin(g2, hand))
+        deepest = lambda m: jnp.maximum(0.0, -jnp.min(jnp.where(m, c.dist, jnp.inf)))  # noqa: E731
+        return deepest(cube1 & cube2), deepest(table & (cube1 | cube2)), deepest(hand_pair)
+
+    def one(state, script, mode, key):
+        k1, k2 = jax.random.split(key)
+        bins_s, script = script_step(env, state.obs, script)
+        bins_r = jax.random.randint(k1, (4,), 0, nb)
+        finger_now = state.pipeline_state.ctrl[-1] / env.config.finger_max * (nb - 1)
+        bins_h = (
+            jnp.array([(nb - 1) // 2] * 3 + [0]).at[3].set(jnp.round(finger_now).astype(jnp.int32))
+        )
+        noisy = jnp.where(jax.random.bernoulli(k2, 0.3), bins_r, bins_s)
+        bins = jnp.select(
+            [mode == SCRIPTED, mode == RANDOM, mode == HOLD], [bins_s, bins_r, bins_h], noisy
+        )
+        state = env.step(state, bins_to_action(bins, nb))
+        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
+        out = {
+            "obs": state.obs,
+            "success": state.info["success"],
+            "at_rest": state.info["at_rest"],
+            "truncation": state.info["truncation"],
+            "done": state.done,
+            "pen_cubes": pen_cubes,
+            "pen_table": pen_table,
+            "pen_hand": pen_hand,
+        }
+        return state, script, out
+
+    batched = jax.vmap(one)
+
+    @jax.jit
+    def rollout(state, script, mode, key):
+        def body(carry, k):
+            st, sc = carry
+            st, sc, out = batched(st, sc, mode, jax.random.split(k, mode.shape[0]))
+            return (st, sc), out
+
+        (state, script), out = jax.lax.scan(body, (state, script), jax.random.split(key, horizon))
+        return state, script, out
+
+    return rollout
+
+
+def layout(
+    env: Stacking,
+    base_xy,
+    n_base: int,
+    free_xy,
+    target: int = None,
+    eef=(0.3, -0.2, 0.15),
+    n_to_stack: int = 1,
+    finger: float = 0.0,
+    absent=(),
+) -> Layout:
+    """A hand-made layout: cubes ``0..n_base-1`` form the base tower at ``base_xy``,
+    the next ones lie on the table at ``free_xy`` (one xy each), ids in ``absent``
+    are parked; the target defaults to the first free cube."""
+    n = env.n_cubes
+    pos = np.zeros((n, 3), np.float32)
+    mask = np.ones(n, np.float32)
+    base = np.zeros(n, np.float32)
+    for i in range(n_base):
+        pos[i] = [base_xy[0], base_xy[1], float(tower_height(i))]
+        base[i] = 1
+    free = [i for i in range(n_base, n) if i not in absent]
+    for i, xy in zip(free, free_xy, strict=False):
+        pos[i] = [xy[0], xy[1], HALF]
+    for i in absent:
+        mask[i] = 0
+    return Layout(
+        eef=jnp.asarray(eef, jnp.float32),
+        finger=jnp.asarray(finger, jnp.float32),
+        cube_pos=jnp.asarray(pos),
+        cube_mask=jnp.asarray(mask),
+        base_mask=jnp.asarray(base),
+        target=jnp.asarray(n_base if target is None else target, jnp.int32),
+        n_to_stack=jnp.asarray(n_to_stack, jnp.int32),
+        base_xy=jnp.asarray(base_xy, jnp.float32),
+    )
+
+
+def stack_layouts(layouts: list[Layout]) -> Layout:
+    """Batches layouts along a new leading axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *layouts)
+
+
+# ----------------------------------------------------------------- constants
+B = 4  # batch of every physics program
+T = 32  # control steps per rollout call
+N_SAMPLE = 512  # batch of the task-sampling program
+
+
+def _concat(chunks):
+    return jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *chunks)
+
+
+def _take(tree, idx):
+    return jax.tree.map(lambda x: x[idx], tree)
+
+
+# ----------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def env() -> Stacking:
+    return envs_mjx.make("stacking", n_cubes=6)
+
+
+@pytest.fixture(scope="module")
+def programs(env):
+    """The compiled programs shared by this module (each compiles once)."""
+    return {
+        "reset": jax.jit(jax.vmap(env.reset, in_axes=(0, None))),
+        "reset_task": jax.jit(jax.vmap(env.reset_task)),
+        "restore": jax.jit(jax.vmap(env.restore)),
+        "rollout": make_rollout(env, T),
+    }
+
+
+def _run(programs, state, modes, key, chunks):
+    """Rolls ``state`` out for ``chunks * T`` steps; returns (final state, outputs [t, b])."""
+    script = jax.vmap(script_init)(state.obs)
+    outs = []
+    for c in range(chunks):
+        state, script, out = programs["rollout"](
+            state, script, jnp.asarray(modes), jax.random.fold_in(key, c)
+        )
+        outs.append(out)
+    return state, _concat(outs)
+
+
+@pytest.fixture(scope="module")
+def samples(env, programs):
+    """N_SAMPLE reset states under uniform level probabilities, and their starts."""
+    keys = jax.random.split(jax.random.PRNGKey(0), N_SAMPLE)
+    state = programs["reset"](keys, env.default_task_params())
+    return state
+
+
+@pytest.fixture(scope="module")
+def random_play(env, programs, samples):
+    """64 steps of random and noisy-scripted play from 4 sampled tasks."""
+    start = _take(samples, slice(0, B))
+    final, out = _run(programs, start, [RANDOM, NOISY, RANDOM, NOISY], jax.random.PRNGKey(1), 2)
+    return start, final, out
+
+
+def _scripted_layouts(env):
+    return [
+        layout(
+            env, (0.45, 0.05), 1, [(0.3, -0.15), (0.55, -0.2), (0.3, 0.2), (0.55, 0.2), (0.4, -0.1)]
+        ),
+        layout(env, (0.5, -0.1), 2, [(0.3, 0.15), (0.35, -0.2), (0.55, 0.18), (0.42, 0.1)]),
+        layout(env, (0.35, 0.0), 3, [(0.55, 0.15), (0.5, -0.2), (0.58, -0.05)]),
+        layout(env, (0.5, 0.1), 1, [(0.3, -0.2)], absent=(2, 3, 4, 5)),
+    ]
+
+
+@pytest.fixture(scope="module")
+def scripted(env, programs):
+    """The scripted controller stacking onto towers of 1, 2, 3 and 1 (4 cubes parked)."""
+    lay = stack_layouts(_scripted_layouts(env))
+    start, goal = jax.vmap(env.compose)(lay)
+    state = programs["reset_task"](jax.random.split(jax.random.PRNGKey(2), B), start, goal)
+    final, out = _run(programs, state, [SCRIPTED] * B, jax.random.PRNGKey(3), 2)
+    return lay, state, final, out
+
+
+def _constructed_layouts(env):
+    """A: 6-cube tower, target on top, hand far. B: target held at the goal. C: another
+    cube at the goal, the target falling from 20 cm far away. D: target dropped from
+    2.5 cm onto the goal."""
+    far = (0.3, -0.2, 0.15)
+    a = layout(env, (0.45, 0.0), 5, [(0.0, 0.0)], eef=far)
+    a = a.replace(cube_pos=a.cube_pos.at[5].set(jnp.array([0.45, 0.0, float(tower_height(5))])))
+    b = layout(
+        env,
+        (0.45, 0.1),
+        1,
+        [(0.3, -0.15)],
+        eef=(0.45, 0.1, float(tower_height(1))),
+        finger=HALF,
+        absent=(2, 3, 4, 5),
+    )
+    b = b.replace(cube_pos=b.cube_pos.at[1].set(b.eef))
+    c = layout(env, (0.35, -0.1), 1, [(0.55, 0.2), (0.3, 0.2)], target=1, eef=far, absent=(3, 4, 5))
+    # cube 2 (not the target) sits exactly at the goal; the target 1 falls far away
+    c = c.replace(
+        cube_pos=c.cube_pos.at[2]
+        .set(jnp.array([0.35, -0.1, float(tower_height(1))]))
+        .at[1]
+        .set(jnp.array([0.55, 0.2, 0.2]))
+    )
+    d = layout(env, (0.5, 0.15), 2, [(0.3, -0.2)], eef=far, absent=(3, 4, 5))
+    d = d.replace(
+        cube_pos=d.cube_pos.at[2].set(jnp.array([0.5, 0.15, float(tower_height(2)) + 0.025]))
+    )
+    return [a, b, c, d]
+
+
+@pytest.fixture(scope="module")
+def constructed(env, programs):
+    """The constructed states held still for 5 x 32 steps (12.8 s); C starts 3 steps
+    before its time limit."""
+    lay = stack_layouts(_constructed_layouts(env))
+    start, goal = jax.vmap(env.compose)(lay)
+    state = programs["reset_task"](jax.random.split(jax.random.PRNGKey(4), B), start, goal)
+    steps = state.info["steps"].at[2].set(state.info["time_limit"][2] - 3)
+    state = state.replace(info={**state.info, "steps": steps})
+    _, out = _run(programs, state, [HOLD] * B, jax.random.PRNGKey(5), 5)
+    return lay, state, out
+
+
+# ------------------------------------------------------------ static parts
+def test_registry_sizes_and_config(env):
+    assert isinstance(env, Stacking) and envs_mjx.registry["stacking"] is Stacking
+    n = 6
+    assert env.goal_size == 3 + n and env.action_size == 4 and env.action_bins == 21
+    assert env.observation_size == ROBOT_DIM + CUBE_DIM * n + 2 * (3 + n) == 125
+    assert env.episode_length == 300 and env.dt == pytest.approx(0.08)
+    small = envs_mjx.make("stacking", n_cubes=3)
+    obs = jax.eval_shape(small.reset, jax.random.PRNGKey(0)).obs
+    assert obs.shape == (small.observation_size,) == (ROBOT_DIM + 3 * CUBE_DIM + 12,)
+    assert small.episode_length == 150
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        env.config.timestep = 0.001
+    for bad in ({"n_cubes": 0}, {"variant": "hexapod"}, {"rest_check": "guess"}, {"min_active": 7}):
+        with pytest.raises(ValueError):
+            Stacking(**bad)
+
+
+def test_time_limits():
+    cfg = StackingConfig()
+    assert [int(time_limit(n, cfg)) for n in range(1, 7)] == [100, 100, 150, 200, 250, 300]
+
+
+def test_cube_symmetry_canonicalisation():
+    assert CUBE_SYMMETRIES.shape == (24, 4)
+    np.testing.assert_allclose(np.linalg.norm(CUBE_SYMMETRIES, axis=-1), 1.0, atol=1e-6)
+    q = jax.random.normal(jax.random.PRNGKey(0), (64, 4))
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    canon = canonical_cube_quat(q)
+    # every symmetric twin of a cube maps to the same canonical orientation
+    for s in CUBE_SYMMETRIES[:24:5]:
+        np.testing.assert_allclose(
+            canonical_cube_quat(quat_mul(q, jnp.asarray(s))), canon, atol=1e-5
+        )
+    # the canonical twin is within the cube group's largest minimal angle (62.8 deg)
+    angle = 2 * np.degrees(np.arccos(np.clip(np.asarray(canon[:, 0]), -1, 1)))
+    assert angle.max() < 62.9
+    # a cube turned by 90 deg about z looks unrotated
+    quarter = jnp.array([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)])
+    np.testing.assert_allclose(quat_to_euler(canonical_cube_quat(quarter)), 0.0, atol=1e-6)
+
+
+# ------------------------------------------------------------- task sampling
+def test_reset_contract(env, samples):
+    s = samples
+    n = env.n_cubes
+    assert s.obs.shape == (N_SAMPLE, env.observation_size)
+    assert set(s.info) >= {
+        "goal",
+        "achieved_goal",
+        "success",
+        "steps",
+        "truncation",
+        "cube_mask",
+        "base_mask",
+        "n_to_stack",
+        "time_limit",
+    }
+    assert s.info["steps"].dtype == jnp.int32 and s.info["n_to_stack"].dtype == jnp.int32
+    assert not s.done.any() and not s.reward.any()
+    np.testing.assert_array_equal(s.obs[:, -env.goal_size :], s.info["goal"])
+    np.testing.assert_array_equal(env.achieved_goal(s.obs), s.info["achieved_goal"])
+    np.testing.assert_array_equal(
+        s.info["time_limit"], time_limit(s.info["n_to_stack"], env.config)
+    )
+    assert np.all(np.isfinite(s.obs))
+    robot, cubes, present = Stacking.tokens(s.obs, n)
+    assert robot.shape == (N_SAMPLE, 17) and cubes.shape == (N_SAMPLE, n, CUBE_DIM)
+    np.testing.assert_array_equal(present, s.info["cube_mask"] > 0.5)
+    np.testing.assert_array_equal(robot[:, 11:14], s.info["achieved_goal"][:, :3])
+    np.testing.assert_array_equal(robot[:, 14:17], s.info["goal"][:, :3])
+
+
+def test_task_layout_follows_the_original(env, samples):
+    """Tower, goal, target, placement and eef start as in the authors' ArmStack."""
+    s = samples
+    n = env.n_cubes
+    qpos = np.asarray(s.pipeline_state.qpos)
+    cube = qpos[:, 5:].reshape(N_SAMPLE, n, 7)[..., :3]
+    eef = qpos[:, :3]
+    goal = np.asarray(s.info["goal"])
+    base = np.asarray(s.info["base_mask"]) > 0.5
+    n_base = base.sum(-1)
+    n_to_stack = np.asarray(s.info["n_to_stack"])
+    target = goal[:, 3:].argmax(-1)
+    rows = np.arange(N_SAMPLE)
+    assert np.all(n_base + n_to_stack <= n)
+    np.testing.assert_allclose(goal[:, 2], HALF + 2 * HALF * (n_base + n_to_stack - 1), atol=1e-6)
+    assert not base[rows, target].any()  # the target is never a base cube
+    holding = np.abs(cube[rows, target] - eef).max(-1) < 1e-6
+    for i in range(N_SAMPLE):
+        levels = sorted(np.round((cube[i, base[i], 2] - HALF) / (2 * HALF)).astype(int))
+        assert levels == list(range(n_base[i]))  # a gap-free tower ...
+        np.testing.assert_allclose(
+            cube[i, base[i], :2], np.broadcast_to(goal[i, :2], (n_base[i], 2)), atol=1e-6
+        )
+        table = [j for j in range(n) if not base[i, j] and not (holding[i] and j == target[i])]
+        xy = np.concatenate([goal[i : i + 1, :2], cube[i, table, :2]])  # ... at the goal xy
+        gap = np.abs(xy[:, None] - xy[None]).max(-1) + np.eye(len(xy))
+        assert gap.min() >= 2 * HALF, f"overlapping cubes in sample {i}"
+        np.testing.assert_allclose(cube[i, table, 2], HALF)
+    assert np.all(cube[..., :2] >= np.asarray(WORKSPACE_LOW[:2]) - 1e-6)
+    assert np.all(cube[..., :2] <= np.asarray(WORKSPACE_HIGH[:2]) + 1e-6)
+    np.testing.assert_allclose(eef[:, 2], 0.15)
+    assert np.all(np.linalg.norm(eef[:, :2] - goal[:, :2], axis=-1) >= 0.05)
+    # the target starts in the gripper about half the time when n_to_stack = 1, n_base > 0
+    eligible = (n_to_stack == 1) & (n_base > 0)
+    assert not holding[~eligible].any()
+    assert 0.3 < holding[eligible].mean() < 0.7
+    np.testing.assert_allclose(qpos[holding, 3:5], HALF)
+    # ... and 5-10 cm per axis from the base about half the time when n_to_stack > 2
+    offset = np.abs(cube[rows, target, :2] - goal[:, :2])
+    near = np.all((offset >= 0.05 - 1e-6) & (offset <= 0.1 + 1e-6), axis=-1)
+    assert 0.35 < near[n_to_stack > 2].mean() < 0.85  # 0.5 + the uniform chance of landing there
+
+
+def test_levels_follow_task_params(env, programs):
+    keys = jax.random.split(jax.random.PRNGKey(7), N_SAMPLE)
+    for level in (1, 4, 6):
+        probs = jax.nn.one_hot(level - 1, env.n_cubes)
+        assert np.all(programs["reset"](keys, probs).info["n_to_stack"] == level)
+    probs = jnp.array([0.7, 0.06, 0.06, 0.06, 0.06, 0.06])
+    freq = (
+        np.bincount(np.asarray(programs["reset"](keys, probs).info["n_to_stack"]), minlength=7)[1:]
+        / N_SAMPLE
+    )
+    assert abs(freq[0] - 0.7) < 0.07 and np.all(np.abs(freq[1:] - 0.06) < 0.04)
+
+
+def test_masks_follow_the_number_of_cubes():
+    """With min_active, episodes use 1..n cubes: the others are parked and masked."""
+    env = Stacking(min_active=1)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(8), N_SAMPLE))
+    mask = np.asarray(state.info["cube_mask"]) > 0.5
+    counts = mask.sum(-1)
+    assert counts.min() == 1 and counts.max() == env.n_cubes
+    n_base = np.asarray(state.info["base_mask"]).sum(-1)
+    assert np.all(n_base + np.asarray(state.info["n_to_stack"]) <= counts)
+    assert np.all(mask[np.asarray(state.info["base_mask"]) > 0.5])
+    target = np.asarray(state.info["goal"])[:, 3:].argmax(-1)
+    assert mask[np.arange(N_SAMPLE), target].all()
+    _, cubes, present = Stacking.tokens(state.obs, env.n_cubes)
+    np.testing.assert_array_equal(present, mask)
+    assert np.all(np.asarray(cubes)[~mask] == -1.0)
+    qpos = np.asarray(state.pipeline_state.qpos)[:, 5:].reshape(N_SAMPLE, env.n_cubes, 7)
+    assert np.all(qpos[~mask][:, 1:3] == np.asarray(PARK[1:]))
+
+
+# ------------------------------------------------------------------ physics
+def test_random_play_is_finite_and_cubes_do_not_interpenetrate(env, random_play):
+    _, final, out = random_play
+    assert np.all(np.isfinite(out["obs"]))
+    assert np.all(np.isfinite(np.asarray(final.pipeline_state.qpos)))
+    # MJX's soft contacts let resting cubes sink ~0.1 mm; hits and grasps a few mm at
+    # the 8 ms default (3.6 mm worst in 2048 random steps; 4 ms halves it)
+    assert out["pen_cubes"].max() < 5e-3, out["pen_cubes"].max()
+    # cubes pressed into the table by the gripper sink deeper (see the module docs)
+    assert out["pen_table"].max() < 3e-2
+    assert np.all(np.asarray(final.info["steps"]) == 2 * T)
+
+
+def test_scripted_pick_and_place_stacks_through_the_discrete_actions(env, scripted):
+    """Towers of 2, 3, 4 (and 2 with four cubes parked) built through 21-bin actions."""
+    lay, _, final, out = scripted
+    success = out["success"]  # [t, b]
+    assert success.any(axis=0).all(), success.any(axis=0)
+    first = success.argmax(axis=0)
+    assert np.all(first > 10)  # it takes a pick, a carry and a release
+    goal = np.asarray(final.info["goal"])
+    target = goal[:, 3:].argmax(-1)
+    obs_first = out["obs"][first, np.arange(B)]
+    cube = obs_first.reshape(B, -1)[:, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * env.n_cubes].reshape(
+        B, -1, CUBE_DIM
+    )
+    at_goal = cube[np.arange(B), target, :3]
+    assert np.all(np.linalg.norm(at_goal - goal[:, :3], axis=-1) < 0.03)
+    assert np.all(np.linalg.norm(obs_first[:, :3] - goal[:, :3], axis=-1) > 0.1)
+    # the base towers were not disturbed, and the cubes never interpenetrated
+    qpos = np.asarray(final.pipeline_state.qpos)[:, 5:].reshape(B, env.n_cubes, 7)[..., :3]
+    base = np.asarray(lay.base_mask) > 0.5
+    np.testing.assert_allclose(qpos[base], np.asarray(lay.cube_pos)[base], atol=3e-3)
+    assert out["pen_cubes"].max() < 2e-3
+    # parked cubes stayed parked, out of the observation
+    parked = np.asarray(lay.cube_mask) < 0.5
+    assert np.all(np.abs(qpos[parked][:, 1:] - np.asarray(PARK[1:])) < 0.1)
+    slots = out["obs"][:, :, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * env.n_cubes].reshape(
+        2 * T, B, env.n_cubes, CUBE_DIM
+    )
+    assert np.all(slots[:, parked] == -1.0)
+
+
+def test_six_cube_tower_stays_put(constructed):
+    _, _, out = constructed
+    n = 6
+    pos = out["obs"][:, 0, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * n].reshape(-1, n, CUBE_DIM)[..., :3]
+    settled = 7  # 0.56 s
+    ten_s = settled + 125  # + 10 s
+    drift = np.abs(pos[settled : ten_s + 1] - pos[settled]).max()
+    assert drift < 1e-3, drift
+
+
+def test_success_fires_exactly_under_the_three_conditions(env, constructed):
+    """A: in place, hand far -> success once the fresh tower has settled (its soft
+    contacts bounce for ~3 steps), then throughout. B: in place and at rest but the hand
+    holds it -> never. C: another cube on the goal, target falling -> never (and the
+    episode truncates at its own limit). D: dropped onto the goal -> not while it
+    falls, then success once it rests."""
+    _, state, out = constructed
+    s = out["success"]
+    assert s[4:, 0].all() and not s[:4, 0].all()
+    assert not s[:, 1].any() and out["obs"][:, 1, :3].std(0).max() < 1e-3
+    assert not s[:, 2].any()
+    assert s[0, 3] == 0.0 and s[:, 3].any()
+    assert 0 < s[:, 3].argmax() < 12
+    # the reward (position + id) agrees with the success flag wherever the state
+    # conditions (hand clear, cube at rest) hold
+    goal = np.asarray(state.info["goal"])
+    achieved = out["obs"][:, :, -2 * env.goal_size : -env.goal_size]
+    reward = np.asarray(env.reward(jnp.asarray(achieved), jnp.asarray(goal)[None]))
+    assert reward[:, 1].all() and not reward[:, 2].any()
+    eef_far = np.linalg.norm(out["obs"][:, :, :3] - goal[None, :, :3], axis=-1) > 0.1
+    np.testing.assert_array_equal(s, reward * eef_far * out["at_rest"])
+    # own time limits: C (started 3 steps before it) truncates on its 3rd step, B (never
+    # successful) on its 100th; successes (A, D) are not truncations
+    trunc = out["truncation"]
+    assert not trunc[:2, 2].any() and trunc[2:, 2].all() and out["done"][2, 2] == 1.0
+    assert not trunc[:99, 1].any() and trunc[99:, 1].all()
+    assert not trunc[:, [0, 3]].any()
+
+
+def test_velocity_rest_check_agrees_with_simulating_ahead(env, constructed):
+    """The velocity criterion against the original's: the target moves < 1 mm over the
+    next 0.24 s (3 control steps holding still, the copy-and-simulate look-ahead)."""
+    _, state, out = constructed
+    target = np.asarray(state.info["goal"])[:, 3:].argmax(-1)
+    cubes = out["obs"][:, :, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * env.n_cubes].reshape(
+        5 * T, B, env.n_cubes, CUBE_DIM
+    )
+    pos = cubes[:, np.arange(B), target, :3]  # [t, b, 3]
+    still_ahead = np.linalg.norm(pos[3:] - pos[:-3], axis=-1) < 1e-3
+    at_rest = out["at_rest"][:-3] > 0.5
+    # settled tower and held cube: at rest by both; falling cube (C) and dropped cube (D)
+    assert at_rest[4:, 0].all() and still_ahead[4:, 0].all()
+    assert at_rest[2:, 1].all() and still_ahead[2:, 1].all()
+    assert not at_rest[0, 2] and not still_ahead[0, 2] and not at_rest[0, 3]
+    # they differ at most on the steps where a cube comes to rest (past vs future)
+    for b in range(B):
+        assert (at_rest[:, b] != still_ahead[:, b]).sum() <= 3, b
+
+
+def test_snapshot_and_restore(env, programs, random_play):
+    _, final, _ = random_play
+    snap = jax.vmap(env.snapshot)(final)
+    assert isinstance(snap, Snapshot)
+    restored = programs["restore"](snap, final.info["goal"])
+    np.testing.assert_array_equal(restored.obs, final.obs)
+    assert np.all(restored.info["steps"] == 0) and not restored.done.any()
+    np.testing.assert_array_equal(restored.info["time_limit"], final.info["time_limit"])
+    # the restored episode continues exactly as the original would
+    pair = jax.tree.map(lambda a, b: jnp.concatenate([a[:2], b[:2]]), final, restored)
+    _, out = _run(programs, pair, [HOLD] * B, jax.random.PRNGKey(6), 1)
+    np.testing.assert_allclose(out["obs"][:, 2:], out["obs"][:, :2], atol=1e-5)
+    # toward another goal: a present non-base cube at some position
+    other = np.asarray(final.info["goal"]).copy()
+    tid = other[0, 3:].argmax()
+    other[0, 3:] = np.eye(env.n_cubes)[(tid + 1) % env.n_cubes]
+    other[0, :3] = [0.4, 0.1, HALF]
+    moved = programs["restore"](snap, jnp.asarray(other))
+    np.testing.assert_array_equal(moved.obs[0, -env.goal_size :], other[0])
+    flags = np.asarray(moved.obs[0, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * env.n_cubes]).reshape(
+        -1, CUBE_DIM
+    )[:, -1]
+    assert flags.argmax() == (tid + 1) % env.n_cubes
+
+
+# -------------------------------------------------------- goal operations
+def test_relabel_and_reward(env, random_play):
+    _, _, out = random_play
+    obs = jnp.asarray(out["obs"].reshape(-1, env.observation_size))
+    n, g = env.n_cubes, env.goal_size
+    achieved = env.achieved_goal(obs)
+    # relabelled to its own achieved goal, every transition is rewarded
+    same = env.relabel(obs, achieved)
+    assert env.reward(env.achieved_goal(same), achieved).all()
+    np.testing.assert_array_equal(same[..., -g:], achieved)
+    # relabelled to a goal naming another cube: flags and achieved goal follow it
+    other_id = (env.goal_id(achieved) + 1) % n
+    other = jnp.concatenate([jnp.full((obs.shape[0], 3), 0.4), jax.nn.one_hot(other_id, n)], -1)
+    rel = env.relabel(obs, other)
+    _, cubes, _ = Stacking.tokens(rel, n)
+    np.testing.assert_array_equal(jnp.argmax(cubes[..., -1], -1), other_id)
+    np.testing.assert_allclose(
+        env.achieved_goal(rel)[:, :3], cubes[jnp.arange(obs.shape[0]), other_id, :3]
+    )
+    back = env.relabel(rel, obs[..., -g:])
+    np.testing.assert_allclose(back, obs)
+    # reward: within 3 cm and the same cube
+    d = env.goal_distance(env.achieved_goal(rel), other)
+    np.testing.assert_array_equal(
+        env.reward(env.achieved_goal(rel), other), (d < 0.03).astype(jnp.float32)
+    )
+    wrong_id = achieved.at[:, 3:].set(jax.nn.one_hot(other_id, n))
+    assert not env.reward(achieved, wrong_id).any()
+    assert env.reward(achieved, achieved.at[:, 0].add(0.029)).all()
+    assert not env.reward(achieved, achieved.at[:, 0].add(0.031)).any()
+
+
+def test_imagine_subgoal_bounds_and_projection(env, random_play):
+    start, _, _ = random_play
+    state = _take(start, 0)
+    n, g = env.n_cubes, env.goal_size
+    goal = state.info["goal"]
+    tid = int(env.goal_id(goal))
+    movable = (np.asarray(state.info["cube_mask"]) > 0.5) & (
+        np.asarray(state.info["base_mask"]) < 0.5
+    )
+    other = int(np.flatnonzero(movable & (np.arange(n) != tid))[0]) if movable.sum() > 1 else tid
+    for cube_id in {tid, other}:
+        sub = jnp.concatenate([jnp.array([0.3, 0.1, 0.125]), jax.nn.one_hot(cube_id, n)])
+        obs = env.imagine(state, sub)
+        before = Stacking.tokens(state.obs, n)[1]
+        after = Stacking.tokens(obs, n)[1]
+        np.testing.assert_allclose(after[cube_id, :3], sub[:3])
+        np.testing.assert_allclose(after[cube_id, 3:6], sub[:3] - state.obs[:3], atol=1e-6)
+        np.testing.assert_array_equal(after[cube_id, 6:], before[cube_id, 6:])
+        keep = np.arange(n) != cube_id
+        np.testing.assert_array_equal(after[keep], before[keep])
+        np.testing.assert_array_equal(obs[:ROBOT_DIM], state.obs[:ROBOT_DIM])
+        np.testing.assert_array_equal(obs[-g:], goal)
+        expected = sub[:3] if cube_id == tid else state.obs[-2 * g : -2 * g + 3]
+        np.testing.assert_allclose(obs[-2 * g : -2 * g + 3], expected)
+    # imagining every cube where it is changes nothing
+    here = jnp.concatenate([Stacking.tokens(state.obs, n)[1][tid, :3], jax.nn.one_hot(tid, n)])
+    np.testing.assert_allclose(env.imagine(state, here), state.obs, atol=1e-6)
+    low, high = env.subgoal_bounds(state)
+    assert low.shape == high.shape == (g,)
+    np.testing.assert_allclose(low[2], HALF)
+    np.testing.assert_allclose(high[2], HALF + 2 * HALF * (n - 1))
+    # projection: position clipped, id snapped to a present non-base cube
+    wild = jnp.concatenate(
+        [jnp.array([1.0, -1.0, 1.0]), jax.random.normal(jax.random.PRNGKey(0), (n,))]
+    )
+    proj = env.project_subgoal(state, wild)
+    assert np.all(proj[:3] >= low[:3]) and np.all(proj[:3] <= high[:3])
+    assert proj[3:].sum() == 1 and movable[int(proj[3:].argmax())]
+    for bad in np.flatnonzero(~movable):  # base or absent cubes are never chosen
+        assert movable[int(env.project_subgoal(state, wild.at[3 + bad].set(100.0))[3:].argmax())]
+
+
+def test_named_task(env):
+    start, goal = env.task("stack_all")
+    assert start.shape == (env.start_size,) and goal.shape == (env.goal_size,)
+    state = jax.jit(env.reset_task)(jax.random.PRNGKey(0), start, goal)
+    assert int(state.info["n_to_stack"]) == env.n_cubes and int(state.info["time_limit"]) == 300
+    np.testing.assert_allclose(goal[2], HALF + 2 * HALF * (env.n_cubes - 1))
+    with pytest.raises(KeyError):
+        env.task("stack_everything")
+
+
+# --------------------------------------------------------------- slow tests
+def _rollout_env(env, batch_layouts, modes, chunks, key):
+    """Compiles a rollout for ``env`` and runs it from hand-made layouts."""
+    prog = {"rollout": make_rollout(env, T)}
+    lay = stack_layouts(batch_layouts)
+    start, goal = jax.vmap(env.compose)(lay)
+    state = jax.jit(jax.vmap(env.reset_task))(
+        jax.random.split(key, len(batch_layouts)), start, goal
+    )
+    return lay, state, _run(prog, state, modes, key, chunks)
+
+
+@pytest.mark.slow
+def test_simulated_rest_check_gives_the_same_successes(env, constructed):
+    """rest_check='simulate' (the original's look-ahead on a copy of the state) succeeds
+    on the same constructed states as the velocity criterion; the velocity criterion,
+    which looks back over the last control step, fires up to 2 steps later."""
+    sim = Stacking(rest_check="simulate")
+    _, _, (_, out) = _rollout_env(
+        sim, _constructed_layouts(sim), [HOLD] * B, 5, jax.random.PRNGKey(4)
+    )
+    fast = constructed[2]["success"]
+    slow = out["success"]
+    assert not slow[:, 1].any() and not slow[:, 2].any()
+    for b in (0, 3):
+        assert slow[:, b].any() and 0 <= int(fast[:, b].argmax()) - int(slow[:, b].argmax()) <= 2
+        assert slow[fast[:, b].argmax() + 1 :, b].all()
+
+
+@pytest.mark.slow
+def test_fidelity_preset_4ms():
+    """4 ms x 20 substeps, 6 iterations: the same stacking, tighter contacts."""
+    hifi = Stacking(timestep=0.004, substeps=20, solver_iterations=6)
+    _, _, (_, out) = _rollout_env(
+        hifi, _scripted_layouts(hifi), [SCRIPTED] * B, 2, jax.random.PRNGKey(3)
+    )
+    assert out["success"].any(axis=0).all()
+    assert out["pen_cubes"].max() < 1e-3 and out["pen_hand"].max() < 3e-3
+    _, _, (_, out) = _rollout_env(
+        hifi, _constructed_layouts(hifi), [HOLD] * B, 5, jax.random.PRNGKey(4)
+    )
+    n = hifi.n_cubes
+    pos = out["obs"][:, 0, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * n].reshape(-1, n, CUBE_DIM)[..., :3]
+    assert np.abs(pos[7:133] - pos[7]).max() < 1e-3
+
+
+@pytest.mark.slow
+def test_three_cube_env_stacks():
+    small = Stacking(n_cubes=3)
+    layouts = [
+        layout(small, (0.45, 0.05), 1, [(0.3, -0.15), (0.55, -0.2)]),
+        layout(small, (0.5, -0.1), 2, [(0.3, 0.15)]),
+        layout(small, (0.35, 0.1), 1, [(0.55, -0.15)], absent=(2,)),
+        layout(small, (0.4, -0.15), 0, [(0.55, 0.2), (0.3, 0.2)]),
+    ]
+    _, _, (_, out) = _rollout_env(small, layouts, [SCRIPTED] * B, 2, jax.random.PRNGKey(9))
+    assert out["obs"].shape[-1] == small.observation_size == ROBOT_DIM + 3 * CUBE_DIM + 12
+    assert out["success"].any(axis=0).all()  # level 1 on towers of 1 and 2, and on the table
+
+
+@pytest.mark.slow
+def test_long_random_play(env, samples):
+    prog = {"rollout": make_rollout(env, T)}
+    outs = []
+    for k in range(4):
+        start = _take(samples, slice(B * (k + 1), B * (k + 2)))
+        outs.append(
+            _run(prog, start, [RANDOM, NOISY, RANDOM, NOISY], jax.random.PRNGKey(20 + k), 4)[1]
+        )
+    out = jax.tree.map(lambda *x: np.concatenate(x, axis=1), *outs)
+    assert np.all(np.isfinite(out["obs"]))
+    assert out["pen_cubes"].max() < 5e-3, out["pen_cubes"].max()
+    assert np.percentile(out["pen_cubes"], 99) < 1e-3
+    assert np.percentile(out["pen_table"], 99) < 5e-3
+
+
+# ---------------------------------------------------------------- arm variant
+def test_arm_kinematics_match_the_scene_and_ik_reaches_the_workspace():
+    arm = Stacking(variant="arm")
+    assert arm.observation_size == Stacking().observation_size and arm.action_size == 4
+    m, d = arm.mj_model, mujoco.MjData(arm.mj_model)
+    fk = jax.jit(panda_fk)
+    site = m.site("eef").id
+    for q in np.random.default_rng(0).uniform(-1.5, 1.5, (5, 7)):
+        d.qpos[:7] = q
+        mujoco.mj_kinematics(m, d)
+        pos, rot = fk(jnp.asarray(q, jnp.float32))
+        np.testing.assert_allclose(pos, d.site_xpos[site], atol=1e-5)
+        np.testing.assert_allclose(rot, d.site_xmat[site].reshape(3, 3), atol=1e-5)
+    ik = jax.jit(jax.vmap(lambda t: dls_ik(jnp.asarray(PANDA_HOME), t, jnp.eye(3), 60, 0.05)))
+    corners = jnp.asarray(
+        np.stack(np.meshgrid(*zip(WORKSPACE_LOW, WORKSPACE_HIGH, strict=True)), -1).reshape(-1, 3),
+        jnp.float32,
+    )
+    pos, rot = jax.vmap(panda_fk)(ik(corners))
+    np.testing.assert_allclose(pos, corners, atol=1e-4)
+    np.testing.assert_allclose(rot, np.broadcast_to(np.eye(3), rot.shape), atol=1e-3)
+
+
+def test_arm_reset_puts_the_hand_at_the_start():
+    arm = Stacking(variant="arm")
+    state = jax.jit(jax.vmap(arm.reset))(jax.random.split(jax.random.PRNGKey(0), 64))
+    np.testing.assert_allclose(state.obs[:, :3], state.info["eef_target"], atol=1e-4)
+    np.testing.assert_allclose(state.obs[:, 3:6], 0.0, atol=1e-3)  # pointing down
+    assert np.all(np.isfinite(state.obs))
+
+
+@pytest.mark.slow
+def test_arm_stacks_through_the_discrete_actions():
+    arm = Stacking(variant="arm")
+    _, _, (_, out) = _rollout_env(
+        arm, _scripted_layouts(arm), [SCRIPTED] * B, 3, jax.random.PRNGKey(3)
+    )
+    assert out["success"].any(axis=0).all()
+    assert out["pen_cubes"].max() < 2e-3
+    assert np.abs(out["obs"][..., 3:6]).max() < 0.05  # the hand stays pointing down
+    _, _, (_, out) = _rollout_env(
+        arm, _scripted_layouts(arm), [RANDOM, NOISY, RANDOM, NOISY], 2, jax.random.PRNGKey(8)
+    )
+    assert np.all(np.isfinite(out["obs"])) and out["pen_cubes"].max() < 5e-3
