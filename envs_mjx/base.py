@@ -157,6 +157,15 @@ class GoalEnv(Env, abc.ABC):
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
         return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)
 
+    def object_tokens(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``obs [..., O]`` cut into ``(robot [..., R], objects [..., N, D], present [..., N])``.
+
+        For object-token networks: the robot's features, one row per object slot and
+        which slots hold an object (bool). Envs without objects raise.
+        """
+        raise NotImplementedError(f"env {self.name!r} does not cut its observations into "
+                                  "object tokens")
+
     def task(self, name: str) -> tuple[jax.Array, jax.Array]:
         """The named task ``(start, goal)``; raises with the known names if unknown."""
         if name not in self.tasks:

@@ -1072,6 +1072,10 @@ class Stacking(GoalEnv):
         cubes = cubes.reshape(cubes.shape[:-1] + (n_cubes, CUBE_DIM))
         return robot, cubes, Stacking.cube_mask_from_obs(obs, n_cubes)
 
+    def object_tokens(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """The contract's object tokens: ``tokens(obs, self.n_cubes)``."""
+        return self.tokens(obs, self.n_cubes)
+
     @staticmethod
     def cube_mask_from_obs(obs: jax.Array, n_cubes: int) -> jax.Array:
         """Which cube slots are present (not all -1), ``[..., n]`` bool."""

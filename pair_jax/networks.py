@@ -10,6 +10,13 @@ reward and for task reduction).
 
 Policy actions are what the distribution samples (int32 bins, or unclipped
 floats); ``to_env_action`` turns them into the env's ``[-1, 1]`` actions.
+
+``NetworkConfig.kind`` picks the modules: MLPs on the flat observation, or the
+object-token transformer of ``pair_jax.token_net`` on the env's ``object_tokens``.
+Either way every caller goes through ``Networks`` (``policy_out``, ``values``,
+``act``) with flat observations ``[..., O]``: the token networks cut them inside,
+after normalisation, and take the presence mask from the raw observation (an
+absent slot's ``-1`` entries are no longer ``-1`` once normalised).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import jax.numpy as jnp
 from brax.training.acme import running_statistics
 
 from envs_mjx.base import bins_to_action
+from pair_jax import token_net
 from pair_jax.config import NetworkConfig
 
 _ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu}
@@ -125,37 +133,51 @@ class ActionDist:
 # -------------------------------------------------------------------- networks
 @dataclass(frozen=True)
 class Networks:
-    """The policy and critic modules, the distribution and the normaliser."""
+    """The policy and critic modules, the distribution and the normaliser.
+
+    ``tokenize`` (token networks only) cuts observations ``[..., O]`` into the
+    modules' inputs ``(robot, objects, present)``; ``None``: the modules take the
+    observation itself.
+    """
 
     policy: nn.Module
     value: nn.Module
     dist: ActionDist
     normalize: bool
+    tokenize: Callable[[jax.Array], tuple[jax.Array, jax.Array, jax.Array]] | None = None
 
     def init(self, rng: jax.Array, obs_size: int) -> dict[str, Any]:
         """Fresh parameters: ``{'policy', 'value', 'obs_stats'}``."""
         k_pi, k_v = jax.random.split(rng)
-        dummy = jnp.zeros((1, obs_size), jnp.float32)
+        dummy = self._inputs(None, jnp.zeros((1, obs_size), jnp.float32))
         return {
-            "policy": self.policy.init(k_pi, dummy),
-            "value": self.value.init(k_v, dummy),
+            "policy": self.policy.init(k_pi, *dummy),
+            "value": self.value.init(k_v, *dummy),
             "obs_stats": running_statistics.init_state(
                 jax.ShapeDtypeStruct((obs_size,), jnp.float32)
             ),
         }
 
     def _norm(self, params, obs):
-        if not self.normalize:
+        if not self.normalize or params is None:
             return obs
         return running_statistics.normalize(obs, params["obs_stats"])
 
+    def _inputs(self, params, obs) -> tuple[jax.Array, ...]:
+        """The modules' arguments for ``obs [..., O]`` (``params=None``: unnormalised)."""
+        x = self._norm(params, obs)
+        if self.tokenize is None:
+            return (x,)
+        robot, objects, _ = self.tokenize(x)
+        return robot, objects, self.tokenize(obs)[2]
+
     def policy_out(self, params, obs):
         """Raw distribution parameters for ``obs [..., O]``."""
-        return self.policy.apply(params["policy"], self._norm(params, obs))
+        return self.policy.apply(params["policy"], *self._inputs(params, obs))
 
     def values(self, params, obs):
         """``(V_total, V_sparse)``, each ``[...]``."""
-        v = self.value.apply(params["value"], self._norm(params, obs))
+        v = self.value.apply(params["value"], *self._inputs(params, obs))
         return v[..., 0], v[..., 1]
 
     def act(self, params, obs, rng, deterministic: bool = False):
@@ -172,11 +194,34 @@ class Networks:
         return {**params, "obs_stats": stats}
 
 
-def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None) -> Networks:
-    """Builds the networks for an env's action space."""
+def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
+                  tokenize: Callable | None = None) -> Networks:
+    """Builds the networks for an env's action space.
+
+    ``cfg.kind == "tokens"`` needs ``tokenize``, the env's ``object_tokens``.
+    """
+    if cfg.kind == "tokens":
+        if tokenize is None:
+            raise ValueError("network.kind 'tokens' needs the env's object_tokens")
+        return _token_networks(cfg, action_size, action_bins, tokenize)
     if action_bins is None:
         policy = GaussianPolicy(cfg.policy_hidden, action_size, cfg.activation, cfg.init_log_std)
     else:
         policy = CategoricalPolicy(cfg.policy_hidden, action_size, action_bins, cfg.activation)
     value = MLP(cfg.value_hidden, 2, cfg.activation, out_scale=1.0)
     return Networks(policy, value, ActionDist(action_size, action_bins), cfg.normalize_observations)
+
+
+def _token_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
+                    tokenize: Callable) -> Networks:
+    def encoder():  # policy and critic each get their own (not shared)
+        return token_net.TokenEncoder(cfg.token_width, cfg.token_blocks, cfg.token_heads,
+                                      cfg.token_robot, cfg.token_pooling, cfg.token_ffn_residual)
+
+    if action_bins is None:
+        policy = token_net.TokenGaussianPolicy(encoder(), action_size, cfg.init_log_std)
+    else:
+        policy = token_net.TokenCategoricalPolicy(encoder(), action_size, action_bins)
+    value = token_net.TokenValue(encoder())
+    return Networks(policy, value, ActionDist(action_size, action_bins),
+                    cfg.normalize_observations, tokenize)
