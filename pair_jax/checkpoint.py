@@ -49,13 +49,18 @@ def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def config_differences(saved: dict[str, Any], current: TrainConfig) -> list[str]:
-    """Human-readable lines for each non-resumable field that differs."""
+    """Human-readable lines for each non-resumable field that differs.
+
+    A field the saved config lacks (added to pair-jax after the checkpoint was
+    written) counts as its default value, so older runs resume while it is unused.
+    """
     a, b = _flatten(saved), _flatten(current.to_dict())
+    defaults = _flatten(TrainConfig().to_dict())
     lines = []
     for key in sorted(set(a) | set(b)):
         if key in RESUMABLE_FIELDS:
             continue
-        va, vb = a.get(key, "<missing>"), b.get(key, "<missing>")
+        va, vb = a.get(key, defaults.get(key, "<missing>")), b.get(key, "<missing>")
         if va != vb:
             lines.append(f"  {key}: checkpoint has {va!r}, this run asks for {vb!r}")
     return lines

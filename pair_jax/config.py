@@ -14,13 +14,17 @@ each field's docstring is its ``--help`` text.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import json
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import envs_mjx
 from pair_jax import algorithms
+from pair_jax.curriculum import CurriculumConfig
 
 
 class ConfigError(ValueError):
@@ -41,6 +45,39 @@ class NetworkConfig:
     """standardise observations with running mean / std (brax running_statistics)"""
     init_log_std: float = -0.5
     """initial log standard deviation of a Gaussian policy (continuous envs)"""
+    kind: Literal["mlp", "tokens"] = "mlp"
+    """'mlp' on the flat observation, or 'tokens': the object-token transformer
+    (pair_jax.token_net) on the env's object_tokens (stacking)"""
+    token_width: int = 64
+    """tokens: embedding and attention width"""
+    token_blocks: int = 2
+    """tokens: self-attention blocks"""
+    token_heads: int = 1
+    """tokens: attention heads (must divide token_width)"""
+    token_pooling: Literal["masked_mean", "mean"] = "masked_mean"
+    """tokens: mean over present objects, or over every slot (the authors' code)"""
+    token_robot: Literal["concat", "token"] = "concat"
+    """tokens: robot features joined to each object token (the authors' code), or a
+    robot token of its own"""
+    token_ffn_residual: bool = True
+    """tokens: residual around each block's feed-forward layer (transformer; the
+    authors' code has none)"""
+
+    def validate(self, where: str = "network") -> None:
+        if self.kind not in ("mlp", "tokens"):
+            raise ConfigError(f"{where}.kind: must be 'mlp' or 'tokens', got {self.kind!r}")
+        if self.kind == "mlp":
+            hidden = self.policy_hidden + self.value_hidden
+            if not self.policy_hidden or not self.value_hidden or min(hidden) < 1:
+                raise ConfigError(f"{where}.policy_hidden / value_hidden: need >= 1 layer of "
+                                  "size >= 1")
+            return
+        _positive(self, "token_width", "token_blocks", "token_heads", where=where)
+        if self.token_width % self.token_heads:
+            raise ConfigError(f"{where}.token_heads: {self.token_heads} does not divide "
+                              f"{where}.token_width = {self.token_width}")
+        _one_of(self, "token_pooling", ("masked_mean", "mean"), where)
+        _one_of(self, "token_robot", ("concat", "token"), where)
 
 
 @dataclass(frozen=True)
@@ -206,7 +243,11 @@ class PAIRConfig:
     (every algorithm but ppo; ``pair_jax.algorithms`` says which parts each uses)."""
 
     online_steps: int = 10 * 2**14
-    """N_online: env steps of the online phase (a multiple of the PPO batch)"""
+    """N_online: env steps of the online phase (a multiple of the PPO batch); with
+    online_adaptive, the most an online phase runs"""
+    online_adaptive: bool = False
+    """end the online phase as soon as the curriculum raises switch_offline (the paper's
+    adaptive N_online on stacking; needs curriculum.enabled; phasic algorithms only)"""
     keep_dataset: bool = False
     """keep the dataset across phases (a ring buffer) instead of rebuilding it each phase"""
     sl_coef: float = 0.1
@@ -272,6 +313,9 @@ class TrainConfig:
 
     env: str = "push"
     """environment name (envs_mjx.registry)"""
+    env_options: tuple[str, ...] = ()
+    """env config overrides as KEY=VALUE, typed by the env's config class (e.g.
+    n_cubes=2 variant=arm rest_check=simulate)"""
     algo: Literal["pair", "pair_no_rint", "pair_no_reduction", "pair_no_relabel", "ppo",
                   "sil", "sir", "gcsl", "gcsl_buffer"] = "ppo"
     """algorithm (pair_jax.algorithms): pair and its ablations; ppo; sil / sir (SL joined
@@ -284,6 +328,8 @@ class TrainConfig:
     """run settings"""
     pair: PAIRConfig = field(default_factory=PAIRConfig)
     """PAIR and baseline settings (unused by --algo ppo)"""
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    """curriculum over task levels (stacking: cubes to stack); resets follow its probabilities"""
 
     # ------------------------------------------------------------ derived values
     def run_name(self) -> str:
@@ -318,8 +364,17 @@ class TrainConfig:
                      "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every"]:
             if _get(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
-        if not n.policy_hidden or not n.value_hidden or min(n.policy_hidden + n.value_hidden) < 1:
-            raise ConfigError("network.policy_hidden / value_hidden: need >= 1 layer of size >= 1")
+        n.validate("network")
+        env_overrides(self)
+        if self.curriculum.enabled:
+            try:
+                self.curriculum.validate()
+            except ValueError as e:
+                raise ConfigError(f"curriculum: {e}") from None
+        if (self.pair.online_adaptive and not self.curriculum.enabled and self.algo != "ppo"
+                and algorithms.resolve(self).phasic):
+            raise ConfigError("pair.online_adaptive: ends the online phase on the "
+                              "curriculum's switch_offline, but curriculum.enabled is off")
         if "/" in self.run_name() or self.run_name() in (".", ".."):
             raise ConfigError(f"run.name: {self.run_name()!r} is not a valid directory name")
         del r
@@ -364,6 +419,7 @@ _SUBCONFIGS = {
     (TrainConfig, "network"): NetworkConfig,
     (TrainConfig, "run"): RunConfig,
     (TrainConfig, "pair"): PAIRConfig,
+    (TrainConfig, "curriculum"): CurriculumConfig,
     (PAIRConfig, "stores"): StoreConfig,
     (PAIRConfig, "relabel"): RelabelConfig,
     (PAIRConfig, "reduction"): ReductionConfig,
@@ -390,6 +446,95 @@ def _one_of(cfg: Any, name: str, choices: tuple[str, ...], where: str) -> None:
     v = getattr(cfg, name)
     if v not in choices:
         raise ConfigError(f"{where}.{name}: must be one of {choices}, got {v!r}")
+
+
+# ------------------------------------------------------------------ env options
+def env_config_class(env: str) -> type | None:
+    """The config dataclass an env's constructor takes (its ``config`` argument), if any."""
+    init = envs_mjx.registry[env].__init__
+    try:
+        hint = typing.get_type_hints(init).get("config")
+    except (NameError, TypeError):
+        return None
+    candidates = typing.get_args(hint) or (hint,)
+    return next((c for c in candidates if dataclasses.is_dataclass(c)), None)
+
+
+def env_overrides(cfg: TrainConfig) -> dict[str, Any]:
+    """The env's keyword overrides from ``cfg.env_options`` (``KEY=VALUE`` strings).
+
+    Values are typed by the field types of the env's config class (int, float, bool,
+    str, Literal choices, ``X | None``, tuples as comma-separated values); an env
+    without a config class gets Python literals (else the raw string). Raises
+    ConfigError naming ``env_options`` for a malformed, repeated or unknown key or a
+    value of the wrong type.
+    """
+    if cfg.env not in envs_mjx.registry:
+        raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {sorted(envs_mjx.registry)}")
+    klass = env_config_class(cfg.env)
+    hints = typing.get_type_hints(klass) if klass is not None else {}
+    out: dict[str, Any] = {}
+    for item in cfg.env_options:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"env_options: {item!r} is not KEY=VALUE")
+        if key in out:
+            raise ConfigError(f"env_options: {key!r} is given twice")
+        if klass is not None and key not in hints:
+            raise ConfigError(f"env_options: {cfg.env!r} has no option {key!r}; its options: "
+                              f"{sorted(f.name for f in dataclasses.fields(klass))}")
+        try:
+            out[key] = _parse_value(text.strip(), hints[key]) if key in hints else _literal(text)
+        except ValueError as e:
+            raise ConfigError(f"env_options: {key}={text!r}: {e}") from None
+    return out
+
+
+def _literal(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _parse_value(text: str, hint: Any) -> Any:
+    """``text`` as a value of type ``hint``; raises ValueError saying what was expected."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        if text not in args:
+            raise ValueError(f"must be one of {args}")
+        return text
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.lower() == "none":
+            return None
+        rest = [a for a in args if a is not type(None)]
+        for a in rest:
+            try:
+                return _parse_value(text, a)
+            except ValueError:
+                pass
+        raise ValueError(f"must be one of the types {rest} or None")
+    if origin is tuple:
+        parts = [p.strip() for p in text.strip("()").split(",") if p.strip()]
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_parse_value(p, args[0]) for p in parts)
+        if len(parts) != len(args):
+            raise ValueError(f"needs {len(args)} comma-separated values")
+        return tuple(_parse_value(p, a) for p, a in zip(parts, args))
+    if hint is bool:
+        if text.lower() in ("true", "1", "yes"):
+            return True
+        if text.lower() in ("false", "0", "no"):
+            return False
+        raise ValueError("must be true or false")
+    if hint is int:
+        return int(text)
+    if hint is float:
+        return float(text)
+    if hint is str:
+        return text
+    raise ValueError(f"options of type {hint} cannot be set from the command line")
 
 
 def batch_size(cfg: TrainConfig) -> int:
@@ -472,7 +617,36 @@ def _antmaze(scale: str) -> TrainConfig:
     return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run, pair=pair)
 
 
-_PRESETS = {"push": _push, "antmaze": _antmaze}
+def _stacking(scale: str) -> TrainConfig:
+    # Paper (Sec. 6.3, B.1.3, B.3): 64 workers x 4096 steps = 262144 transitions per PPO
+    # iteration; object-token transformer (2 blocks, 1 head, width 64) with separate
+    # policy and critic; curriculum on the cubes to stack (70% current level, advance
+    # at mean success 0.6) with an adaptive N_online: the online phase ends when the
+    # curriculum advances while success at the new level is below 0.5. The paper gives
+    # no upper bound; 20 PPO iterations (as AntMaze; the authors' code reduces and
+    # clones every 10-20 iterations) is the most a phase runs.
+    net = NetworkConfig(kind="tokens")
+    if scale == "gpu":
+        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=150_000_000, eval_episodes=512, eval_every=5)
+        pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True,
+                          stores=StoreConfig(demo_capacity=16384, failure_capacity=8192),
+                          reduction=ReductionConfig(chunk=512))
+        return TrainConfig(env="stacking", algo="pair", ppo=ppo, network=net, run=run,
+                           pair=pair, curriculum=CurriculumConfig(enabled=True, n_levels=6))
+    ppo = PPOConfig(num_envs=16, unroll_length=32, num_minibatches=4, num_epochs=2,
+                    intrinsic_alpha=0.5)
+    run = RunConfig(total_env_steps=16 * 2048, eval_every=4, eval_episodes=8)
+    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True,
+                      stores=StoreConfig(demo_capacity=64, failure_capacity=16),
+                      reduction=ReductionConfig(cem=CEMConfig(population=64)),
+                      bc=BCConfig(epochs=2))
+    cur = CurriculumConfig(enabled=True, n_levels=2, window=100, min_episodes=20)
+    return TrainConfig(env="stacking", env_options=("n_cubes=2",), algo="pair", ppo=ppo,
+                       network=net, run=run, pair=pair, curriculum=cur)
+
+
+_PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking}
 
 
 def register_preset(env: str, fn) -> None:

@@ -29,6 +29,12 @@ with the episodes that ended in a batch: their levels, successes and a validity
 mask. Note for the trainer: read an ended episode's level from the state *before*
 the step, since ``AutoReset`` replaces ``info['n_to_stack']`` with the new episode's.
 This module is learning-side code; ``envs_mjx`` never imports it.
+
+In training (``pair_jax.train``), ``CurriculumConfig.enabled`` turns it on: the
+state lives in the run's state (checkpointed), every PPO iteration ends with one
+``update`` on the episodes that ended in its rollout, whose level is read from
+``info[LEVEL_KEY]`` of the state before each step, and the new probabilities become
+every env's ``task_params``.
 """
 
 from __future__ import annotations
@@ -41,10 +47,17 @@ import jax.numpy as jnp
 from flax import struct
 
 
+LEVEL_KEY = "n_to_stack"
+"""the ``state.info`` field holding an episode's level (1-based)"""
+
+
 @dataclass(frozen=True)
 class CurriculumConfig:
     """Curriculum over the number of cubes to stack (defaults: the paper's rule)."""
 
+    enabled: bool = False
+    """train with the curriculum: env resets draw their level from its probabilities
+    (the stacking preset turns it on)"""
     n_levels: int = 6
     """number of levels (the stacking env's n_cubes)"""
     variant: Literal["paper", "code"] = "paper"

@@ -14,11 +14,13 @@ from envs_mjx.base import GoalEnv
 from pair_jax.networks import Networks
 
 
-def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | None = None):
-    """First states of ``num_episodes`` episodes: fresh tasks, or all on the named ``task``."""
+def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | None = None,
+                 task_params=None):
+    """First states of ``num_episodes`` episodes: fresh tasks (drawn with ``task_params``,
+    default the env's own), or all on the named ``task``."""
     keys = jax.random.split(rng, num_episodes)
     if task is None:
-        return jax.vmap(env.reset)(keys)
+        return jax.vmap(env.reset, in_axes=(0, None))(keys, task_params)
     start, goal = env.task(task)
     return jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
 
@@ -54,16 +56,17 @@ def play(env: GoalEnv, nets: Networks, params, state, rng, steps: int, determini
 
 
 def make_evaluate(env: GoalEnv, nets: Networks, num_episodes: int, deterministic: bool = True):
-    """``evaluate(params, rng, task=None) -> {'success', 'episode_length'}``.
+    """``evaluate(params, rng, task=None, task_params=None) -> {'success', 'episode_length'}``.
 
     Runs ``num_episodes`` episodes to their end (success or time limit) without
     auto-reset; ``task`` names one of ``env.tasks`` (every episode then starts on
-    that task), ``None`` samples each episode's task afresh.
+    that task), ``None`` samples each episode's task afresh, from ``task_params``
+    (e.g. one curriculum level's one-hot probabilities) or the env's default.
     """
 
-    def evaluate(params, rng, task: str | None = None):
+    def evaluate(params, rng, task: str | None = None, task_params=None):
         k_reset, k_run = jax.random.split(rng)
-        state = start_states(env, k_reset, num_episodes, task)
+        state = start_states(env, k_reset, num_episodes, task, task_params)
         solved, length, _ = play(env, nets, params, state, k_run, env.episode_length, deterministic)
         return {"success": solved.mean(), "episode_length": length.mean()}
 

@@ -64,7 +64,8 @@ from pair_jax.episodes import (
 )
 from pair_jax.networks import Networks
 from pair_jax.rollout import env_step, episode_stats
-from pair_jax.train import Trainer, all_finite, ppo_batch, summarize
+from pair_jax.curriculum import CurriculumState
+from pair_jax.train import Trainer, all_finite, curriculum_metrics, ppo_batch, summarize
 
 PROVENANCE_NAMES = ("online", "relabeled", "reduction")
 """metric names of the provenance codes ``ONLINE``, ``RELABELED``, ``REDUCTION``"""
@@ -97,6 +98,7 @@ class PhaseState:
       iteration: PPO iterations (online collection rounds) so far (int32).
       phase: phases so far (int32).
       reduction_steps: samples spent by task reduction so far (int32).
+      curriculum: the curriculum's state (None without one).
     """
 
     params: Any
@@ -111,6 +113,7 @@ class PhaseState:
     iteration: jax.Array
     phase: jax.Array
     reduction_steps: jax.Array
+    curriculum: CurriculumState | None = None
 
 
 # ------------------------------------------------------------------ online phase
@@ -445,6 +448,7 @@ class PhaseTrainer(Trainer):
             iteration=ts.iteration,
             phase=zero,
             reduction_steps=zero,
+            curriculum=ts.curriculum,
         )
         # no weak types (brax's obs_stats has one): a state restored from a checkpoint
         # or fetched to the host then runs the same compiled program
@@ -476,10 +480,12 @@ class PhaseTrainer(Trainer):
             metrics.update({**reward_metrics, **loss_metrics})
         params = self.nets.update_obs_stats(params, tr.obs)
         metrics["finite_params"] = all_finite(params)
+        cur_state, env_state = self.advance_curriculum(ps.curriculum, env_state, tr)
         ps = ps.replace(
             params=params,
             opt_state=opt_state,
             env_state=env_state,
+            curriculum=cur_state,
             assembler=asm,
             demos=demos,
             failures=failures,
@@ -505,9 +511,7 @@ class PhaseTrainer(Trainer):
             demos=ps.demos if algo.keep_dataset else store_clear(ps.demos),
             failures=store_clear(ps.failures),
         )
-        ps, online = jax.lax.scan(lambda s, _: self.iteration(s), ps, None,
-                                  length=self.online_iterations)
-        metrics = summarize(online)
+        ps, metrics = self.online_phase(ps)
         rng, k_augment, k_bc = jax.random.split(ps.rng, 3)
         demos, aug_metrics, steps = augment(
             self.env, self.act_fn(ps.params), self.value_fn(ps.params), ps.demos, ps.failures,
@@ -534,13 +538,48 @@ class PhaseTrainer(Trainer):
         metrics.update({"phase": ps.phase, "reduction_steps": ps.reduction_steps})
         return ps, metrics
 
+    def online_phase(self, ps: PhaseState) -> tuple[PhaseState, dict]:
+        """The online phase's PPO iterations and their summarised metrics.
+
+        ``online_iterations`` of them (a ``scan``), or with ``pair.online_adaptive`` a
+        ``while_loop`` that also stops after the first iteration whose curriculum
+        update raised ``switch_offline`` (at least one iteration runs: the flag left
+        by the previous phase's last update does not count). ``online/iterations``
+        says how many ran.
+        """
+        n = self.online_iterations
+        if not (self.cfg.pair.online_adaptive and self.curriculum is not None and self.algo.phasic):
+            ps, online = jax.lax.scan(lambda s, _: self.iteration(s), ps, None, length=n)
+            return ps, {**summarize(online), "online/iterations": jnp.asarray(n, jnp.int32)}
+
+        # running sums of the metrics (flags: and-ed), as ``summarize`` reduces them
+        start = {k: jnp.full(x.shape, k.startswith("finite"), x.dtype)
+                 for k, x in jax.eval_shape(self.iteration, ps)[1].items()}
+
+        def go_on(carry):
+            ps, i, _ = carry
+            return (i == 0) | ((i < n) & ~ps.curriculum.switch_offline)
+
+        def body(carry):
+            ps, i, sums = carry
+            ps, m = self.iteration(ps)
+            sums = {k: sums[k] & m[k] if k.startswith("finite") else sums[k] + m[k] for k in m}
+            return ps, i + 1, sums
+
+        ps, count, sums = jax.lax.while_loop(go_on, body, (ps, jnp.zeros((), jnp.int32), start))
+        metrics = {k: v if k.startswith("finite") or k in ("episodes", "successes")
+                   else v / count.astype(jnp.float32) for k, v in sums.items()}
+        return ps, {**metrics, "online/iterations": count}
+
     def _train_call(self, ps: PhaseState):
         n = algorithms.phases_per_call(self.cfg)
         if n == 1:
-            return self.phase(ps)
-        ps, metrics = jax.lax.scan(lambda s, _: self.phase(s), ps, None, length=n)
-        last = {k: metrics[k][-1] for k in ("phase", "reduction_steps")}
-        return ps, {**summarize(metrics), **last}
+            ps, metrics = self.phase(ps)
+        else:
+            ps, metrics = jax.lax.scan(lambda s, _: self.phase(s), ps, None, length=n)
+            last = {k: metrics[k][-1] for k in ("phase", "reduction_steps")}
+            metrics = {**summarize(metrics), **last}
+        return ps, {**metrics, **curriculum_metrics(self.curriculum, ps.curriculum)}
 
 
 __all__ = [

@@ -8,6 +8,7 @@ from flax import struct
 
 from envs_mjx.base import State
 from envs_mjx.wrappers import AutoReset
+from pair_jax.curriculum import LEVEL_KEY
 from pair_jax.networks import Networks
 
 
@@ -17,6 +18,9 @@ class Transition:
 
     ``next_obs`` is the true next observation (before an auto-reset), ``success``
     marks termination and ``truncation`` a time-limit end; ``done`` is their max.
+    ``level`` is the episode's curriculum level (``info[curriculum.LEVEL_KEY]`` of the
+    state before the step, so an ended episode keeps its own), ``None`` for envs
+    without one.
     """
 
     obs: jax.Array
@@ -28,6 +32,7 @@ class Transition:
     done: jax.Array
     next_obs: jax.Array
     achieved_goal: jax.Array
+    level: jax.Array | None = None
 
 
 def env_step(env: AutoReset, nets: Networks, params, state: State, rng, deterministic=False):
@@ -45,6 +50,7 @@ def env_step(env: AutoReset, nets: Networks, params, state: State, rng, determin
         done=next_state.done,
         next_obs=info["final_obs"],
         achieved_goal=info["final_achieved_goal"],
+        level=state.info.get(LEVEL_KEY),
     )
     return next_state, transition
 

@@ -6,7 +6,12 @@ iteration (rollout scan -> GAE -> epochs x minibatches) is one pure function of
 ``lax.scan``, and the host only logs, evaluates and checkpoints between calls.
 A run resumed from its last checkpoint continues exactly as if it had not
 stopped: everything that evolves (parameters, optimiser, env states, RNG,
-counters) lives in ``TrainState`` and is saved whole.
+counters, the curriculum) lives in ``TrainState`` and is saved whole.
+
+With ``curriculum.enabled`` every iteration ends with one curriculum update on the
+episodes its rollout ended (``curriculum_update``), whose probabilities become the
+``task_params`` that every env's next reset draws from; a call's metrics carry the
+curriculum's state at its end (``curriculum/level``, ``curriculum/success_level_<n>``).
 """
 
 from __future__ import annotations
@@ -25,9 +30,10 @@ from flax import struct
 
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
-from pair_jax import intrinsic, ppo
+from pair_jax import curriculum, intrinsic, ppo
 from pair_jax.checkpoint import CheckpointError, Checkpointer
-from pair_jax.config import TrainConfig, batch_size
+from pair_jax.config import ConfigError, TrainConfig, batch_size, env_overrides
+from pair_jax.curriculum import CurriculumConfig, CurriculumState
 from pair_jax.evaluate import make_evaluate
 from pair_jax.networks import Networks, make_networks
 from pair_jax.rollout import Transition, episode_stats, rollout
@@ -47,6 +53,38 @@ class TrainState:
     rng: jax.Array
     env_steps: jax.Array
     iteration: jax.Array
+    curriculum: CurriculumState | None = None
+    """the curriculum's state (None without one)"""
+
+
+def with_task_params(env_state, task_params: jax.Array):
+    """Every env of the batch ``env_state`` draws its next task with ``task_params``."""
+    n = env_state.obs.shape[0]
+    tiled = jnp.broadcast_to(task_params, (n,) + jnp.shape(task_params))
+    return env_state.replace(info={**env_state.info, "task_params": tiled})
+
+
+def curriculum_update(cfg: CurriculumConfig, state: CurriculumState, env_state,
+                      tr: Transition) -> tuple[CurriculumState, Any]:
+    """One curriculum update on the episodes that ended in ``tr [T, B]``.
+
+    An ended episode's level is ``tr.level`` (read before the step, so the auto-reset's
+    new episode does not overwrite it) and its success ``tr.success`` at its last
+    step; they enter the windows in time order. Returns the new state and
+    ``env_state`` with the new level probabilities as every env's ``task_params``.
+    """
+    state, probs = curriculum.update(cfg, state, tr.level.reshape(-1), tr.success.reshape(-1),
+                                     tr.done.reshape(-1) > 0.5)
+    return state, with_task_params(env_state, probs)
+
+
+def curriculum_metrics(cfg: CurriculumConfig | None, state: CurriculumState | None) -> dict:
+    """The curriculum's scalars at the end of a call (none without a curriculum)."""
+    if cfg is None:
+        return {}
+    out = curriculum.metrics(cfg, state)
+    del out["curriculum/switch_offline"]  # a flag of one update, not of a call
+    return out
 
 
 def ppo_batch(nets: Networks, params, tr: Transition, cfg, alpha: float | None = None
@@ -102,9 +140,15 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg.validate()
-        self.env = envs_mjx.make(cfg.env)
+        try:
+            self.env = envs_mjx.make(cfg.env, **env_overrides(cfg))
+        except (TypeError, ValueError) as e:
+            raise ConfigError(f"env_options: {e}") from None
         self.auto_env = AutoReset(self.env)
-        self.nets = make_networks(cfg.network, self.env.action_size, self.env.action_bins)
+        tokenize = self._check_tokens() if cfg.network.kind == "tokens" else None
+        self.nets = make_networks(cfg.network, self.env.action_size, self.env.action_bins,
+                                  tokenize)
+        self.curriculum = self._check_curriculum() if cfg.curriculum.enabled else None
         self.optimizer = ppo.make_optimizer(cfg.ppo)
         self.steps_per_iteration = batch_size(cfg)
         self.train_call = jax.jit(self._train_call)
@@ -115,13 +159,43 @@ class Trainer:
             make_evaluate(self.env, self.nets, cfg.run.eval_episodes), static_argnames="task"
         )
 
+    def _check_tokens(self):
+        """The env's ``object_tokens``; ConfigError if it has none."""
+        obs = jax.ShapeDtypeStruct((self.env.observation_size,), jnp.float32)
+        try:
+            jax.eval_shape(self.env.object_tokens, obs)
+        except NotImplementedError as e:
+            raise ConfigError(f"network.kind: 'tokens' needs object tokens: {e}") from None
+        return self.env.object_tokens
+
+    def _check_curriculum(self) -> CurriculumConfig:
+        """``cfg.curriculum`` once the env is known to take it; ConfigError otherwise."""
+        cur = self.cfg.curriculum
+        info = jax.eval_shape(self.env.reset, jax.random.PRNGKey(0)).info
+        if curriculum.LEVEL_KEY not in info:
+            raise ConfigError(f"curriculum.enabled: env {self.cfg.env!r} has no "
+                              f"info[{curriculum.LEVEL_KEY!r}] (an episode's level)")
+        shape = getattr(jax.eval_shape(self.env.default_task_params), "shape", None)
+        if shape != (cur.n_levels,):
+            raise ConfigError(
+                f"curriculum.n_levels: {cur.n_levels} levels, but env {self.cfg.env!r} takes "
+                f"task_params of shape {shape} (stacking: one probability per cube count; "
+                f"set --curriculum.n-levels to its n_cubes)")
+        return cur
+
     # ------------------------------------------------------------ pure parts
     def init(self, rng: jax.Array) -> TrainState:
-        """A fresh run: new parameters, optimiser, and ``num_envs`` fresh tasks."""
+        """A fresh run: new parameters, optimiser, and ``num_envs`` fresh tasks (drawn
+        from the curriculum's first probabilities, if there is one)."""
         k_params, k_env, k_run = jax.random.split(rng, 3)
         params = self.nets.init(k_params, self.env.observation_size)
         opt_state = self.optimizer.init(ppo.trainable(params))
-        env_state = jax.vmap(self.auto_env.reset)(jax.random.split(k_env, self.cfg.ppo.num_envs))
+        keys = jax.random.split(k_env, self.cfg.ppo.num_envs)
+        cur_state, task_params = None, None
+        if self.curriculum is not None:
+            cur_state = curriculum.init(self.curriculum)
+            task_params = curriculum.probs(self.curriculum, cur_state)
+        env_state = jax.vmap(self.auto_env.reset, in_axes=(0, None))(keys, task_params)
         return TrainState(
             params=params,
             opt_state=opt_state,
@@ -129,7 +203,15 @@ class Trainer:
             rng=k_run,
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
+            curriculum=cur_state,
         )
+
+    def advance_curriculum(self, state, env_state, tr: Transition):
+        """``(curriculum state, env_state)`` after the episodes of ``tr`` (unchanged
+        without a curriculum)."""
+        if self.curriculum is None:
+            return state, env_state
+        return curriculum_update(self.curriculum, state, env_state, tr)
 
     def iteration(self, ts: TrainState) -> tuple[TrainState, dict]:
         """One PPO iteration: collect ``num_envs x unroll_length``, then update."""
@@ -145,6 +227,7 @@ class Trainer:
         params = self.nets.update_obs_stats(params, tr.obs)
         metrics = {**episode_stats(tr), **reward_metrics, **loss_metrics}
         metrics["finite_params"] = all_finite(params)
+        cur_state, env_state = self.advance_curriculum(ts.curriculum, env_state, tr)
         ts = ts.replace(
             params=params,
             opt_state=opt_state,
@@ -152,6 +235,7 @@ class Trainer:
             rng=rng,
             env_steps=ts.env_steps + self.steps_per_iteration,
             iteration=ts.iteration + 1,
+            curriculum=cur_state,
         )
         return ts, metrics
 
@@ -159,7 +243,7 @@ class Trainer:
         ts, metrics = jax.lax.scan(
             lambda t, _: self.iteration(t), ts, None, length=self.cfg.run.iterations_per_call
         )
-        return ts, summarize(metrics)
+        return ts, {**summarize(metrics), **curriculum_metrics(self.curriculum, ts.curriculum)}
 
     def abstract_state(self) -> Any:
         return jax.eval_shape(self.init, jax.random.PRNGKey(0))
@@ -394,6 +478,11 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             for task in sorted(trainer.env.tasks):
                 row[f"eval_success_{task}"] = float(trainer.evaluate(
                     ts.params, jax.random.fold_in(ts.rng, 2), task=task)["success"])
+            if trainer.curriculum is not None:  # the hardest level's fresh tasks
+                top = trainer.curriculum.n_levels
+                row[f"eval_success_level_{top}"] = float(trainer.evaluate(
+                    ts.params, jax.random.fold_in(ts.rng, 3),
+                    task_params=jax.nn.one_hot(top - 1, top))["success"])
         log.append(row)
         tb.append(row)
         last = row

@@ -1,0 +1,79 @@
+"""Training on stacking: PPO with the token network and the curriculum (tiny: 2 cubes, 4
+envs, 2-step episodes through env_options), and one whole PAIR phase (slow)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+from pair_jax import config, train
+
+
+def tiny_stacking(**changes) -> config.TrainConfig:
+    cfg = config.preset("stacking", "cpu")
+    base = {
+        "env_options": ("n_cubes=2", "horizon_short=2"),  # every episode ends after 2 steps
+        "ppo.num_envs": 4, "ppo.unroll_length": 4, "ppo.num_minibatches": 2,
+        "ppo.num_epochs": 1, "network.token_width": 16, "run.progress": False,
+        "run.eval_every": 0, "curriculum.window": 8, "curriculum.min_episodes": 8,
+    }
+    base.update(changes)
+    return config.replace(cfg, **base)
+
+
+@pytest.fixture(scope="module")
+def ppo_calls():
+    trainer = train.Trainer(tiny_stacking(algo="ppo"))
+    ts0 = trainer.init(jax.random.PRNGKey(0))
+    ts1, m1 = trainer.train_call(ts0)
+    ts2, m2 = trainer.train_call(ts1)
+    return trainer, jax.device_get((ts0, ts1, m1, ts2, m2))
+
+
+def test_ppo_iteration_with_tokens_on_stacking(ppo_calls):
+    trainer, (ts0, ts1, m1, _, m2) = ppo_calls
+    assert trainer.env.n_cubes == 2 and trainer.nets.tokenize is not None
+    for m in (m1, m2):
+        assert bool(m["finite_obs"]) and bool(m["finite_params"])
+        assert all(np.isfinite(v) for v in m.values())
+        assert m["episodes"] == 8  # 4 envs x 4 steps / 2-step episodes
+    assert 0.0 < m1["entropy"] <= 4 * np.log(21) + 1e-4  # 4 heads of 21 bins
+    moved = jax.tree.map(lambda a, b: np.abs(a - b).max(), ts0.params["policy"],
+                         ts1.params["policy"])
+    assert max(jax.tree.leaves(moved)) > 0
+
+
+def test_stacking_curriculum_records_every_ended_episode(ppo_calls):
+    trainer, (ts0, ts1, m1, ts2, m2) = ppo_calls
+    cur1, cur2 = ts1.curriculum, ts2.curriculum
+    assert int(cur1.per_level.count.sum()) == 8 and int(cur2.per_level.count.sum()) == 16
+    assert int(cur2.recent.count) == 8  # the window of 8
+    # the levels filed are the ended episodes' own: each env's first episode had the level
+    # drawn at init
+    first = np.asarray(ts0.env_state.info["n_to_stack"])
+    assert np.all(np.bincount(first, minlength=3)[1:] <= np.asarray(cur2.per_level.count))
+    probs = np.asarray(ts2.env_state.info["task_params"])
+    assert probs.shape == (4, 2) and np.allclose(probs.sum(-1), 1.0)
+    level = int(cur2.level)
+    assert m2["curriculum/level"] == level and probs[0, level - 1] == pytest.approx(0.7)
+
+
+@pytest.mark.slow
+def test_pair_phase_on_stacking():
+    cfg = tiny_stacking(**{
+        "algo": "pair", "pair.online_steps": 2 * 16, "pair.online_adaptive": True,
+        "pair.stores.demo_capacity": 16, "pair.stores.failure_capacity": 8,
+        "pair.reduction.cem.population": 16, "pair.bc.epochs": 1, "pair.bc.batch_size": 8,
+    })
+    trainer = train.Trainer(cfg)
+    ps, m = jax.device_get(trainer.train_call(trainer.init(jax.random.PRNGKey(0))))
+    assert bool(m["finite_obs"]) and bool(m["finite_params"])
+    n = int(m["online/iterations"])
+    assert 1 <= n <= 2 and int(ps.iteration) == n
+    assert int(ps.env_steps) == n * 16 + int(ps.reduction_steps) and int(ps.reduction_steps) > 0
+    assert int(ps.failures.valid.sum()) == min(8, int(m["episodes"] - m["successes"]))
+    assert int(m["data/failures"]) == int(ps.failures.valid.sum())
+    assert int(ps.demos.valid.sum()) > 0  # relabeled failures at least
+    assert np.isfinite(m["loss/bc"]) and np.isfinite(m["reduction/score"])
+    assert m["curriculum/level"] == int(ps.curriculum.level)
