@@ -15,6 +15,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
 
 from pair_jax.config import TrainConfig
@@ -135,10 +136,16 @@ def _pack(state: Any) -> dict[str, Any]:
 
 
 def _unpack(packed: dict[str, Any], abstract: Any) -> Any:
-    """Inverse of ``_pack``: rebuilds the tree of ``abstract``, empties as zeros."""
+    """Inverse of ``_pack``: rebuilds the tree of ``abstract``, empties as zeros.
+
+    Leaves come back as uncommitted device arrays, like the outputs of the jitted
+    ``init`` and ``train_call``: orbax's committed arrays would make the first call
+    after a resume compile the training program a second time.
+    """
     paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     leaves = [
-        packed[k] if (k := jax.tree_util.keystr(path)) in packed else jnp.zeros(x.shape, x.dtype)
+        jnp.asarray(np.asarray(packed[k])) if (k := jax.tree_util.keystr(path)) in packed
+        else jnp.zeros(x.shape, x.dtype)
         for path, x in paths
     ]
     return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -65,7 +65,14 @@ from pair_jax.episodes import (
 from pair_jax.networks import Networks
 from pair_jax.rollout import env_step, episode_stats
 from pair_jax.curriculum import CurriculumState
-from pair_jax.train import Trainer, all_finite, curriculum_metrics, ppo_batch, summarize
+from pair_jax.train import (
+    Trainer,
+    all_finite,
+    curriculum_metrics,
+    ppo_batch,
+    strong_types,
+    summarize,
+)
 
 PROVENANCE_NAMES = ("online", "relabeled", "reduction")
 """metric names of the provenance codes ``ONLINE``, ``RELABELED``, ``REDUCTION``"""
@@ -450,9 +457,7 @@ class PhaseTrainer(Trainer):
             reduction_steps=zero,
             curriculum=ts.curriculum,
         )
-        # no weak types (brax's obs_stats has one): a state restored from a checkpoint
-        # or fetched to the host then runs the same compiled program
-        return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), state)
+        return strong_types(state)
 
     def iteration(self, ps: PhaseState) -> tuple[PhaseState, dict]:
         """One online round: collect ``num_envs x unroll_length``, route episodes, then

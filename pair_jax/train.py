@@ -31,7 +31,7 @@ from flax import struct
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
 from pair_jax import curriculum, intrinsic, ppo
-from pair_jax.checkpoint import CheckpointError, Checkpointer
+from pair_jax.checkpoint import CheckpointError, Checkpointer, config_differences
 from pair_jax.config import ConfigError, TrainConfig, batch_size, env_overrides
 from pair_jax.curriculum import CurriculumConfig, CurriculumState
 from pair_jax.evaluate import make_evaluate
@@ -196,7 +196,7 @@ class Trainer:
             cur_state = curriculum.init(self.curriculum)
             task_params = curriculum.probs(self.curriculum, cur_state)
         env_state = jax.vmap(self.auto_env.reset, in_axes=(0, None))(keys, task_params)
-        return TrainState(
+        return strong_types(TrainState(
             params=params,
             opt_state=opt_state,
             env_state=env_state,
@@ -204,7 +204,7 @@ class Trainer:
             env_steps=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
             curriculum=cur_state,
-        )
+        ))
 
     def advance_curriculum(self, state, env_state, tr: Transition):
         """``(curriculum state, env_state)`` after the episodes of ``tr`` (unchanged
@@ -247,6 +247,12 @@ class Trainer:
 
     def abstract_state(self) -> Any:
         return jax.eval_shape(self.init, jax.random.PRNGKey(0))
+
+
+def strong_types(state):
+    """``state`` without weak types (brax's obs_stats has one), so that a state restored
+    from a checkpoint (which keeps none) runs the same compiled program."""
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), state)
 
 
 def summarize(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
@@ -403,6 +409,8 @@ def progress_line(row: dict[str, Any]) -> str:
     level = next((k for k in CURRICULUM_KEYS if k in row), None)
     if level is not None:
         parts.append(f"level {_fmt_level(row[level])}")
+    if "online/iterations" in row:
+        parts.append(f"online {_fmt_level(row['online/iterations'])} it")
     if "data/transitions" in row:
         counts = "/".join(f"{int(row.get('data/' + k, 0))}"
                           for k in ("online", "relabeled", "reduction"))
@@ -417,9 +425,20 @@ def progress_line(row: dict[str, Any]) -> str:
     return " | ".join(parts)
 
 
-def train(cfg: TrainConfig, out=sys.stdout) -> dict[str, Any]:
-    """Runs (or resumes) ``cfg`` to ``run.total_env_steps``; returns the last metrics."""
-    trainer = Trainer(cfg)
+def train(cfg: TrainConfig, out=sys.stdout, trainer: Trainer | None = None) -> dict[str, Any]:
+    """Runs (or resumes) ``cfg`` to ``run.total_env_steps``; returns the last metrics.
+
+    ``trainer``: an already built (and compiled) ``Trainer`` of a config that differs
+    from ``cfg`` at most in the resumable fields (``run.total_env_steps``, ...), so that
+    a driver running one run in stages compiles once.
+    """
+    if trainer is None:
+        trainer = Trainer(cfg)
+    else:
+        diffs = config_differences(trainer.cfg.to_dict(), cfg)
+        if diffs:
+            raise ValueError("train(trainer=...): the trainer was built for another config:\n"
+                             + "\n".join(diffs))
     run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
     os.makedirs(run_dir, exist_ok=True)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)

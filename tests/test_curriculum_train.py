@@ -110,8 +110,25 @@ def test_pair_resume_with_curriculum_equals_uninterrupted_run(tmp_path):
     header = (tmp_path / "b" / "lv" / "metrics.csv").read_text().splitlines()[0].split(",")
     assert {"curriculum/level", "curriculum/success_level_3", "online/iterations"} <= set(header)
     line = train.progress_line({"iteration": 1, "env_steps": 64, "steps_per_s": 1.0,
-                                "train_success": 0.5, "curriculum/level": 2.0})
-    assert "level 2" in line
+                                "train_success": 0.5, "curriculum/level": 2.0,
+                                "online/iterations": 1.0})
+    assert "level 2 | online 1 it" in line
+
+
+@pytest.mark.parametrize("algo", ["ppo", "pair"])
+def test_staged_run_reuses_one_compiled_program(tmp_path, algo):
+    """``train(cfg, trainer=...)`` resumes from the checkpoint without compiling the
+    training call again (restored arrays are like the compiled call's outputs)."""
+    cfg = level_cfg(tmp_path, easy=1, algo=algo, **{"run.total_env_steps": 5 * 64})
+    trainer = train.Trainer(cfg)
+    train.train(cfg, out=io.StringIO(), trainer=trainer)
+    log = io.StringIO()
+    ts = train.train(config.replace(cfg, **{"run.total_env_steps": 12 * 64}), out=log,
+                     trainer=trainer)["state"]
+    assert "resuming" in log.getvalue() and int(ts.env_steps) >= 12 * 64
+    assert trainer.train_call._cache_size() == 1
+    with pytest.raises(ValueError, match="ppo.learning_rate"):
+        train.train(config.replace(cfg, **{"ppo.learning_rate": 0.5}), trainer=trainer)
 
 
 # ---------------------------------------------------------- config, env options
