@@ -3,6 +3,8 @@
 Usage (on the GPU machine):
   python benchmarks/throughput.py --env push --num-envs 1024 4096 16384
   pair-jax bench --env push --num-envs 1024 4096 16384        # the same
+  python benchmarks/throughput.py --env stacking --env-option n_cubes=6 \
+      --env-option variant=arm --num-envs 4096 --unroll 64     # env config overrides
 
 ``main(argv)`` is the command (``pair-jax bench`` calls it); ``bench_point`` measures
 one point in the calling process.
@@ -11,7 +13,10 @@ Each (env, num_envs) point runs in its own process so that its peak GPU memory
 (``device.memory_stats()['peak_bytes_in_use']``) is its own. Physics-only steps
 the auto-resetting env with uniformly random actions inside one ``lax.scan``;
 end-to-end runs the full PPO iteration (rollout, GAE, epochs x minibatches) of
-``pair_jax.train.Trainer``. Prints a table and writes JSON under
+``pair_jax.train.Trainer`` (always ``--algo ppo``, with the preset's network: the
+token transformer and the curriculum update for stacking). ``--env-option KEY=VALUE``
+(repeatable) overrides the env's config as ``TrainConfig.env_options`` does; a
+curriculum's number of levels follows the env's. Prints a table and writes JSON under
 ``benchmarks/results/``.
 """
 
@@ -65,29 +70,45 @@ def _timed(fn, *args, repeats: int):
     return first, times[len(times) // 2], out
 
 
-def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
-                epochs: int, repeats: int, physics_steps: int, scale: str = "gpu",
-                hidden: tuple[int, ...] | None = None) -> dict:
-    """Measures one (env, num_envs) point in this process.
-
-    The PPO settings are the ``scale`` preset of ``env_name`` with the given batch
-    shape; ``hidden`` (if given) replaces both networks' hidden layer sizes.
-    """
+def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
+                 epochs: int, scale: str = "gpu", hidden: tuple[int, ...] | None = None,
+                 env_options: tuple[str, ...] = ()):
+    """The ``TrainConfig`` one point measures: the ``scale`` preset of ``env_name`` run
+    as PPO with the given batch shape and env options; ``hidden`` (if given) replaces
+    both MLPs' hidden layer sizes."""
     import jax
-    import jax.numpy as jnp
 
+    import envs_mjx
     from pair_jax import config
-    from pair_jax.train import Trainer
 
     cfg = config.preset(env_name, scale)
     changes = {
-        "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
+        "algo": "ppo", "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
         "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
         "run.iterations_per_call": iterations, "run.progress": False,
+        "env_options": tuple(env_options),
     }
     if hidden:
         changes.update({"network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden)})
-    cfg = config.replace(cfg, **changes).validate()
+    cfg = config.replace(cfg, **changes)
+    if cfg.curriculum.enabled:  # one level per entry of the env's task_params
+        env = envs_mjx.make(env_name, **config.env_overrides(cfg))
+        levels = jax.eval_shape(env.default_task_params).shape[0]
+        cfg = config.replace(cfg, **{"curriculum.n_levels": levels})
+    return cfg.validate()
+
+
+def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
+                epochs: int, repeats: int, physics_steps: int, scale: str = "gpu",
+                hidden: tuple[int, ...] | None = None, env_options: tuple[str, ...] = ()) -> dict:
+    """Measures one (env, num_envs) point in this process (config: ``bench_config``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from pair_jax.train import Trainer
+
+    cfg = bench_config(env_name, num_envs, unroll, iterations, minibatches, epochs, scale,
+                       hidden, env_options)
     trainer = Trainer(cfg)
     env = trainer.auto_env
     act = env.action_size
@@ -120,6 +141,8 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
         "e2e_over_physics": e2e_sps / physics_sps,
         "peak_gpu_bytes": _peak_bytes(),
         "policy_hidden": list(cfg.network.policy_hidden), "scale": scale,
+        "network": cfg.network.kind, "env_options": list(env_options),
+        "observation_size": trainer.env.observation_size,
         "substeps_per_control_step": getattr(getattr(trainer.env, "config", None), "substeps", None),
         "jnp_dtype": str(jnp.zeros(()).dtype),
     }
@@ -140,6 +163,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
                    help="preset whose PPO settings are measured (the batch shape is set above)")
     p.add_argument("--hidden", type=int, nargs="+", default=None,
                    help="hidden layer sizes of both networks (default: the preset's)")
+    p.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="env config override, repeatable (e.g. n_cubes=6, variant=arm)")
     p.add_argument("--in-process", action="store_true",
                    help="measure every point in this process (faster start; peak memory is then "
                         "the largest so far, not each point's own)")
@@ -156,18 +181,30 @@ def _point_args(args, n: int) -> list[str]:
             "--repeats", str(args.repeats), "--scale", args.scale]
     if args.hidden:
         argv += ["--hidden", *map(str, args.hidden)]
+    for option in args.env_option:
+        argv += ["--env-option", option]
     return argv
 
 
 def _bench(args, n: int) -> dict:
     return bench_point(args.env, n, args.unroll, args.iterations, args.minibatches, args.epochs,
                        args.repeats, args.physics_steps, args.scale,
-                       tuple(args.hidden) if args.hidden else None)
+                       tuple(args.hidden) if args.hidden else None, tuple(args.env_option))
 
 
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """The benchmark command; returns the exit status (1 if any point failed)."""
     args = build_parser(prog).parse_args(argv)
+    if not args.worker:  # a wrong option fails here, not in every worker
+        from pair_jax import config
+
+        try:
+            bench_config(args.env, args.num_envs[0], args.unroll, args.iterations,
+                         args.minibatches, args.epochs, args.scale,
+                         tuple(args.hidden) if args.hidden else None, tuple(args.env_option))
+        except config.ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
 
     if args.worker:
         print("RESULT " + json.dumps(_bench(args, args.num_envs[0])))
@@ -189,7 +226,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
                 continue
             rows.append(json.loads(lines[-1][len("RESULT "):]))
         r = rows[-1]
-        print(f"{args.env:>8} {n:>7} envs | physics {r['physics_steps_per_s']:>12,.0f} steps/s | "
+        label = " ".join([args.env, *args.env_option])
+        print(f"{label:>8} {n:>7} envs | physics {r['physics_steps_per_s']:>12,.0f} steps/s | "
               f"e2e PPO {r['e2e_steps_per_s']:>12,.0f} steps/s ({r['e2e_over_physics']:.0%}) | "
               f"compile {r['e2e_compile_s']:.1f}s | peak {(r['peak_gpu_bytes'] or 0) / 2**30:.2f} GiB",
               flush=True)
@@ -197,11 +235,13 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     record = {
         "benchmark": "throughput", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         "device": device.device_kind, "platform": device.platform, "versions": _versions(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "env_options": args.env_option, "rows": rows,
     }
     if args.out and rows:
         os.makedirs(args.out, exist_ok=True)
-        name = f"throughput-{args.env}-{device.device_kind.replace(' ', '_')}-{record['date'][:10]}.json"
+        options = "".join(f"-{o.replace('=', '')}" for o in args.env_option)
+        name = (f"throughput-{args.env}{options}-{device.device_kind.replace(' ', '_')}-"
+                f"{record['date'][:10]}.json")
         with open(os.path.join(args.out, name), "w") as f:
             json.dump(record, f, indent=2)
         print(f"wrote {os.path.join(args.out, name)}")

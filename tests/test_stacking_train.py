@@ -77,3 +77,19 @@ def test_pair_phase_on_stacking():
     assert int(ps.demos.valid.sum()) > 0  # relabeled failures at least
     assert np.isfinite(m["loss/bc"]) and np.isfinite(m["reduction/score"])
     assert m["curriculum/level"] == int(ps.curriculum.level)
+
+
+def test_bench_takes_env_options(capsys):
+    from pair_jax import cli
+
+    bench = cli._throughput_module()
+    cfg = bench.bench_config("stacking", 64, 8, 1, 4, 1, "gpu",
+                             env_options=("n_cubes=3", "variant=arm"))
+    assert cfg.algo == "ppo" and cfg.network.kind == "tokens"
+    assert cfg.env_options == ("n_cubes=3", "variant=arm") and cfg.curriculum.n_levels == 3
+    args = bench.build_parser().parse_args(["--env", "stacking", "--env-option", "n_cubes=3",
+                                            "--env-option", "variant=arm", "--num-envs", "8"])
+    assert bench._point_args(args, 8)[-4:] == ["--env-option", "n_cubes=3", "--env-option",
+                                               "variant=arm"]
+    assert bench.main(["--env", "stacking", "--env-option", "cubes=3"]) == 2
+    assert "has no option 'cubes'" in capsys.readouterr().err
