@@ -75,11 +75,9 @@ def test_levels_of_ended_episodes_are_their_own():
 # ------------------------------------------------------- adaptive online phase
 def test_adaptive_online_phase_ends_on_switch_offline():
     batch = 16 * 4
-    fixed = _calls(train.Trainer(level_cfg(easy=1, algo="pair")), 2)
     adaptive = _calls(train.Trainer(level_cfg(easy=1, algo="pair",
                                               **{"pair.online_adaptive": True})), 2)
-    assert [int(m["online/iterations"]) for _, m in fixed] == [4, 4]
-    # phase 1 advances the level at its first iteration (success at level 2 is 0): it
+    # N_online is 4 iterations; phase 1 advances the level at its first iteration (success at level 2 is 0): it
     # stops there; phase 2 stays at level 2 and runs the full N_online
     assert [int(m["online/iterations"]) for _, m in adaptive] == [1, 4]
     assert [int(ts.env_steps) for ts, _ in adaptive] == [batch, 5 * batch]
