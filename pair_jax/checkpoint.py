@@ -30,6 +30,7 @@ RESUMABLE_FIELDS = {
     "run.eval_every",
     "run.progress",
     "run.runs_dir",
+    "run.memory_limit_gb",
 }
 
 

@@ -101,11 +101,15 @@ def cmd_evaluate(argv: list[str]) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     tasks = [args.task] if args.task else [None, *sorted(trainer.env.tasks)]
-    for task in tasks:
-        res = jax.device_get(trainer.evaluate(ts.params, jax.random.PRNGKey(args.seed), task=task))
-        print(f"{cfg.env} {task or 'sampled tasks'}: success {float(res['success']):.3f} over "
-              f"{args.episodes} episodes (mean length {float(res['episode_length']):.1f}) "
-              f"at {meta['env_steps']:,} env steps")
+    seeds = train.seed_numbers(cfg)
+    for k, seed in enumerate(seeds):
+        params = trainer.seed_state(ts, k).params
+        of_seed = f" (seed {seed})" if len(seeds) > 1 else ""
+        for task in tasks:
+            res = jax.device_get(trainer.evaluate(params, jax.random.PRNGKey(args.seed), task=task))
+            print(f"{cfg.env}{of_seed} {task or 'sampled tasks'}: success "
+                  f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
+                  f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
     return 0
 
 

@@ -249,6 +249,9 @@ class RunConfig:
     """parent directory of runs/<name>/"""
     seed: int = 0
     """random seed (params, env tasks, sampling)"""
+    num_seeds: int = 1
+    """independent seeds seed, seed+1, ... trained together in one compiled program (a
+    leading vmap axis of the whole state); metrics get a 'seed' column"""
     total_env_steps: int = 200_000
     """stop once this many env steps (samples) are spent"""
     iterations_per_call: int = 1
@@ -264,6 +267,9 @@ class RunConfig:
     """evaluate every this many calls (and at the end); 0 disables"""
     progress: bool = True
     """print one line per call"""
+    memory_limit_gb: float = 0.0
+    """device memory (GiB) the config's memory estimate must fit in; 0 = the device's own
+    limit where JAX reports one (GPU), else no check"""
 
 
 @dataclass(frozen=True)
@@ -288,7 +294,11 @@ class TrainConfig:
     # ------------------------------------------------------------ derived values
     def run_name(self) -> str:
         """The run directory's name."""
-        return self.run.name or f"{self.env}-{self.algo}-s{self.run.seed}"
+        if self.run.name:
+            return self.run.name
+        seeds = f"{self.run.seed}" if self.run.num_seeds == 1 else \
+            f"{self.run.seed}-{self.run.seed + self.run.num_seeds - 1}"
+        return f"{self.env}-{self.algo}-s{seeds}"
 
     def validate(self) -> "TrainConfig":
         """Raises ConfigError naming the first impossible field; returns self."""
@@ -299,7 +309,7 @@ class TrainConfig:
         p, r, n = self.ppo, self.run, self.network
         _positive(self, "ppo.num_envs", "ppo.unroll_length", "ppo.num_minibatches",
                   "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
-                  "run.checkpoint_every", "run.keep_checkpoints")
+                  "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
         batch = p.num_envs * p.unroll_length
         if batch % p.num_minibatches:
             raise ConfigError(
@@ -315,7 +325,8 @@ class TrainConfig:
             if not _get(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {_get(self, name)}")
         for name in ["ppo.value_clip_eps", "ppo.value_coef", "ppo.entropy_coef",
-                     "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every"]:
+                     "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every",
+                     "run.memory_limit_gb"]:
             if _get(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
         if not n.policy_hidden or not n.value_hidden or min(n.policy_hidden + n.value_hidden) < 1:
@@ -329,6 +340,9 @@ class TrainConfig:
         if self.algo != "ppo":
             self.pair.validate("pair")
             algorithms.validate(self, ConfigError)
+        from pair_jax import memory  # noqa: PLC0415  (memory imports this module)
+
+        memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -5,7 +5,8 @@
 
 Each argument is a run directory (``runs/<name>/``) or a metrics CSV. Runs whose
 names differ only by a trailing ``-s<seed>`` are one curve: the mean over seeds
-with a min-max band. Needs matplotlib: ``pip install -e '.[plot]'``.
+with a min-max band; so are the seeds of one several-seed run (``run.num_seeds``:
+its CSV has a ``seed`` column). Needs matplotlib: ``pip install -e '.[plot]'``.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import csv
 import os
 import re
 from collections import defaultdict
+from typing import Any
 
 
 class MissingDependency(ImportError):
@@ -49,6 +51,47 @@ def load(path: str, metric: str) -> tuple[list[float], list[float]]:
     return xs, ys
 
 
+def load_seeds(path: str, metric: str) -> list[tuple[list[float], list[float]]]:
+    """``load`` per seed: one ``(env_steps, metric)`` per seed of a CSV with a ``seed``
+    column (a several-seed run), else the one curve of the file."""
+    csv_path = os.path.join(path, "metrics.csv") if os.path.isdir(path) else path
+    if not os.path.exists(csv_path):
+        return [load(path, metric)]
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "seed" not in rows[0]:
+        return [load(path, metric)]
+    by_seed: dict[str, tuple[list[float], list[float]]] = {}
+    for row in rows:
+        xs, ys = by_seed.setdefault(row["seed"], ([], []))
+        if row.get(metric) not in (None, ""):
+            xs.append(float(row["env_steps"]))
+            ys.append(float(row[metric]))
+    return [by_seed[k] for k in sorted(by_seed, key=float)]
+
+
+def curves(paths: list[str], metric: str) -> dict[str, dict[str, Any]]:
+    """One curve per group of runs (``label_of``) and its seeds: ``{label: {'x', 'mean',
+    'min', 'max', 'seeds'}}``. Seeds are interpolated onto the first seed's env steps
+    (PAIR's phases end at different sample counts), over the range they all cover."""
+    import numpy as np
+
+    groups: dict[str, list[tuple[list[float], list[float]]]] = defaultdict(list)
+    for p in paths:
+        groups[label_of(p)].extend(load_seeds(p, metric))
+    out = {}
+    for label, runs in sorted(groups.items()):
+        runs = [r for r in runs if r[0]]
+        if not runs:
+            continue
+        x = np.asarray(runs[0][0])
+        x = x[x <= min(r[0][-1] for r in runs)]
+        ys = np.asarray([np.interp(x, r[0], r[1]) for r in runs])
+        out[label] = {"x": x, "mean": ys.mean(0), "min": ys.min(0), "max": ys.max(0),
+                      "seeds": len(runs)}
+    return out
+
+
 def label_of(path: str) -> str:
     """The curve a run belongs to: its name without a trailing ``-s<seed>``."""
     name = os.path.basename(os.path.normpath(path))
@@ -64,24 +107,15 @@ def plot(paths: list[str], out: str, metric: str = "eval_success", title: str | 
     Raises ``ValueError`` when no run has the metric (the PNG would be empty).
     """
     plt = _pyplot()
-    import numpy as np
-
-    groups: dict[str, list[tuple[list[float], list[float]]]] = defaultdict(list)
-    for p in paths:
-        groups[label_of(p)].append(load(p, metric))
-    if not any(c[0] for curves in groups.values() for c in curves):
+    groups = curves(paths, metric)
+    if not groups:
         raise ValueError(f"no run in {paths} has values of {metric!r}")
     fig, ax = plt.subplots(figsize=(6, 4))
-    for label, curves in sorted(groups.items()):
-        curves = [c for c in curves if c[0]]
-        if not curves:
-            continue
-        n = min(len(c[0]) for c in curves)
-        x = np.asarray(curves[0][0][:n])
-        ys = np.asarray([c[1][:n] for c in curves])
-        ax.plot(x, ys.mean(0), label=f"{label} ({len(curves)} seed{'s' * (len(curves) > 1)})")
-        if len(curves) > 1:
-            ax.fill_between(x, ys.min(0), ys.max(0), alpha=0.25)
+    for label, c in groups.items():
+        n = c["seeds"]
+        ax.plot(c["x"], c["mean"], label=f"{label} ({n} seed{'s' * (n > 1)})")
+        if n > 1:
+            ax.fill_between(c["x"], c["min"], c["max"], alpha=0.25)
     ax.set_xlabel("env steps (samples)")
     ax.set_ylabel(metric.replace("_", " "))
     if ylim is not None:

@@ -352,7 +352,8 @@ def load_policy(path: str):
         state, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
     finally:
         ckpt.close()
-    return trainer, state.params, {**meta, "step": step, "run_dir": run_dir}
+    # a several-seed run (run.num_seeds) shows its first seed
+    return trainer, trainer.seed_state(state, 0).params, {**meta, "step": step, "run_dir": run_dir}
 
 
 def render(path: str, out: str | None = None, episodes: int = 4, task: str | None = None,

@@ -16,6 +16,7 @@ import math
 import os
 import sys
 import time
+from functools import partial
 from typing import Any
 
 import jax
@@ -107,12 +108,19 @@ class Trainer:
         self.nets = make_networks(cfg.network, self.env.action_size, self.env.action_bins)
         self.optimizer = ppo.make_optimizer(cfg.ppo)
         self.steps_per_iteration = batch_size(cfg)
+        self.num_seeds = cfg.run.num_seeds
         self.train_call = jax.jit(self._train_call)
         # jitted so that its outputs are committed device arrays like train_call's:
         # otherwise the first train_call compiles twice (uncommitted vs committed inputs)
         self.init = jax.jit(self.init)
-        self.evaluate = jax.jit(
-            make_evaluate(self.env, self.nets, cfg.run.eval_episodes), static_argnames="task"
+        evaluate = make_evaluate(self.env, self.nets, cfg.run.eval_episodes)
+        self.evaluate = jax.jit(evaluate, static_argnames="task")
+        # the run's state: one seed as is, several on a leading axis (run.num_seeds)
+        self.init_seeds = jax.jit(jax.vmap(self.init))
+        self.seeds_call = jax.jit(self._seeds_call)
+        self.evaluate_seeds = jax.jit(
+            lambda params, rng, task=None: jax.vmap(partial(evaluate, task=task))(params, rng),
+            static_argnames="task",
         )
 
     # ------------------------------------------------------------ pure parts
@@ -161,8 +169,64 @@ class Trainer:
         )
         return ts, summarize(metrics)
 
+    def _seeds_call(self, ts, total_env_steps: jax.Array):
+        """``train_call`` of every seed at once (``vmap``); a seed that has already spent
+        ``total_env_steps`` keeps its state, so each seed stops where its own run would.
+
+        Returns ``(state, metrics [S], advanced [S])``.
+        """
+        advanced = ts.env_steps < total_env_steps
+        new, metrics = jax.vmap(self._train_call)(ts)
+
+        def keep(n, o):
+            return jnp.where(advanced.reshape(advanced.shape + (1,) * (n.ndim - 1)), n, o)
+
+        return jax.tree.map(keep, new, ts), metrics, advanced
+
+    # ------------------------------------------------------- the run's state
+    def seed_keys(self) -> jax.Array:
+        """PRNG keys of the run's seeds ``run.seed + k``: one key, or ``[num_seeds]``."""
+        seed = self.cfg.run.seed
+        if self.num_seeds == 1:
+            return jax.random.PRNGKey(seed)
+        return jnp.stack([jax.random.PRNGKey(seed + k) for k in range(self.num_seeds)])
+
+    def init_run(self) -> Any:
+        """A fresh run's state: ``init`` of each seed, stacked when ``num_seeds > 1``.
+
+        Seed ``k`` of the stack is the state a one-seed run with seed ``run.seed + k``
+        starts from, and ``run_call`` moves it as that run's ``train_call`` would.
+        """
+        init = self.init if self.num_seeds == 1 else self.init_seeds
+        return init(self.seed_keys())
+
+    def run_call(self, ts, total_env_steps: int):
+        """One compiled call of the run: ``(state, metrics, advanced)`` on the host, the
+        metrics and ``advanced`` with a leading seed axis (length 1 for one seed)."""
+        if self.num_seeds == 1:
+            ts, metrics = self.train_call(ts)
+            metrics = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(metrics))
+            return ts, metrics, np.ones(1, bool)
+        ts, metrics, advanced = self.seeds_call(ts, jnp.asarray(total_env_steps, jnp.int32))
+        return ts, jax.device_get(metrics), np.asarray(advanced)
+
+    def evaluate_run(self, ts, rng_offset: int, task: str | None = None) -> np.ndarray:
+        """Success rate ``[num_seeds]`` of every seed (fresh tasks or the named ``task``),
+        each seed drawing its tasks from ``fold_in(its rng, rng_offset)``."""
+        if self.num_seeds == 1:
+            ev = self.evaluate(ts.params, jax.random.fold_in(ts.rng, rng_offset), task=task)
+            return np.asarray(ev["success"])[None]
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, rng_offset))(ts.rng)
+        return np.asarray(self.evaluate_seeds(ts.params, keys, task=task)["success"])
+
+    def seed_state(self, ts, k: int) -> Any:
+        """Seed ``k``'s state of a run's state (the state itself for one seed)."""
+        return ts if self.num_seeds == 1 else jax.tree.map(lambda x: x[k], ts)
+
     def abstract_state(self) -> Any:
-        return jax.eval_shape(self.init, jax.random.PRNGKey(0))
+        """Shapes of the run's state (what a checkpoint holds)."""
+        init = self.init if self.num_seeds == 1 else self.init_seeds
+        return jax.eval_shape(init, self.seed_keys())
 
 
 def summarize(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
@@ -184,8 +248,9 @@ def all_finite(tree) -> jax.Array:
     return jnp.stack(leaves).all()
 
 
-def check_finite(metrics: dict[str, Any], iteration: int) -> None:
-    """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved)."""
+def check_finite(metrics: dict[str, Any], iteration: int, seed: int | None = None) -> None:
+    """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
+    ``seed`` (of a several-seed run) is named in the message."""
     where = []
     if not bool(metrics["finite_obs"]):
         where.append("observations (the physics produced NaN/inf)")
@@ -195,8 +260,10 @@ def check_finite(metrics: dict[str, Any], iteration: int) -> None:
     if not bool(metrics["finite_params"]):
         where.append("parameters")
     if where:
+        of_seed = "" if seed is None else f" of seed {seed}"
         raise NonFiniteError(
-            f"NaN/inf in {' and '.join(where)} during the call ending at iteration {iteration}; "
+            f"NaN/inf in {' and '.join(where)}{of_seed} during the call ending at iteration "
+            f"{iteration}; "
             "stopping without saving: the last good checkpoint is kept."
         )
 
@@ -206,17 +273,25 @@ class MetricsLog:
     """``metrics.csv`` of a run; on resume, rows past the checkpoint are dropped.
 
     A row with a column the file lacks (an evaluation, say) rewrites the header.
+    ``resume_env_steps`` is the checkpoint's env steps, or for a several-seed run (rows
+    with a ``seed`` column) a dict from seed to that seed's env steps.
     """
 
-    def __init__(self, path: str, resume_env_steps: int | None):
+    def __init__(self, path: str, resume_env_steps: int | dict[int, int] | None):
         self.path = path
         self.fields: list[str] | None = None
         if os.path.exists(path):
             rows = self._read()
             if rows:
                 self.fields = list(rows[0].keys())
+
+            def limit(r):
+                if isinstance(resume_env_steps, dict):
+                    return resume_env_steps.get(int(float(r["seed"])), -1)
+                return resume_env_steps
+
             keep = [r for r in rows if resume_env_steps is not None
-                    and int(float(r["env_steps"])) <= resume_env_steps]
+                    and int(float(r["env_steps"])) <= limit(r)]
             self._write_all(keep)
 
     def _read(self) -> list[dict]:
@@ -348,62 +423,115 @@ def train(cfg: TrainConfig, out=sys.stdout) -> dict[str, Any]:
 def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out) -> dict:
     step = ckpt.latest_step()
     if step is None:
-        ts = trainer.init(jax.random.PRNGKey(cfg.run.seed))
+        ts = trainer.init_run()
         calls = 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
         ts, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
         calls = int(meta["calls"])
-        print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(ts.env_steps):,} env steps",
-              file=out)
+        print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(np.min(ts.env_steps)):,} "
+              "env steps", file=out)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         f.write(cfg.to_json())
-    resume_steps = int(ts.env_steps) if step is not None else None
-    log = MetricsLog(os.path.join(run_dir, "metrics.csv"), resume_steps)
-    tb = TensorBoardLog(run_dir, resume_steps, out)
+    seeds = seed_numbers(cfg)
+    resume = None if step is None else dict(zip(seeds, _per_seed(ts.env_steps), strict=True))
+    log = MetricsLog(os.path.join(run_dir, "metrics.csv"),
+                     resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
+    if len(seeds) == 1:
+        tbs = [TensorBoardLog(run_dir, None if resume is None else resume[seeds[0]], out)]
+    else:  # one TensorBoard run per seed: runs/<name>/seed_<k>/
+        tbs = []
+        for s in seeds:
+            os.makedirs(os.path.join(run_dir, f"seed_{s}"), exist_ok=True)
+            tbs.append(TensorBoardLog(os.path.join(run_dir, f"seed_{s}"),
+                                      None if resume is None else resume[s], out))
     try:
-        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tb)
+        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs)
     finally:
-        tb.close()
+        for tb in tbs:
+            tb.close()
+
+
+def seed_numbers(cfg: TrainConfig) -> list[int]:
+    """The seeds of a run: ``run.seed, run.seed + 1, ...`` (``run.num_seeds`` of them)."""
+    return [cfg.run.seed + k for k in range(cfg.run.num_seeds)]
+
+
+def _per_seed(x) -> list[int]:
+    return [int(v) for v in np.atleast_1d(np.asarray(jax.device_get(x)))]
+
+
+def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The progress line's row of a several-seed call: values averaged over the seeds,
+    steps/s summed (the program's throughput), counters as integers."""
+    out = {}
+    for key in rows[0]:
+        values = [r[key] for r in rows if key in r]
+        out[key] = sum(values) / len(values)
+    out["steps_per_s"] = sum(r["steps_per_s"] for r in rows)
+    for key in ("env_steps", "iteration", "phase"):
+        if key in out:
+            out[key] = round(out[key])
+    return out
 
 
 def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
-          calls: int, log: MetricsLog, tb: TensorBoardLog) -> dict:
+          calls: int, log: MetricsLog, tbs: list[TensorBoardLog]) -> dict:
+    seeds = seed_numbers(cfg)
+    many = len(seeds) > 1
+    total = cfg.run.total_env_steps
     last: dict[str, Any] = {}
     t_start = time.time()
-    steps_at_start = int(ts.env_steps)
-    while int(ts.env_steps) < cfg.run.total_env_steps:
+    steps_at_start = min(_per_seed(ts.env_steps))
+    while min(_per_seed(ts.env_steps)) < total:
         t0 = time.time()
-        steps_before = int(ts.env_steps)
-        ts, metrics = trainer.train_call(ts)
-        metrics = jax.device_get(metrics)
+        steps_before = _per_seed(ts.env_steps)
+        ts, metrics, advanced = trainer.run_call(ts, total)
         dt = time.time() - t0
         calls += 1
-        iteration = int(ts.iteration)
-        check_finite(metrics, iteration)
-        env_steps = int(ts.env_steps)
-        row = {"env_steps": env_steps, "iteration": iteration, "wall_s": time.time() - t_start,
-               "steps_per_s": (env_steps - steps_before) / dt,
-               "train_success": float(metrics["successes"]) / max(float(metrics["episodes"]), 1.0)}
-        row.update({k: float(v) for k, v in metrics.items()
-                    if k not in ("episodes", "successes") and not k.startswith("finite")})
-        final = env_steps >= cfg.run.total_env_steps
-        if cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final):
-            ev = trainer.evaluate(ts.params, jax.random.fold_in(ts.rng, 1))
-            row["eval_success"] = float(ev["success"])
+        env_steps, iterations = _per_seed(ts.env_steps), _per_seed(ts.iteration)
+        for k, s in enumerate(seeds):
+            if advanced[k]:
+                check_finite({key: v[k] for key, v in metrics.items()}, iterations[k],
+                             s if many else None)
+        final = min(env_steps) >= total
+        evaluate = cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final)
+        if evaluate:
+            evals = {"eval_success": trainer.evaluate_run(ts, 1)}
             for task in sorted(trainer.env.tasks):
-                row[f"eval_success_{task}"] = float(trainer.evaluate(
-                    ts.params, jax.random.fold_in(ts.rng, 2), task=task)["success"])
-        log.append(row)
-        tb.append(row)
-        last = row
+                evals[f"eval_success_{task}"] = trainer.evaluate_run(ts, 2, task=task)
+        rows = []
+        for k, s in enumerate(seeds):
+            if not advanced[k]:  # this seed had already finished: no new row
+                continue
+            m = {key: v[k] for key, v in metrics.items()}
+            row = {"env_steps": env_steps[k], "iteration": iterations[k]}
+            if many:
+                row["seed"] = s
+            row.update({
+                "wall_s": time.time() - t_start,
+                "steps_per_s": (env_steps[k] - steps_before[k]) / dt,
+                "train_success": float(m["successes"]) / max(float(m["episodes"]), 1.0),
+            })
+            row.update({key: float(v) for key, v in m.items()
+                        if key not in ("episodes", "successes") and not key.startswith("finite")})
+            if evaluate:
+                row.update({key: float(v[k]) for key, v in evals.items()})
+            log.append(row)
+            tbs[k].append({key: v for key, v in row.items() if key != "seed"})
+            rows.append(row)
+        last = rows[0] if not many else mean_row(rows)
         if cfg.run.progress:
-            done_frac = (env_steps - steps_at_start) / max(cfg.run.total_env_steps - steps_at_start, 1)
+            done_frac = (min(env_steps) - steps_at_start) / max(total - steps_at_start, 1)
             eta = (time.time() - t_start) * max(1 - done_frac, 0.0) / max(done_frac, 1e-9)
-            print(f"[{cfg.run_name()}] {progress_line(row)} | ETA {_fmt_time(eta)}", file=out,
-                  flush=True)
+            seeds_part = f"{len(rows)} seeds | " if many else ""
+            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)} | ETA {_fmt_time(eta)}",
+                  file=out, flush=True)
         if calls % cfg.run.checkpoint_every == 0 or final:
-            ckpt.save(calls, ts, cfg, {"calls": calls, "env_steps": env_steps})
+            counters = {"calls": calls, "env_steps": min(env_steps)}
+            if many:
+                counters["seed_env_steps"] = env_steps
+            ckpt.save(calls, ts, cfg, counters)
     return {"state": ts, "metrics": last, "run_dir": run_dir}
 
 
