@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs_mjx.base import GoalEnv, Snapshot, State
+from envs_mjx.base import GoalEnv, Snapshot, State, local_device
 
 _ASSET = os.path.join(os.path.dirname(__file__), "assets", "antmaze.xml")
 
@@ -204,8 +204,8 @@ class AntMaze(GoalEnv):
             raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
         # the motors' ctrlrange (the XML's [-30, 30]) follows action_scale
         self.mj_model.actuator_ctrlrange[:] = [-config.action_scale, config.action_scale]
-        self.sys = mjx.put_model(self.mj_model, impl="jax")
-        self._data0 = mjx.make_data(self.sys)
+        self.sys = mjx.put_model(self.mj_model, impl="jax", device=local_device())
+        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
         self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
         self._start_rects = jnp.asarray(free_rectangles(config.start_margin))
         self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin))

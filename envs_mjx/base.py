@@ -54,10 +54,16 @@ def bins_to_action(bins: jax.Array, num_bins: int) -> jax.Array:
     return bins.astype(jnp.float32) * (2.0 / (num_bins - 1)) - 1.0
 
 
+def local_device() -> jax.Device:
+    """This process's first device: where models and template data are put (MJX's own
+    default, ``jax.devices()[0]``, belongs to process 0 in a multi-process run)."""
+    return jax.local_devices()[0]
+
+
 def load_mjx_model(xml_path: str) -> tuple[mujoco.MjModel, mjx.Model]:
-    """Loads an MJCF file and puts it on the default device (JAX implementation)."""
+    """Loads an MJCF file and puts it on this process's device (JAX implementation)."""
     mj_model = mujoco.MjModel.from_xml_path(xml_path)
-    return mj_model, mjx.put_model(mj_model, impl="jax")
+    return mj_model, mjx.put_model(mj_model, impl="jax", device=local_device())
 
 
 class GoalEnv(Env, abc.ABC):

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from envs_mjx.base import GoalEnv, Snapshot, State, load_mjx_model
+from envs_mjx.base import GoalEnv, Snapshot, State, load_mjx_model, local_device
 
 _ASSET = os.path.join(os.path.dirname(__file__), "assets", "push.xml")
 
@@ -63,7 +63,7 @@ class Push(GoalEnv):
         self.episode_length = config.episode_length
         self.success_threshold = config.success_threshold
         self.mj_model, self.sys = load_mjx_model(_ASSET)
-        self._data0 = mjx.make_data(self.sys)
+        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
         control_dt = self.mj_model.opt.timestep * config.substeps
         # velocity command (m/s) that moves the hand hand_step metres per control step
         self._speed = config.hand_step / control_dt

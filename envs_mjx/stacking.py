@@ -117,7 +117,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from envs_mjx.base import GoalEnv, Snapshot, State
+from envs_mjx.base import GoalEnv, Snapshot, State, local_device
 
 HALF = 0.025
 """half side of a cube (m)"""
@@ -765,8 +765,8 @@ class Stacking(GoalEnv):
         self.episode_length = int(time_limit(n, config))
         self.xml = stacking_xml(config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.sys = mjx.put_model(self.mj_model, impl="jax")
-        self._data0 = mjx.make_data(self.sys)
+        self.sys = mjx.put_model(self.mj_model, impl="jax", device=local_device())
+        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
         self._arm = config.variant == "arm"
         # robot joints come first: (hand x, y, z | arm joints 1-7), finger l, finger r
         self._finger = 7 if self._arm else 3

@@ -31,6 +31,12 @@ RESUMABLE_FIELDS = {
     "run.progress",
     "run.runs_dir",
     "run.memory_limit_gb",
+    # a checkpoint written on N devices / processes resumes on M
+    "parallel.num_devices",
+    "parallel.distributed",
+    "parallel.coordinator_address",
+    "parallel.num_processes",
+    "parallel.process_id",
 }
 
 

@@ -38,6 +38,13 @@ def parse_train_args(argv: list[str]):
     pre.add_argument("--env", default="push")
     pre.add_argument("--scale", default="auto", choices=_SCALES)
     known, rest = pre.parse_known_args(argv)
+    # JAX's multi-process runtime starts before anything touches a backend (--scale auto)
+    from pair_jax import parallel
+
+    if any(a.startswith("--parallel.") for a in rest) and "--help" not in rest:
+        provisional = tyro.cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
+        parallel.initialize(provisional.parallel)
+    parallel.initialize()  # from $JAX_COORDINATOR_ADDRESS, if set
     scale = _default_scale() if known.scale == "auto" else known.scale
     try:
         default = config.preset(known.env, scale)

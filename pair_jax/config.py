@@ -273,6 +273,23 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class ParallelConfig:
+    """Data parallelism: a mesh whose 'data' axis spans devices (and processes)."""
+
+    num_devices: int = 0
+    """devices on the data axis (the first N of jax.devices()); 0 = every visible device"""
+    distributed: bool = False
+    """start JAX's multi-process runtime (jax.distributed.initialize); also on when
+    coordinator_address or $JAX_COORDINATOR_ADDRESS is set"""
+    coordinator_address: str = ""
+    """host:port of process 0; '' = $JAX_COORDINATOR_ADDRESS or JAX's cluster detection"""
+    num_processes: int = 0
+    """processes of the run; 0 = $JAX_NUM_PROCESSES or JAX's cluster detection"""
+    process_id: int = -1
+    """this process's index; -1 = $JAX_PROCESS_ID or JAX's cluster detection"""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """A whole run: env, algorithm, networks, PPO and run settings."""
 
@@ -290,6 +307,8 @@ class TrainConfig:
     """run settings"""
     pair: PAIRConfig = field(default_factory=PAIRConfig)
     """PAIR and baseline settings (unused by --algo ppo)"""
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
+    """devices and processes (data parallelism)"""
 
     # ------------------------------------------------------------ derived values
     def run_name(self) -> str:
@@ -340,8 +359,11 @@ class TrainConfig:
         if self.algo != "ppo":
             self.pair.validate("pair")
             algorithms.validate(self, ConfigError)
-        from pair_jax import memory  # noqa: PLC0415  (memory imports this module)
+        if self.parallel.num_devices < 0:
+            raise ConfigError(f"parallel.num_devices: must be >= 0, got {self.parallel.num_devices}")
+        from pair_jax import memory, parallel  # noqa: PLC0415  (they import this module)
 
+        parallel.check(self)  # the data axis divides every batch
         memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
         return self
 
@@ -378,6 +400,7 @@ _SUBCONFIGS = {
     (TrainConfig, "network"): NetworkConfig,
     (TrainConfig, "run"): RunConfig,
     (TrainConfig, "pair"): PAIRConfig,
+    (TrainConfig, "parallel"): ParallelConfig,
     (PAIRConfig, "stores"): StoreConfig,
     (PAIRConfig, "relabel"): RelabelConfig,
     (PAIRConfig, "reduction"): ReductionConfig,

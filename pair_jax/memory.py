@@ -6,7 +6,9 @@ snapshot; taken from ``jax.eval_shape``, so nothing is computed): the env states
 rollout and PPO batch ``[num_envs, unroll]``, PAIR's episodes in progress, dataset and
 failure buffer ``[capacity, episode_length]``, the CEM population of task reduction,
 parameters with gradients and Adam moments, all times ``run.num_seeds``.
-``check(cfg)`` (called by ``TrainConfig.validate``) compares the sum with the device's
+With several devices the batch-sized parts are split over the data axis
+(``pair_jax.parallel``). ``check(cfg)`` (called by ``TrainConfig.validate``) compares the
+per-device sum with the device's
 memory (``memory_stats()['bytes_limit']``, or ``run.memory_limit_gb``) and raises
 ``ConfigError`` naming the fields of the largest parts when it does not fit. It is an
 estimate of the main buffers, not of every temporary, so a config that passes can
@@ -64,8 +66,14 @@ def network_sizes(cfg: TrainConfig, sizes: dict[str, int]) -> tuple[int, int, in
     return count(params), count(params["policy"]), math.prod(shape) * jnp.dtype(dtype).itemsize
 
 
-def estimate(cfg: TrainConfig) -> dict[str, int]:
-    """Bytes of the run's large buffers, keyed by the config fields that size them.
+REPLICATED = ("network.policy_hidden / value_hidden (parameters, gradients, Adam)",
+              "run.eval_episodes (evaluation envs)")
+"""parts that every device holds whole; the others are split on the data axis"""
+
+
+def estimate(cfg: TrainConfig, num_devices: int = 1) -> dict[str, int]:
+    """Bytes per device of the run's large buffers, keyed by the config fields that
+    size them, on a data axis of ``num_devices`` (``pair_jax.parallel``).
 
     Every part is multiplied by ``run.num_seeds``.
     """
@@ -115,14 +123,15 @@ def estimate(cfg: TrainConfig) -> dict[str, int]:
                 2 * s["state_bytes"] + episode)
     parts["network.policy_hidden / value_hidden (parameters, gradients, Adam)"] = opt
     parts["run.eval_episodes (evaluation envs)"] = 2 * cfg.run.eval_episodes * s["state_bytes"]
-    return {k: v * cfg.run.num_seeds for k, v in parts.items()}
+    return {k: v * cfg.run.num_seeds // (1 if k in REPLICATED else num_devices)
+            for k, v in parts.items()}
 
 
-def device_memory_limit() -> tuple[int, str] | None:
-    """``(bytes, device kind)`` that JAX's allocator may use on the first device, or
-    None where the backend does not say (the CPU)."""
+def device_memory_limit(device=None) -> tuple[int, str] | None:
+    """``(bytes, device kind)`` that JAX's allocator may use on ``device`` (default: the
+    first), or None where the backend does not say (the CPU)."""
     try:
-        device = jax.devices()[0]
+        device = device or jax.devices()[0]
         stats = device.memory_stats()
     except Exception:  # noqa: BLE001  (a backend without memory statistics)
         return None
@@ -138,20 +147,25 @@ def _gib(n: float) -> str:
 def check(cfg: TrainConfig) -> None:
     """Raises ConfigError when ``estimate(cfg)`` exceeds the memory limit (see the module
     docstring); does nothing where no limit is known."""
+    from pair_jax import parallel
+
+    devices = parallel.devices(cfg)
     if cfg.run.memory_limit_gb > 0:
         limit, where = int(cfg.run.memory_limit_gb * GiB), "run.memory_limit_gb"
     else:
-        found = device_memory_limit()
+        found = device_memory_limit(devices[0])
         if found is None:
             return
         limit, where = found[0], f"the memory of the device ({found[1]})"
-    parts = estimate(cfg)
+    parts = estimate(cfg, len(devices))
     total = sum(parts.values())
     if total <= limit:
         return
     largest = sorted(parts.items(), key=lambda kv: -kv[1])[:3]
     listed = "; ".join(f"{name}: {_gib(b)}" for name, b in largest)
     seeds = f" for run.num_seeds = {cfg.run.num_seeds} seeds" if cfg.run.num_seeds > 1 else ""
+    if len(devices) > 1:
+        seeds += f" per device of {len(devices)}"
     raise ConfigError(
         f"memory: the config needs about {_gib(total)}{seeds}, more than {where} "
         f"({_gib(limit)}); the largest parts: {listed}. Lower those fields (or "

@@ -38,7 +38,7 @@ import optax
 from flax import struct
 
 from envs_mjx.base import GoalEnv
-from pair_jax import algorithms, bc, ppo, reduction, relabel
+from pair_jax import algorithms, bc, parallel, ppo, reduction, relabel
 from pair_jax.algorithms import Algorithm
 from pair_jax.config import (
     BCConfig,
@@ -240,6 +240,8 @@ def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: Ep
 
     def run(args):
         start, goal, valid, key = args
+        # the chunk's tasks (and so their CEM populations) on the devices' data axis
+        start, goal, valid = parallel.constrain((start, goal, valid))
         res, _, scores = reduction.reduce_tasks(env, act_fn, value_fn, start, goal, key, cfg,
                                                 valid)
         return res, jnp.where(valid, scores, 0.0)
@@ -404,6 +406,9 @@ class PhaseTrainer(Trainer):
     ``abstract_state``); the state is a ``PhaseState``.
     """
 
+    sharded_fields = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
+                      "failures.valid")
+
     def __init__(self, cfg: TrainConfig):
         super().__init__(cfg)
         self.algo = algorithms.resolve(cfg)
@@ -459,6 +464,7 @@ class PhaseTrainer(Trainer):
             self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler, ps.demos,
             ps.failures, k_roll, cfg.unroll_length,
         )
+        tr = parallel.constrain(tr, axis=1)  # [T, B]: the envs' axis on the devices
         params, opt_state = ps.params, ps.opt_state
         metrics = episode_stats(tr)
         if algo.online_rl:

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
+from pair_jax import parallel
 from pair_jax.config import PPOConfig
 from pair_jax.networks import Networks
 
@@ -143,6 +144,9 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((cfg.num_minibatches, mb) + x.shape[1:]), batch
         )
+        # each minibatch split over the devices (pair_jax.parallel); the loss means, and
+        # so the gradients, are over the whole minibatch
+        shuffled = parallel.constrain(shuffled, axis=1)
         return jax.lax.scan(sgd_step, carry, shuffled)
 
     (params, opt_state), metrics = jax.lax.scan(

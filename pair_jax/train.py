@@ -12,6 +12,7 @@ counters) lives in ``TrainState`` and is saved whole.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import sys
@@ -26,7 +27,7 @@ from flax import struct
 
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
-from pair_jax import intrinsic, ppo
+from pair_jax import intrinsic, parallel, ppo
 from pair_jax.checkpoint import CheckpointError, Checkpointer
 from pair_jax.config import TrainConfig, batch_size
 from pair_jax.evaluate import make_evaluate
@@ -109,21 +110,39 @@ class Trainer:
         self.optimizer = ppo.make_optimizer(cfg.ppo)
         self.steps_per_iteration = batch_size(cfg)
         self.num_seeds = cfg.run.num_seeds
-        self.train_call = jax.jit(self._train_call)
+        # the data axis (pair_jax.parallel): batch fields of the state split over the
+        # devices, the rest replicated; the jits are built on first use, when a
+        # subclass's init (whose shapes the shardings follow) is complete
+        self.mesh = parallel.make_mesh(cfg)
+        self._abstract: Any = None
+        rep = parallel.replicated(self.mesh)
+
+        def state_in_out(seeds: bool, extra_in=(), extra_out=()):
+            ss = self.state_sharding(seeds)
+            return {"in_shardings": (ss, *extra_in), "out_shardings": (ss, rep, *extra_out)}
+
         # jitted so that its outputs are committed device arrays like train_call's:
         # otherwise the first train_call compiles twice (uncommitted vs committed inputs)
-        self.init = jax.jit(self.init)
+        self.init = parallel.MeshJit(self.mesh, self.init,
+                                     lambda: {"out_shardings": self.state_sharding()})
+        self.train_call = parallel.MeshJit(self.mesh, self._train_call,
+                                           lambda: state_in_out(False))
+        # the run's state: one seed as is, several on a leading axis (run.num_seeds)
+        self.init_seeds = parallel.MeshJit(self.mesh, jax.vmap(self.init.__wrapped__),
+                                           lambda: {"out_shardings": self.state_sharding(True)})
+        self.seeds_call = parallel.MeshJit(self.mesh, self._seeds_call,
+                                           lambda: state_in_out(True, (rep,), (rep,)))
         evaluate = make_evaluate(self.env, self.nets, cfg.run.eval_episodes)
         self.evaluate = jax.jit(evaluate, static_argnames="task")
-        # the run's state: one seed as is, several on a leading axis (run.num_seeds)
-        self.init_seeds = jax.jit(jax.vmap(self.init))
-        self.seeds_call = jax.jit(self._seeds_call)
         self.evaluate_seeds = jax.jit(
             lambda params, rng, task=None: jax.vmap(partial(evaluate, task=task))(params, rng),
             static_argnames="task",
         )
 
     # ------------------------------------------------------------ pure parts
+    sharded_fields: tuple[str, ...] = ("env_state",)
+    """fields of the state split on the data axis (their leading axis is a batch)"""
+
     def init(self, rng: jax.Array) -> TrainState:
         """A fresh run: new parameters, optimiser, and ``num_envs`` fresh tasks."""
         k_params, k_env, k_run = jax.random.split(rng, 3)
@@ -146,6 +165,7 @@ class Trainer:
         env_state, tr = rollout(
             self.auto_env, self.nets, ts.params, ts.env_state, k_roll, cfg.unroll_length
         )
+        tr = parallel.constrain(tr, axis=1)  # [T, B]: the envs' axis on the devices
         batch, reward_metrics = ppo_batch(self.nets, ts.params, tr, cfg)
         params, opt_state, loss_metrics = ppo.update(
             ts.params, ts.opt_state, batch, k_update, self.nets, self.optimizer, cfg
@@ -223,10 +243,24 @@ class Trainer:
         """Seed ``k``'s state of a run's state (the state itself for one seed)."""
         return ts if self.num_seeds == 1 else jax.tree.map(lambda x: x[k], ts)
 
+    def state_sharding(self, seeds: bool = False) -> Any:
+        """Shardings of the state (``seeds``: of the several-seed state) on ``self.mesh``."""
+        if self._abstract is None:
+            self._abstract = jax.eval_shape(self.init.__wrapped__, jax.random.PRNGKey(0))
+        abstract = self._abstract
+        if seeds:
+            abstract = jax.tree.map(
+                lambda a: jax.ShapeDtypeStruct((self.num_seeds, *a.shape), a.dtype), abstract)
+        return parallel.state_shardings(self.mesh, abstract, self.sharded_fields,
+                                        axis=1 if seeds else 0)
+
     def abstract_state(self) -> Any:
-        """Shapes of the run's state (what a checkpoint holds)."""
-        init = self.init if self.num_seeds == 1 else self.init_seeds
-        return jax.eval_shape(init, self.seed_keys())
+        """Shapes and shardings of the run's state (what a checkpoint holds, restored
+        onto this run's devices whatever devices wrote it)."""
+        seeds = self.num_seeds > 1
+        init = self.init_seeds if seeds else self.init
+        abstract = jax.eval_shape(init.__wrapped__, self.seed_keys())
+        return parallel.with_shardings(abstract, self.state_sharding(seeds))
 
 
 def summarize(metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
@@ -420,7 +454,20 @@ def train(cfg: TrainConfig, out=sys.stdout) -> dict[str, Any]:
         ckpt.close()
 
 
+class NullLog:
+    """What a process other than the first logs: nothing (``parallel.is_main_process``)."""
+
+    def append(self, row: dict[str, Any]) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out) -> dict:
+    main = parallel.is_main_process()  # several processes: the first one logs
+    if not main:
+        out = io.StringIO()
     step = ckpt.latest_step()
     if step is None:
         ts = trainer.init_run()
@@ -431,12 +478,25 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         calls = int(meta["calls"])
         print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(np.min(ts.env_steps)):,} "
               "env steps", file=out)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        f.write(cfg.to_json())
+    if main:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            f.write(cfg.to_json())
     seeds = seed_numbers(cfg)
     resume = None if step is None else dict(zip(seeds, _per_seed(ts.env_steps), strict=True))
-    log = MetricsLog(os.path.join(run_dir, "metrics.csv"),
-                     resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
+    if not main:
+        log, tbs = NullLog(), [NullLog() for _ in seeds]
+    else:
+        log = MetricsLog(os.path.join(run_dir, "metrics.csv"),
+                         resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
+        tbs = _tensorboard_logs(run_dir, seeds, resume, out)
+    try:
+        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs)
+    finally:
+        for tb in tbs:
+            tb.close()
+
+
+def _tensorboard_logs(run_dir: str, seeds: list[int], resume: dict | None, out) -> list:
     if len(seeds) == 1:
         tbs = [TensorBoardLog(run_dir, None if resume is None else resume[seeds[0]], out)]
     else:  # one TensorBoard run per seed: runs/<name>/seed_<k>/
@@ -445,11 +505,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
             os.makedirs(os.path.join(run_dir, f"seed_{s}"), exist_ok=True)
             tbs.append(TensorBoardLog(os.path.join(run_dir, f"seed_{s}"),
                                       None if resume is None else resume[s], out))
-    try:
-        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs)
-    finally:
-        for tb in tbs:
-            tb.close()
+    return tbs
 
 
 def seed_numbers(cfg: TrainConfig) -> list[int]:

@@ -25,7 +25,8 @@ def _bytes(tree):
 
 
 def fake_device(monkeypatch, gib: float):
-    monkeypatch.setattr(memory, "device_memory_limit", lambda: (int(gib * memory.GiB), "Fake GPU"))
+    monkeypatch.setattr(memory, "device_memory_limit",
+                        lambda device=None: (int(gib * memory.GiB), "Fake GPU"))
 
 
 def tiny_pair(**changes):

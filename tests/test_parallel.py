@@ -1,0 +1,101 @@
+"""``pair_jax.parallel`` on one device: which state fields are split on the data axis,
+``constrain`` outside a program, the multi-process settings from the environment; and
+``tests/test_multidevice.py`` run in a subprocess on 4 CPU host devices."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import pytest
+from jax.sharding import PartitionSpec as P
+
+import envs_mjx
+from pair_jax import config, parallel, train
+from tests.probe_env import LineReach
+
+envs_mjx.registry.setdefault("line_reach", LineReach)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def tiny_pair(**changes):
+    base = config.TrainConfig(
+        env="line_reach", algo="pair",
+        ppo=config.PPOConfig(num_envs=8, unroll_length=16, num_minibatches=2),
+        network=config.NetworkConfig(policy_hidden=(16,), value_hidden=(16,)),
+        pair=config.PAIRConfig(online_steps=256,
+                               stores=config.StoreConfig(demo_capacity=48, failure_capacity=16),
+                               reduction=config.ReductionConfig(
+                                   cem=config.CEMConfig(population=32), chunk=8)))
+    return config.replace(base, **changes)
+
+
+def _specs(tree):
+    return {jax.tree_util.keystr(p): s.spec
+            for p, s in jax.tree_util.tree_leaves_with_path(tree)}
+
+
+def test_batch_fields_are_split_the_rest_replicated():
+    for seeds, axis in ((1, 0), (3, 1)):
+        trainer = train.Trainer(tiny_pair(**{"run.num_seeds": seeds}))
+        abstract = trainer.abstract_state()
+        specs = _specs(trainer.state_sharding(seeds > 1))
+        split = P(*([None] * axis), "data")
+        for key, spec in specs.items():
+            batched = key.startswith((".env_state", ".assembler", ".demos.data", ".demos.valid",
+                                      ".failures.data", ".failures.valid"))
+            assert spec == (split if batched else P()), key
+        assert specs[".env_state.obs"] == split and specs[".params['obs_stats'].mean"] == P()
+        assert specs[".demos.next_index"] == P() and specs[".rng"] == P()
+        # the restore target carries the shardings
+        assert abstract.env_state.obs.sharding.spec == split
+        assert abstract.env_state.obs.shape[: axis + 1] == (seeds, 8)[-(axis + 1):]
+    ppo = train.Trainer(tiny_pair(algo="ppo"))
+    assert {k for k, s in _specs(ppo.state_sharding()).items() if s != P()} == {
+        k for k in _specs(ppo.state_sharding()) if k.startswith(".env_state")}
+
+
+def test_constrain_outside_a_program_is_the_identity():
+    x = {"a": jnp.ones((4, 3)), "b": jnp.ones(())}
+    assert parallel.constrain(x) is x
+    mesh = parallel.make_mesh(tiny_pair())
+    with parallel.using(mesh):
+        assert parallel.active_mesh() is mesh
+        y = jax.jit(lambda t: parallel.constrain(t, axis=1))(x)
+    assert parallel.active_mesh() is None
+    assert y["a"].shape == (4, 3) and float(y["b"]) == 1.0
+
+
+def test_distributed_settings_from_config_and_environment(monkeypatch):
+    for name in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(name, raising=False)
+    assert parallel.distributed_settings(config.ParallelConfig()) is None
+    assert parallel.distributed_settings(config.ParallelConfig(distributed=True)) == {
+        "coordinator_address": None, "num_processes": None, "process_id": None}
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "10.0.0.1:1234")
+    monkeypatch.setenv("JAX_NUM_PROCESSES", "2")
+    monkeypatch.setenv("JAX_PROCESS_ID", "1")
+    assert parallel.distributed_settings(None) == {
+        "coordinator_address": "10.0.0.1:1234", "num_processes": 2, "process_id": 1}
+    p = config.ParallelConfig(coordinator_address="h:9", num_processes=4, process_id=0)
+    assert parallel.distributed_settings(p) == {
+        "coordinator_address": "h:9", "num_processes": 4, "process_id": 0}
+
+
+def test_more_devices_than_visible_are_refused():
+    with pytest.raises(config.ConfigError, match=r"parallel.num_devices: 64 devices asked for"):
+        tiny_pair(**{"parallel.num_devices": 64}).validate()
+
+
+def test_four_host_devices():
+    """``tests/test_multidevice.py`` on 4 CPU devices (a fresh process: XLA_FLAGS must
+    be set before JAX starts)."""
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+           "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
+         os.path.join("tests", "test_multidevice.py")],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800, check=False)
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    assert "skipped" not in proc.stdout.splitlines()[-1], proc.stdout[-1000:]
