@@ -31,6 +31,13 @@ RESUMABLE_FIELDS = {
     "run.eval_every",
     "run.progress",
     "run.runs_dir",
+    "run.memory_limit_gb",
+    # a checkpoint written on N devices / processes resumes on M
+    "parallel.num_devices",
+    "parallel.distributed",
+    "parallel.coordinator_address",
+    "parallel.num_processes",
+    "parallel.process_id",
 }
 
 
@@ -138,14 +145,25 @@ def _pack(state: Any) -> dict[str, Any]:
 def _unpack(packed: dict[str, Any], abstract: Any) -> Any:
     """Inverse of ``_pack``: rebuilds the tree of ``abstract``, empties as zeros.
 
-    Leaves come back as uncommitted device arrays, like the outputs of the jitted
-    ``init`` and ``train_call``: orbax's committed arrays would make the first call
-    after a resume compile the training program a second time.
+    Leaves are placed exactly like the outputs of the run's jitted ``init`` and
+    ``train_call``: with the abstract leaf's sharding where it has one (the trainers'
+    mesh), else as uncommitted device arrays. Arrays placed otherwise (orbax's own
+    placement) would make the first call after a resume compile the training program
+    a second time.
     """
     paths, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+
+    def place(x, value):
+        sharding = getattr(x, "sharding", None)
+        if sharding is None:
+            return jnp.asarray(np.asarray(value))
+        if isinstance(value, jax.Array) and value.sharding == sharding:
+            return value  # already there (and maybe spanning processes: no host copy)
+        return jax.device_put(value, sharding)
+
     leaves = [
-        jnp.asarray(np.asarray(packed[k])) if (k := jax.tree_util.keystr(path)) in packed
-        else jnp.zeros(x.shape, x.dtype)
+        place(x, packed[k] if (k := jax.tree_util.keystr(path)) in packed
+              else np.zeros(x.shape, x.dtype))
         for path, x in paths
     ]
     return jax.tree_util.tree_unflatten(treedef, leaves)

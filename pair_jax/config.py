@@ -290,6 +290,9 @@ class RunConfig:
     """parent directory of runs/<name>/"""
     seed: int = 0
     """random seed (params, env tasks, sampling)"""
+    num_seeds: int = 1
+    """independent seeds seed, seed+1, ... trained together in one compiled program (a
+    leading vmap axis of the whole state); metrics get a 'seed' column"""
     total_env_steps: int = 200_000
     """stop once this many env steps (samples) are spent"""
     iterations_per_call: int = 1
@@ -305,6 +308,26 @@ class RunConfig:
     """evaluate every this many calls (and at the end); 0 disables"""
     progress: bool = True
     """print one line per call"""
+    memory_limit_gb: float = 0.0
+    """device memory (GiB) the config's memory estimate must fit in; 0 = the device's own
+    limit where JAX reports one (GPU), else no check"""
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """Data parallelism: a mesh whose 'data' axis spans devices (and processes)."""
+
+    num_devices: int = 0
+    """devices on the data axis (the first N of jax.devices()); 0 = every visible device"""
+    distributed: bool = False
+    """start JAX's multi-process runtime (jax.distributed.initialize); also on when
+    coordinator_address or $JAX_COORDINATOR_ADDRESS is set"""
+    coordinator_address: str = ""
+    """host:port of process 0; '' = $JAX_COORDINATOR_ADDRESS or JAX's cluster detection"""
+    num_processes: int = 0
+    """processes of the run; 0 = $JAX_NUM_PROCESSES or JAX's cluster detection"""
+    process_id: int = -1
+    """this process's index; -1 = $JAX_PROCESS_ID or JAX's cluster detection"""
 
 
 @dataclass(frozen=True)
@@ -330,11 +353,17 @@ class TrainConfig:
     """PAIR and baseline settings (unused by --algo ppo)"""
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     """curriculum over task levels (stacking: cubes to stack); resets follow its probabilities"""
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
+    """devices and processes (data parallelism)"""
 
     # ------------------------------------------------------------ derived values
     def run_name(self) -> str:
         """The run directory's name."""
-        return self.run.name or f"{self.env}-{self.algo}-s{self.run.seed}"
+        if self.run.name:
+            return self.run.name
+        seeds = f"{self.run.seed}" if self.run.num_seeds == 1 else \
+            f"{self.run.seed}-{self.run.seed + self.run.num_seeds - 1}"
+        return f"{self.env}-{self.algo}-s{seeds}"
 
     def validate(self) -> "TrainConfig":
         """Raises ConfigError naming the first impossible field; returns self."""
@@ -345,7 +374,7 @@ class TrainConfig:
         p, r, n = self.ppo, self.run, self.network
         _positive(self, "ppo.num_envs", "ppo.unroll_length", "ppo.num_minibatches",
                   "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
-                  "run.checkpoint_every", "run.keep_checkpoints")
+                  "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
         batch = p.num_envs * p.unroll_length
         if batch % p.num_minibatches:
             raise ConfigError(
@@ -361,7 +390,8 @@ class TrainConfig:
             if not _get(self, name) > 0:
                 raise ConfigError(f"{name}: must be > 0, got {_get(self, name)}")
         for name in ["ppo.value_clip_eps", "ppo.value_coef", "ppo.entropy_coef",
-                     "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every"]:
+                     "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every",
+                     "run.memory_limit_gb"]:
             if _get(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
         n.validate("network")
@@ -384,6 +414,12 @@ class TrainConfig:
         if self.algo != "ppo":
             self.pair.validate("pair")
             algorithms.validate(self, ConfigError)
+        if self.parallel.num_devices < 0:
+            raise ConfigError(f"parallel.num_devices: must be >= 0, got {self.parallel.num_devices}")
+        from pair_jax import memory, parallel  # noqa: PLC0415  (they import this module)
+
+        parallel.check(self)  # the data axis divides every batch
+        memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -420,6 +456,7 @@ _SUBCONFIGS = {
     (TrainConfig, "run"): RunConfig,
     (TrainConfig, "pair"): PAIRConfig,
     (TrainConfig, "curriculum"): CurriculumConfig,
+    (TrainConfig, "parallel"): ParallelConfig,
     (PAIRConfig, "stores"): StoreConfig,
     (PAIRConfig, "relabel"): RelabelConfig,
     (PAIRConfig, "reduction"): ReductionConfig,
