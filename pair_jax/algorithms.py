@@ -21,13 +21,26 @@ sil                       x   x     x                                x       x
 sir                       x   x     x        x                       x       x
 gcsl                                x                x
 gcsl_buffer                         x                x                       x
+phasic_awac               A         x                A
+phasic_dt                 x   x     x                DT
 ========================  ==  ====  =======  ======  =======  =====  ======  ====
 
-(RL: PPO updates in the online phase; rint: value-difference intrinsic reward;
-offline: an offline SL phase after each online phase; w-BC: advantage weights in
-it, else plain BC; joint: SIL's SL loss on the dataset added to PPO's with
-``pair.sl_coef``, augmenting after every PPO iteration; keep: the dataset is a ring
-buffer kept across phases instead of being rebuilt each phase.)
+(RL: PPO updates in the online phase (A: AWAC updates from a replay buffer
+instead, ``pair_jax.awac``); rint: value-difference intrinsic reward; offline: an
+offline phase after each online phase, by default advantage-weighted BC (A:
+offline AWAC updates on the dataset; DT: return-conditioned supervised learning
+of a decision transformer, ``pair_jax.dt``, whose policy also acts and is trained
+by PPO online); w-BC: advantage weights in it, else plain BC; joint: SIL's SL
+loss on the dataset added to PPO's with ``pair.sl_coef``, augmenting after every
+PPO iteration; keep: the dataset is a ring buffer kept across phases instead of
+being rebuilt each phase.)
+
+The offline phase is a pluggable step: ``Algorithm.offline`` names a function of
+``pair_jax.phase.OFFLINE_STEPS`` with one signature, ``step(trainer, state,
+dataset, rng) -> (state, metrics)``; ``Algorithm.online`` names the online learner
+(``ppo`` or ``awac``). ``pair.warm_start`` (any phasic algorithm) first fills the
+dataset with a random policy's successes and relabeled failures and runs one
+offline phase on it (paper Sec. 6.1, B.2.1).
 
 This module reads configs but does not import ``pair_jax.config`` (which imports it).
 """
@@ -61,6 +74,11 @@ class Algorithm:
     """SIL's SL loss joined to PPO's with pair.sl_coef; augment after every PPO iteration"""
     keep_dataset: bool = False
     """the dataset is kept across phases (else rebuilt from the latest phase's data)"""
+    online: str = "ppo"
+    """the online learner: 'ppo' (pair_jax.phase) or 'awac' (pair_jax.awac, replay buffer)"""
+    offline: str = "awbc"
+    """the offline step (pair_jax.phase.OFFLINE_STEPS): 'awbc' (weighted BC, pair_jax.bc),
+    'awac' (offline AWAC updates), 'dt' (decision-transformer supervised learning)"""
 
     @property
     def phasic(self) -> bool:
@@ -84,6 +102,11 @@ ALGORITHMS: dict[str, Algorithm] = {
         dataclasses.replace(_SIL, name="sir", reduction=True),
         _GCSL,
         dataclasses.replace(_GCSL, name="gcsl_buffer", keep_dataset=True),
+        # Sec. 6.1 / B.2: the offline-RL variants (Push: relabeling only, as PAIR there)
+        Algorithm("phasic_awac", online_rl=False, intrinsic=False, relabel=True,
+                  offline_bc=True, weighted_bc=False, online="awac", offline="awac"),
+        Algorithm("phasic_dt", relabel=True, offline_bc=True, weighted_bc=False,
+                  offline="dt"),
     ]
 }
 """Every algorithm by name (the choices of ``TrainConfig.algo``)."""
@@ -107,14 +130,40 @@ def intrinsic_alpha(cfg: Any) -> float:
 
 
 def _batch_size(cfg: Any) -> int:
-    """Transitions per PPO iteration (``config.batch_size``, which imports this module)."""
-    return cfg.ppo.num_envs * cfg.ppo.unroll_length
+    """Transitions per online round: PPO's batch (``config.batch_size``, which imports
+    this module), or AWAC's ``num_envs x pair.awac.unroll_length``."""
+    unroll = cfg.pair.awac.unroll_length if ALGORITHMS[cfg.algo].online == "awac" \
+        else cfg.ppo.unroll_length
+    return cfg.ppo.num_envs * unroll
+
+
+def collection_size(cfg: Any) -> int:
+    """Transitions per online round (PPO's batch, or AWAC's collection)."""
+    return _batch_size(cfg)
+
+
+def online_steps(cfg: Any) -> int:
+    """N_online: ``pair.online_steps``, or ``pair.awac.online_steps`` for AWAC online."""
+    return cfg.pair.awac.online_steps if ALGORITHMS[cfg.algo].online == "awac" \
+        else cfg.pair.online_steps
 
 
 def online_iterations(cfg: Any) -> int:
     """PPO iterations (or collection rounds) per phase: N_online / batch, or 1 for the
     non-phasic algorithms (sil, sir augment after every iteration)."""
-    return cfg.pair.online_steps // _batch_size(cfg) if resolve(cfg).phasic else 1
+    return online_steps(cfg) // _batch_size(cfg) if resolve(cfg).phasic else 1
+
+
+WARM_START_TRANSITIONS = {"awac": 15_000, "dt": 55_000}
+"""the warm-start dataset sizes of B.2.1 by offline step (env steps)"""
+
+
+def warm_start_transitions(cfg: Any) -> int:
+    """The warm-start dataset size: ``pair.warm_start.transitions``, or B.2.1's size for
+    the algorithm's offline step (15k for AWAC, 55k for DT and for the others)."""
+    n = cfg.pair.warm_start.transitions
+    return n if n is not None else WARM_START_TRANSITIONS.get(ALGORITHMS[cfg.algo].offline,
+                                                              55_000)
 
 
 def phases_per_call(cfg: Any) -> int:
@@ -126,12 +175,24 @@ def phases_per_call(cfg: Any) -> int:
 def validate(cfg: Any, error: type[Exception]) -> None:
     """Raises ``error`` naming the field when ``cfg.algo`` cannot run under ``cfg``."""
     a, p = resolve(cfg), cfg.pair
-    if a.phasic and p.online_steps % _batch_size(cfg):
+    if a.phasic and a.online == "awac" and p.awac.online_steps % _batch_size(cfg):
+        raise error(
+            f"pair.awac.online_steps: N_online = {p.awac.online_steps} is not a multiple of "
+            f"the collection num_envs x pair.awac.unroll_length = {cfg.ppo.num_envs} x "
+            f"{p.awac.unroll_length} = {_batch_size(cfg)}"
+        )
+    if a.phasic and a.online != "awac" and p.online_steps % _batch_size(cfg):
         raise error(
             f"pair.online_steps: N_online = {p.online_steps} is not a multiple of the PPO "
             f"batch num_envs x unroll_length = {cfg.ppo.num_envs} x {cfg.ppo.unroll_length} "
             f"= {_batch_size(cfg)}"
         )
+    if p.warm_start.enabled and not a.phasic:
+        raise error(f"pair.warm_start.enabled: algo {cfg.algo!r} has no offline phase to "
+                    "warm-start")
+    if a.online == "awac" and _batch_size(cfg) > p.awac.replay_capacity:
+        raise error(f"pair.awac.replay_capacity: {p.awac.replay_capacity} is smaller than one "
+                    f"collection round ({_batch_size(cfg)} transitions)")
     if cfg.algo == "sir" and not a.reduction:
         raise error(
             "pair.reduction.enabled: algo 'sir' imitates reduction data, but task reduction "

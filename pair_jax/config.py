@@ -201,6 +201,117 @@ class BCConfig:
 
 
 @dataclass(frozen=True)
+class AWACConfig:
+    """Phasic AWAC (Nair et al., 2020; paper Sec. 6.1, B.2.1): actor, twin Q critics with
+    Polyak-averaged targets; AWAC updates online (replay buffer) and offline (dataset)."""
+
+    online_steps: int = 200 * 1024
+    """N_online of phasic AWAC: samples per online phase (B.2.1: 200k); a multiple of
+    ppo.num_envs x pair.awac.unroll_length"""
+    unroll_length: int = 8
+    """env steps per env in each collection round (the batch is ppo.num_envs x this)"""
+    updates_per_iteration: int = 128
+    """AWAC gradient steps on replay minibatches after each collection round"""
+    offline_updates: int = 5000
+    """AWAC gradient steps of each offline phase, minibatches drawn uniformly from the
+    dataset"""
+    batch_size: int = 1024
+    """transitions per AWAC gradient step"""
+    replay_capacity: int = 1_000_000
+    """online transitions kept in the replay buffer (a ring)"""
+    actor_lr: float = 3e-4
+    """Adam learning rate of the actor"""
+    critic_lr: float = 3e-4
+    """Adam learning rate of the twin Q critics"""
+    max_grad_norm: float = 10.0
+    """global-norm gradient clipping (actor and critics apart)"""
+    tau: float = 0.005
+    """Polyak rate of the target critics"""
+    temperature: float = 1.0
+    """lambda of the actor's weight exp(A(s, a) / lambda)"""
+    normalize_weights: bool = True
+    """weights as a softmax over the minibatch times its size (the reference code) instead
+    of raw exp(A / lambda)"""
+    weight_clip: float | None = None
+    """upper bound on the actor's weight; None = no clip"""
+    num_action_samples: int = 16
+    """policy samples estimating E_pi Q where the joint actions are too many to enumerate
+    (continuous actions, or more than 256 joint discrete ones)"""
+
+    def validate(self, where: str = "awac") -> None:
+        _positive(self, "online_steps", "unroll_length", "updates_per_iteration",
+                  "batch_size", "replay_capacity", "num_action_samples", where=where)
+        if not isinstance(self.offline_updates, int) or self.offline_updates < 0:
+            raise ConfigError(f"{where}.offline_updates: must be an integer >= 0, "
+                              f"got {self.offline_updates!r}")
+        for name in ("actor_lr", "critic_lr", "max_grad_norm", "temperature"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ConfigError(f"{where}.tau: must be in (0, 1], got {self.tau}")
+        if self.weight_clip is not None and not self.weight_clip > 0:
+            raise ConfigError(f"{where}.weight_clip: must be > 0 or None, got {self.weight_clip}")
+
+
+@dataclass(frozen=True)
+class DTConfig:
+    """Phasic decision transformer (Chen et al., 2021; paper B.3): a GPT over (return-to-go,
+    state, action) tokens of the last ``context`` steps; its policy acts and PPO trains it
+    online, supervised learning on the dataset offline (epochs, batch, Adam of pair.bc)."""
+
+    context: int = 5
+    """steps of history the transformer conditions on (the paper: 5)"""
+    embed: int = 128
+    """token width of the transformer"""
+    layers: int = 3
+    """transformer blocks (causal self-attention + MLP, pre-LayerNorm, no dropout)"""
+    heads: int = 1
+    """attention heads"""
+    extractor_hidden: tuple[int, ...] = (300, 300)
+    """MLP feature extractor of each step's observation (the paper's Push: 300-300)"""
+    shared: bool = True
+    """one transformer (extractor and trunk) with the policy and value heads, as the paper
+    settles on; False: separate policy and value transformers"""
+    target_return: float = 1.0
+    """return-to-go an episode starts conditioned on (0/1 reward: 1 = reach the goal)"""
+
+    def validate(self, where: str = "dt") -> None:
+        _positive(self, "context", "embed", "layers", "heads", where=where)
+        if self.embed % self.heads:
+            raise ConfigError(f"{where}.heads: {self.heads} does not divide "
+                              f"{where}.embed = {self.embed}")
+        if not self.extractor_hidden or min(self.extractor_hidden) < 1:
+            raise ConfigError(f"{where}.extractor_hidden: need >= 1 layer of size >= 1")
+
+
+@dataclass(frozen=True)
+class WarmStartConfig:
+    """A warm-start dataset (paper Sec. 6.1, B.2.1): a uniformly random policy's successful
+    episodes plus its failures relabeled to reached goals; the run starts with an offline
+    phase on it, then alternates online and offline phases as usual."""
+
+    enabled: bool = False
+    """build the dataset and run one offline phase on it before the first online phase"""
+    transitions: int | None = None
+    """dataset size in env steps (whole episodes up to it); None: B.2.1's 15k for
+    phasic_awac, 55k otherwise (phasic_dt)"""
+    num_envs: int = 1024
+    """parallel envs the random policy collects with"""
+    unroll_length: int = 50
+    """env steps per env in each collection round"""
+    max_rounds: int = 1000
+    """collection rounds at most (the dataset stays smaller if they do not fill it)"""
+    count_samples: bool = False
+    """count the random policy's env steps in the sample budget (the paper prepares the
+    dataset in advance: False)"""
+
+    def validate(self, where: str = "warm_start") -> None:
+        _positive(self, "num_envs", "unroll_length", "max_rounds", where=where)
+        if self.transitions is not None:
+            _positive(self, "transitions", where=where)
+
+
+@dataclass(frozen=True)
 class PAIRConfig:
     """Phases, episode stores, relabeling, task reduction, BC and the joint SL loss
     (every algorithm but ppo; ``pair_jax.algorithms`` says which parts each uses)."""
@@ -220,7 +331,13 @@ class PAIRConfig:
     reduction: ReductionConfig = field(default_factory=ReductionConfig)
     """task reduction"""
     bc: BCConfig = field(default_factory=BCConfig)
-    """offline phase"""
+    """offline phase (advantage-weighted BC; phasic_dt's supervised learning too)"""
+    awac: AWACConfig = field(default_factory=AWACConfig)
+    """phasic AWAC (algo phasic_awac)"""
+    dt: DTConfig = field(default_factory=DTConfig)
+    """phasic decision transformer (algo phasic_dt)"""
+    warm_start: WarmStartConfig = field(default_factory=WarmStartConfig)
+    """warm-start dataset of a random policy's successes and relabeled failures"""
 
     def validate(self, where: str = "pair") -> None:
         _positive(self, "online_steps", where=where)
@@ -231,6 +348,9 @@ class PAIRConfig:
         self.relabel.validate(f"{where}.relabel")
         self.reduction.validate(f"{where}.reduction")
         self.bc.validate(f"{where}.bc")
+        self.awac.validate(f"{where}.awac")
+        self.dt.validate(f"{where}.dt")
+        self.warm_start.validate(f"{where}.warm_start")
         chunk = self.reduction.chunk
         if chunk and self.stores.failure_capacity % chunk:
             raise ConfigError(
@@ -273,9 +393,10 @@ class TrainConfig:
     env: str = "push"
     """environment name (envs_mjx.registry)"""
     algo: Literal["pair", "pair_no_rint", "pair_no_reduction", "pair_no_relabel", "ppo",
-                  "sil", "sir", "gcsl", "gcsl_buffer"] = "ppo"
+                  "sil", "sir", "gcsl", "gcsl_buffer", "phasic_awac", "phasic_dt"] = "ppo"
     """algorithm (pair_jax.algorithms): pair and its ablations; ppo; sil / sir (SL joined
-    to PPO); gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases)"""
+    to PPO); gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases);
+    phasic_awac / phasic_dt (offline-RL variants of PAIR's SL phase, Sec. 6.1)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO settings"""
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -368,6 +489,9 @@ _SUBCONFIGS = {
     (PAIRConfig, "relabel"): RelabelConfig,
     (PAIRConfig, "reduction"): ReductionConfig,
     (PAIRConfig, "bc"): BCConfig,
+    (PAIRConfig, "awac"): AWACConfig,
+    (PAIRConfig, "dt"): DTConfig,
+    (PAIRConfig, "warm_start"): WarmStartConfig,
     (ReductionConfig, "cem"): CEMConfig,
 }
 
@@ -469,6 +593,8 @@ def _antmaze(scale: str) -> TrainConfig:
         pair = PAIRConfig(online_steps=4 * 1024,
                           stores=StoreConfig(demo_capacity=64, failure_capacity=16),
                           reduction=ReductionConfig(cem=CEMConfig(population=256)))
+    # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
+    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
     return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run, pair=pair)
 
 

@@ -10,10 +10,20 @@ A phase of PAIR (Algorithm 1, Appendix B.3):
    failed tasks (CEM sub-goal search, two-segment execution from the restored first
    state) and add the results to the dataset. Reduction's env steps count toward
    ``env_steps`` and are also counted apart (``reduction_steps``).
-3. **Offline** (``offline_bc``): ``M_epoch`` epochs of advantage-weighted BC in
-   minibatches of ``m`` transitions, weight ``exp((R - V) / beta)`` with ``R - V``
-   the GAE advantage of the critic as it stood after the online phase; only the
-   policy is trained, with its own Adam state.
+3. **Offline** (``trainer.offline_step``, by default ``awbc_offline`` =
+   ``offline_bc``): ``M_epoch`` epochs of advantage-weighted BC in minibatches of
+   ``m`` transitions, weight ``exp((R - V) / beta)`` with ``R - V`` the GAE
+   advantage of the critic as it stood after the online phase; only the policy is
+   trained, with its own Adam state.
+
+The offline step is pluggable: ``OFFLINE_STEPS`` maps ``Algorithm.offline`` to a
+function ``step(trainer, state, dataset, rng) -> (state, metrics)``; phasic AWAC
+(``pair_jax.awac``) and phasic DT (``pair_jax.dt``) register theirs there and
+subclass ``PhaseTrainer`` for what else differs (AWAC's online learner, DT's
+context-conditioned policy); ``trainer_class`` picks the class. With
+``pair.warm_start`` the run's initial state already holds a random policy's
+demonstrations and the policy after one offline step on them
+(``pair_jax.warm_start``).
 
 The dataset is rebuilt every phase (only the latest phase's data) unless the
 algorithm or ``pair.keep_dataset`` keeps it. The algorithms of ``pair_jax.algorithms``
@@ -38,7 +48,7 @@ import optax
 from flax import struct
 
 from envs_mjx.base import GoalEnv
-from pair_jax import algorithms, bc, ppo, reduction, relabel
+from pair_jax import algorithms, bc, ppo, reduction, relabel, warm_start
 from pair_jax.algorithms import Algorithm
 from pair_jax.config import (
     BCConfig,
@@ -74,6 +84,8 @@ ActFn = Callable[[jax.Array, jax.Array], tuple[Any, jax.Array]]
 """``(obs [N, O], rng) -> (policy_action [N, ...], env_action [N, A])``"""
 ValueFn = Callable[[jax.Array], jax.Array]
 """``obs [..., O] -> V_s [...]``"""
+InputFn = Callable[[jax.Array], Any]
+"""flat dataset step indices ``[m]`` -> the policy's input for those steps"""
 
 _VALUE_CHUNK = 65536
 """observations per critic call when valuing a whole dataset (bounds memory)"""
@@ -347,13 +359,16 @@ def bc_step(nets: Networks, optimizer, params, opt_state, obs, action, weight, m
 
 
 def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore,
-               rng: jax.Array, cfg: BCConfig, gamma: float, lam: float, weighted: bool):
+               rng: jax.Array, cfg: BCConfig, gamma: float, lam: float, weighted: bool,
+               inputs: InputFn | None = None):
     """``cfg.epochs`` epochs of (advantage-weighted) BC over the dataset's valid steps.
 
     Each epoch visits the valid transitions in a fresh random order in minibatches of
     ``cfg.batch_size`` (the last one partial, masked); the number of minibatches
     follows the dataset's size (a ``fori_loop`` with a traced trip count), so an
-    empty or small dataset costs no empty optimiser steps.
+    empty or small dataset costs no empty optimiser steps. ``inputs`` gives the
+    policy's input of flat step indices (default: the stored observations; phasic
+    DT passes its contexts).
 
     Returns ``(params, opt_state, metrics)``, metrics averaged over all steps.
     """
@@ -374,7 +389,8 @@ def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore
             params, opt_state, sums = c
             idx = jax.lax.dynamic_slice(order, (k * m,), (m,))
             mask = k * m + jnp.arange(m) < count
-            params, opt_state, met = bc_step(nets, optimizer, params, opt_state, obs[idx],
+            x = obs[idx] if inputs is None else inputs(idx)
+            params, opt_state, met = bc_step(nets, optimizer, params, opt_state, x,
                                              action[idx], weights[idx], mask, cfg)
             return params, opt_state, jax.tree.map(jnp.add, sums, met)
 
@@ -396,6 +412,42 @@ def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore
     return params, opt_state, metrics
 
 
+def awbc_offline(trainer: "PhaseTrainer", ps: PhaseState, demos: EpisodeStore, rng: jax.Array
+                 ) -> tuple[PhaseState, dict]:
+    """The offline step of PAIR and its ablations: ``offline_bc`` on ``demos`` (weighted
+    unless the algorithm clones plainly), the policy and ``bc_opt_state`` updated."""
+    cfg = trainer.cfg
+    params, bc_opt_state, metrics = offline_bc(
+        trainer.nets, trainer.bc_optimizer, ps.params, ps.bc_opt_state, demos, rng, cfg.pair.bc,
+        cfg.ppo.gamma, cfg.ppo.gae_lambda, trainer.algo.weighted_bc,
+    )
+    return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
+
+
+OfflineStep = Callable[["PhaseTrainer", PhaseState, EpisodeStore, jax.Array],
+                       tuple[PhaseState, dict]]
+"""``step(trainer, state, dataset, rng) -> (state, metrics)``: one offline phase on the
+dataset, returning the state with whatever it trained"""
+
+OFFLINE_STEPS: dict[str, OfflineStep] = {"awbc": awbc_offline}
+"""The offline steps by ``Algorithm.offline`` (``pair_jax.awac`` and ``pair_jax.dt`` add
+'awac' and 'dt' when imported; ``trainer_class`` imports them)."""
+
+
+def trainer_class(cfg: TrainConfig) -> type:
+    """The trainer of ``cfg.algo`` (not ppo): ``PhaseTrainer`` or its AWAC / DT subclass."""
+    algo = algorithms.ALGORITHMS[cfg.algo]
+    if algo.online == "awac":
+        from pair_jax.awac import AWACTrainer  # noqa: PLC0415  (awac imports phase)
+
+        return AWACTrainer
+    if algo.offline == "dt":
+        from pair_jax.dt import DTTrainer  # noqa: PLC0415  (dt imports phase)
+
+        return DTTrainer
+    return PhaseTrainer
+
+
 # ----------------------------------------------------------------------- trainer
 class PhaseTrainer(Trainer):
     """The trainer of every algorithm but ppo: a compiled call is a whole phase.
@@ -410,6 +462,17 @@ class PhaseTrainer(Trainer):
         self.alpha = algorithms.intrinsic_alpha(cfg)
         self.online_iterations = algorithms.online_iterations(cfg)
         self.bc_optimizer = make_bc_optimizer(cfg.pair.bc)
+        if self.algo.offline not in OFFLINE_STEPS:
+            raise ConfigError(f"algo: {cfg.algo!r} runs the offline step {self.algo.offline!r}, "
+                              f"which is not registered (known: {sorted(OFFLINE_STEPS)})")
+        self._offline_step = OFFLINE_STEPS[self.algo.offline]
+        ws = cfg.pair.warm_start
+        if ws.enabled and cfg.pair.stores.demo_capacity * self.env.episode_length < \
+                algorithms.warm_start_transitions(cfg):
+            raise ConfigError(
+                f"pair.warm_start.transitions: {algorithms.warm_start_transitions(cfg)} steps "
+                f"cannot fit pair.stores.demo_capacity = {cfg.pair.stores.demo_capacity} "
+                f"episodes of at most {self.env.episode_length} steps")
         horizon = cfg.pair.reduction.horizon
         if self.algo.reduction and horizon not in (None, self.env.episode_length):
             raise ConfigError(
@@ -419,6 +482,34 @@ class PhaseTrainer(Trainer):
 
     # ------------------------------------------------------------ pure parts
     def init(self, rng: jax.Array) -> PhaseState:
+        """A fresh run (``initial_state``), warm-started if ``pair.warm_start.enabled``."""
+        state = self.initial_state(rng)
+        if self.cfg.pair.warm_start.enabled:
+            state = self.warm_start(state)
+        # no weak types (brax's obs_stats has one): a state restored from a checkpoint
+        # or fetched to the host then runs the same compiled program
+        return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), state)
+
+    def warm_start(self, ps: PhaseState) -> PhaseState:
+        """The dataset replaced by a random policy's demonstrations (``pair_jax.warm_start``),
+        then one offline step on it (the run "starts from the offline phase")."""
+        cfg = self.cfg
+        rng, k_build, k_offline = jax.random.split(ps.rng, 3)
+        demos, metrics = warm_start.build(self.env, self.auto_env, self.nets.dist,
+                                          store_clear(ps.demos), k_build, cfg.pair.warm_start,
+                                          algorithms.warm_start_transitions(cfg),
+                                          cfg.pair.relabel.strategy)
+        ps, _ = self.offline_step(ps.replace(demos=demos, rng=rng), demos, k_offline)
+        if cfg.pair.warm_start.count_samples:
+            ps = ps.replace(env_steps=ps.env_steps + metrics["warm_start/env_steps"])
+        return ps
+
+    def offline_step(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
+                     ) -> tuple[PhaseState, dict]:
+        """The algorithm's offline step (``OFFLINE_STEPS[algo.offline]``) on ``demos``."""
+        return self._offline_step(self, ps, demos, rng)
+
+    def initial_state(self, rng: jax.Array) -> PhaseState:
         """A fresh run: the PPO trainer's parameters and envs, empty stores."""
         ts = super().init(rng)
         env, caps = self.env, self.cfg.pair.stores
@@ -446,19 +537,20 @@ class PhaseTrainer(Trainer):
             phase=zero,
             reduction_steps=zero,
         )
-        # no weak types (brax's obs_stats has one): a state restored from a checkpoint
-        # or fetched to the host then runs the same compiled program
-        return jax.tree.map(lambda x: jnp.asarray(x, jnp.asarray(x).dtype), state)
+        return state
+
+    def collect(self, ps: PhaseState, rng: jax.Array):
+        """One online round's rollout (``collect``); phasic DT overrides it to give its
+        policy the episode's recent history."""
+        return collect(self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler,
+                       ps.demos, ps.failures, rng, self.cfg.ppo.unroll_length)
 
     def iteration(self, ps: PhaseState) -> tuple[PhaseState, dict]:
         """One online round: collect ``num_envs x unroll_length``, route episodes, then
         a PPO update (with the joined SL loss for sil / sir; none for gcsl)."""
         cfg, algo = self.cfg.ppo, self.algo
         rng, k_roll, k_update, k_sl = jax.random.split(ps.rng, 4)
-        env_state, asm, demos, failures, tr = collect(
-            self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler, ps.demos,
-            ps.failures, k_roll, cfg.unroll_length,
-        )
+        env_state, asm, demos, failures, tr = self.collect(ps, k_roll)
         params, opt_state = ps.params, ps.opt_state
         metrics = episode_stats(tr)
         if algo.online_rl:
@@ -514,17 +606,11 @@ class PhaseTrainer(Trainer):
             k_augment, algo, pcfg,
         )
         metrics.update(aug_metrics)
-        params, bc_opt_state = ps.params, ps.bc_opt_state
         if algo.offline_bc:
-            params, bc_opt_state, bc_metrics = offline_bc(
-                self.nets, self.bc_optimizer, params, bc_opt_state, demos, k_bc, pcfg.bc,
-                self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda, algo.weighted_bc,
-            )
-            metrics.update(bc_metrics)
-            metrics["finite_params"] = metrics["finite_params"] & all_finite(params)
+            ps, offline_metrics = self.offline_step(ps, demos, k_bc)
+            metrics.update(offline_metrics)
+            metrics["finite_params"] = metrics["finite_params"] & all_finite(ps.params)
         ps = ps.replace(
-            params=params,
-            bc_opt_state=bc_opt_state,
             demos=demos,
             rng=rng,
             env_steps=ps.env_steps + steps,
@@ -544,7 +630,8 @@ class PhaseTrainer(Trainer):
 
 
 __all__ = [
-    "JointBatch", "PhaseState", "PhaseTrainer", "SLBatch", "augment", "bc_step", "collect",
+    "OFFLINE_STEPS", "JointBatch", "PhaseState", "PhaseTrainer", "SLBatch", "augment",
+    "awbc_offline", "bc_step", "collect", "trainer_class",
     "dataset_values", "dataset_weights", "joint_loss", "make_bc_optimizer", "offline_bc",
     "reduce_failures", "sample_sl_batch", "sil_loss",
 ]

@@ -59,9 +59,11 @@ def rollout(env: AutoReset, nets: Networks, params, state: State, rng, length: i
 
 
 def episode_stats(tr: Transition) -> dict[str, jax.Array]:
-    """Sums over a rollout: finished episodes, successes, finite-observation flag."""
+    """Sums over a rollout: finished episodes, successes, finite-observation flag
+    (``next_obs`` may be a pytree, e.g. phasic DT's contexts)."""
     return {
         "episodes": tr.done.sum(),
         "successes": (tr.success * tr.done).sum(),
-        "finite_obs": jnp.isfinite(tr.next_obs).all(),
+        "finite_obs": jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tr.next_obs)
+                                 if jnp.issubdtype(x.dtype, jnp.inexact)]).all(),
     }

@@ -90,14 +90,15 @@ class Trainer:
 
     ``Trainer(cfg)`` is the PPO trainer for ``algo="ppo"``; for every other
     algorithm it returns a ``pair_jax.phase.PhaseTrainer`` (a subclass whose call is
-    a whole phase), so callers need not know which algorithm a config runs.
+    a whole phase; ``phase.trainer_class`` picks AWAC's or DT's own subclass), so
+    callers need not know which algorithm a config runs.
     """
 
     def __new__(cls, cfg: TrainConfig):
         if cls is Trainer and cfg.algo != "ppo":
-            from pair_jax.phase import PhaseTrainer  # noqa: PLC0415  (phase imports train)
+            from pair_jax.phase import trainer_class  # noqa: PLC0415  (phase imports train)
 
-            cls = PhaseTrainer
+            cls = trainer_class(cfg)
         return super().__new__(cls)
 
     def __init__(self, cfg: TrainConfig):
