@@ -1,0 +1,412 @@
+"""Phasic decision transformer (paper Sec. 6.1 and Appendix B.3, "DT baseline").
+
+A decision transformer (Chen et al., 2021) reads the last ``K`` steps of the
+episode (``K = pair.dt.context``, the paper's 5) as tokens ``(R_k, s_k, a_k)``:
+the return-to-go, the observation and the action of each step, plus a learned
+embedding of the step's time in the episode. Each observation goes through an MLP
+feature extractor (the paper's Push: 300-300) before its token projection. A GPT
+(pre-LayerNorm blocks of causal self-attention and a 4x MLP, no dropout: "we
+remove all dropout layers") runs over the ``3K`` tokens, and only the output at
+the *last* state token is read ("only the last token of the predicted action or
+value sequence is used for updating the model"): the action distribution of the
+current step and the two value heads (PAIR's ``total`` and sparse ``V_s``).
+
+How the paper's sentences are implemented (choices where it is silent):
+
+- *The DT policy is the acting policy.* "Since DT is proposed only for a single
+  offline phase, we similarly adopt PPO for RL training in the online phase" and
+  "the policy and value networks adopt the same GPT-2 architecture ... They output
+  actions and values conditioning on desired return, past states, and past
+  actions": the online phase is PAIR's PPO (intrinsic reward included) with the
+  transformer as policy and critic, acting on the context of each env's episode in
+  progress (rebuilt each step from the episode assembler, so nothing new is
+  carried); the offline phase is DT's supervised learning, the negative
+  log-likelihood of the dataset's actions given their contexts (plain BC, no
+  weights; ``pair.bc``'s epochs, batch size, Adam and entropy bonus, the same SL
+  settings as PAIR's).
+- *Shared feature extractor.* For Push the paper writes "separate policy and value
+  networks" and then "using shared or separate feature extractors ... leads to
+  similar performances. Therefore we share parameters for them": ``pair.dt.shared``
+  (default) is one transformer with both heads, ``False`` two transformers.
+- *Returns-to-go.* ``R_k = target_return - (rewards before step k)``, undiscounted
+  as in DT. With PAIR's 0/1 success reward and success ending an episode every
+  demonstration has ``R = 1`` at every step and the online policy is conditioned
+  on ``target_return = 1`` ("reach the goal"); the conditioning carries no
+  information beyond that, as the paper's datasets contain successes only.
+- Positions before an episode's first step are padding, masked out of attention;
+  the action slot of the current step is zero (the causal mask hides it anyway).
+
+Task reduction is not run with this policy (``phasic_dt`` relabels only, as PAIR
+on Push does). ``pair-jax render`` plays an MLP policy and does not support DT runs;
+``pair-jax evaluate`` does (``make_dt_evaluate``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from brax.training.acme import running_statistics
+from flax import struct
+
+from pair_jax import phase
+from pair_jax.config import ConfigError, DTConfig, TrainConfig
+from pair_jax.episodes import EpisodeStore, assembler_step, episode_start, route_finished
+from pair_jax.evaluate import start_states
+from pair_jax.networks import MLP, ActionDist
+from pair_jax.rollout import Transition
+
+
+@struct.dataclass
+class Context:
+    """The last ``K`` steps of an episode as the transformer reads them.
+
+    Leaves have any leading batch shape ``[...]``; position ``K - 1`` is the current
+    step. Attributes:
+      obs: observations ``[..., K, O]`` (raw; normalised inside the network).
+      action: actions taken at each step ``[..., K, A]`` (int bins or floats); the
+        current step's is zero.
+      rtg: returns-to-go ``[..., K]``.
+      timestep: step index within the episode ``[..., K]`` int32.
+      mask: the position holds a step of the episode ``[..., K]`` bool (padding
+        before the first step is False).
+    """
+
+    obs: jax.Array
+    action: jax.Array
+    rtg: jax.Array
+    timestep: jax.Array
+    mask: jax.Array
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """The leading batch shape (``ppo.update`` reads ``batch.obs.shape[0]``)."""
+        return self.mask.shape[:-1]
+
+    @property
+    def current_obs(self) -> jax.Array:
+        """The current step's observation ``[..., O]``."""
+        return self.obs[..., -1, :]
+
+
+def episode_context(obs_hist: jax.Array, act_hist: jax.Array, rew_hist: jax.Array,
+                    t: jax.Array, current_obs: jax.Array, context: int,
+                    target_return: float) -> Context:
+    """The context of step ``t`` of one episode (unbatched).
+
+    Args:
+      obs_hist, act_hist, rew_hist: the episode's observations ``[L, O]``, actions
+        ``[L, ...]`` and rewards ``[L]``; only steps ``< t`` are read.
+      t: steps already taken (int32 scalar), ``0 <= t <= L``.
+      current_obs: the observation at step ``t`` ``[O]``.
+      context: ``K`` (static); target_return: the return-to-go at step 0.
+    """
+    max_length = obs_hist.shape[0]
+    steps = t - context + 1 + jnp.arange(context)
+    valid = steps >= 0
+    past = valid & (steps < t)
+    idx = jnp.clip(steps, 0, max_length - 1)
+    obs = jnp.where((steps == t)[:, None], current_obs[None, :], obs_hist[idx])
+    obs = jnp.where(valid[:, None], obs, 0.0)
+    act = act_hist[idx]
+    act = jnp.where(past.reshape((context,) + (1,) * (act.ndim - 1)), act, jnp.zeros_like(act))
+    cum = jnp.cumsum(rew_hist.astype(jnp.float32))
+    before = jnp.where(steps > 0, cum[jnp.clip(steps - 1, 0, max_length - 1)], 0.0)
+    return Context(
+        obs=obs.astype(jnp.float32),
+        action=act,
+        rtg=jnp.where(valid, target_return - before, 0.0).astype(jnp.float32),
+        timestep=jnp.where(valid, steps, 0).astype(jnp.int32),
+        mask=valid,
+    )
+
+
+batch_context = jax.vmap(episode_context, in_axes=(0, 0, 0, 0, 0, None, None))
+"""``episode_context`` over a leading batch axis of the first five arguments."""
+
+
+def dataset_contexts(demos: EpisodeStore, idx: jax.Array, cfg: DTConfig) -> Context:
+    """The contexts of flat dataset step indices ``idx [m]`` (``episode * L + t``)."""
+    d = demos.data
+    length = d.max_length
+    episode, t = idx // length, idx % length
+    return batch_context(d.obs[episode], d.action[episode], d.reward[episode], t,
+                         d.obs[episode, t], cfg.context, cfg.target_return)
+
+
+# ------------------------------------------------------------------- networks
+class Block(nn.Module):
+    """Pre-LayerNorm transformer block: causal self-attention, then a 4x GELU MLP."""
+
+    embed: int
+    heads: int
+
+    @nn.compact
+    def __call__(self, x, mask):
+        h = nn.LayerNorm()(x)
+        x = x + nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=self.embed,
+                                                out_features=self.embed)(h, mask=mask)
+        h = nn.LayerNorm()(x)
+        h = nn.Dense(self.embed)(nn.gelu(nn.Dense(4 * self.embed)(h)))
+        return x + h
+
+
+class DecisionTransformer(nn.Module):
+    """GPT over ``(R, s, a)`` tokens; outputs at the last state token.
+
+    Returns ``(policy_out, values)``: the action distribution's raw parameters
+    (categorical logits ``[N, A, bins]`` or Gaussian ``(mean, log_std)``), or None
+    without a policy head; values ``[N, 2]`` (total, sparse), or None without a
+    value head. Inputs are ``[N, K, ...]`` (observations already normalised).
+    """
+
+    cfg: DTConfig
+    activation: str
+    action_size: int
+    bins: int | None
+    max_timestep: int
+    policy_head: bool = True
+    value_head: bool = True
+    init_log_std: float = -0.5
+
+    @nn.compact
+    def __call__(self, obs, action, rtg, timestep, mask):
+        c = self.cfg
+        n, k = mask.shape
+        if self.bins is None:
+            act_in = action.astype(jnp.float32)
+        else:
+            act_in = jax.nn.one_hot(action, self.bins).reshape(n, k, -1)
+        state_tok = MLP(c.extractor_hidden, c.embed, self.activation)(obs)
+        action_tok = nn.Dense(c.embed)(act_in)
+        return_tok = nn.Dense(c.embed)(rtg[..., None])
+        time = nn.Embed(self.max_timestep, c.embed)(timestep)
+        tokens = jnp.stack([return_tok, state_tok, action_tok], axis=2) + time[:, :, None]
+        x = nn.LayerNorm()(tokens.reshape(n, 3 * k, c.embed))
+        key_valid = jnp.repeat(mask, 3, axis=1)  # [N, 3K]
+        causal = jnp.tril(jnp.ones((3 * k, 3 * k), bool))
+        attn_mask = (causal[None] & key_valid[:, None, :])[:, None]  # [N, 1, 3K, 3K]
+        for _ in range(c.layers):
+            x = Block(c.embed, c.heads)(x, attn_mask)
+        h = nn.LayerNorm()(x)[:, 3 * (k - 1) + 1]  # the current step's state token
+        out = values = None
+        if self.policy_head:
+            if self.bins is None:
+                mean = nn.Dense(self.action_size, kernel_init=nn.initializers.orthogonal(0.01))(h)
+                log_std = self.param("log_std", nn.initializers.constant(self.init_log_std),
+                                     (self.action_size,))
+                out = (mean, jnp.broadcast_to(log_std, mean.shape))
+            else:
+                logits = nn.Dense(self.action_size * self.bins,
+                                  kernel_init=nn.initializers.orthogonal(0.01))(h)
+                out = logits.reshape(n, self.action_size, self.bins)
+        if self.value_head:
+            values = nn.Dense(2, kernel_init=nn.initializers.orthogonal(1.0))(h)
+        return out, values
+
+
+@dataclass(frozen=True)
+class DTNetworks:
+    """``pair_jax.networks.Networks``' interface over ``Context`` inputs.
+
+    ``params`` are ``{'policy', 'obs_stats'}`` with ``shared`` (one transformer with
+    both heads under ``policy``), else ``{'policy', 'value', 'obs_stats'}``.
+    """
+
+    policy: DecisionTransformer
+    value: DecisionTransformer | None
+    dist: ActionDist
+    normalize: bool
+    cfg: DTConfig
+
+    def init(self, rng: jax.Array, obs_size: int) -> dict[str, Any]:
+        k = self.cfg.context
+        shape, dtype = self.dist.action_shape_dtype()
+        dummy = Context(obs=jnp.zeros((1, k, obs_size)), action=jnp.zeros((1, k) + shape, dtype),
+                        rtg=jnp.zeros((1, k)), timestep=jnp.zeros((1, k), jnp.int32),
+                        mask=jnp.ones((1, k), bool))
+        args = (dummy.obs, dummy.action, dummy.rtg, dummy.timestep, dummy.mask)
+        k_pi, k_v = jax.random.split(rng)
+        params = {"policy": self.policy.init(k_pi, *args),
+                  "obs_stats": running_statistics.init_state(
+                      jax.ShapeDtypeStruct((obs_size,), jnp.float32))}
+        if self.value is not None:
+            params["value"] = self.value.init(k_v, *args)
+        return params
+
+    def _apply(self, module, variables, params, ctx: Context):
+        if not isinstance(ctx, Context):
+            raise TypeError(f"a decision transformer acts on pair_jax.dt.Context, got "
+                            f"{type(ctx).__name__} (pair-jax render does not support DT runs)")
+        lead = ctx.shape
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[len(lead):]), ctx)
+        obs = flat.obs
+        if self.normalize:
+            obs = running_statistics.normalize(obs, params["obs_stats"])
+        out, values = module.apply(variables, obs, flat.action, flat.rtg, flat.timestep,
+                                   flat.mask)
+        unflat = partial(jax.tree.map, lambda x: x.reshape(lead + x.shape[1:]))
+        return (None if out is None else unflat(out)), (None if values is None else
+                                                         unflat(values))
+
+    def policy_out(self, params, ctx: Context):
+        """Raw distribution parameters for contexts ``[...]``."""
+        return self._apply(self.policy, params["policy"], params, ctx)[0]
+
+    def values(self, params, ctx: Context):
+        """``(V_total, V_sparse)``, each ``[...]``."""
+        if self.value is None:
+            v = self._apply(self.policy, params["policy"], params, ctx)[1]
+        else:
+            v = self._apply(self.value, params["value"], params, ctx)[1]
+        return v[..., 0], v[..., 1]
+
+    def act(self, params, ctx: Context, rng, deterministic: bool = False):
+        """``(policy_action, env_action, log_prob)`` for contexts ``[...]``."""
+        out = self.policy_out(params, ctx)
+        action = self.dist.mode(out) if deterministic else self.dist.sample(out, rng)
+        return action, self.dist.to_env_action(action), self.dist.log_prob(out, action)
+
+    def update_obs_stats(self, params, ctx):
+        """Running statistics updated with the current observations of ``ctx`` ``[...]``."""
+        if not self.normalize:
+            return params
+        obs = ctx.current_obs if isinstance(ctx, Context) else ctx
+        stats = running_statistics.update(params["obs_stats"], obs.reshape(-1, obs.shape[-1]))
+        return {**params, "obs_stats": stats}
+
+
+def make_dt_networks(cfg: TrainConfig, action_size: int, action_bins: int | None,
+                     episode_length: int) -> DTNetworks:
+    """The decision transformer(s) of ``cfg.pair.dt`` for an env's action space."""
+    dt, net = cfg.pair.dt, cfg.network
+    make = partial(DecisionTransformer, dt, net.activation, action_size, action_bins,
+                   episode_length + 1, init_log_std=net.init_log_std)
+    if dt.shared:
+        policy, value = make(), None
+    else:
+        policy, value = make(value_head=False), make(policy_head=False)
+    return DTNetworks(policy, value, ActionDist(action_size, action_bins),
+                      net.normalize_observations, dt)
+
+
+# ------------------------------------------------------------------ rollouts
+def collect_dt(env, nets: DTNetworks, params, env_state, asm, demos, failures, rng: jax.Array,
+               length: int):
+    """``phase.collect`` with the policy acting on each env's episode context.
+
+    The context of every step is rebuilt from the episode assembler (the episode
+    in progress), the next step's from the episode as it stands after the step and
+    the true next observation (before an auto-reset). ``Transition.obs`` and
+    ``next_obs`` are ``Context`` ``[length, B]``.
+    """
+    goal_env, cfg = env.env, nets.cfg
+
+    def body(carry, key):
+        env_state, asm, demos, failures = carry
+        cur = asm.current
+        ctx = batch_context(cur.obs, cur.action, cur.reward, cur.length, env_state.obs,
+                            cfg.context, cfg.target_return)
+        action, env_action, log_prob = nets.act(params, ctx, key)
+        next_state = jax.vmap(env.step)(env_state, env_action)
+        info = next_state.info
+        starts = jax.vmap(partial(episode_start, goal_env))(next_state)
+        asm, finished, ended = assembler_step(asm, env_state.obs, action,
+                                              info["final_achieved_goal"], info["success"],
+                                              next_state.done, starts)
+        next_ctx = batch_context(finished.obs, finished.action, finished.reward,
+                                 cur.length + 1, info["final_obs"], cfg.context,
+                                 cfg.target_return)
+        demos, failures = route_finished(demos, failures, finished, ended)
+        tr = Transition(obs=ctx, action=action, log_prob=log_prob, reward=next_state.reward,
+                        success=info["success"], truncation=info["truncation"],
+                        done=next_state.done, next_obs=next_ctx,
+                        achieved_goal=info["final_achieved_goal"])
+        return (next_state, asm, demos, failures), tr
+
+    (env_state, asm, demos, failures), tr = jax.lax.scan(
+        body, (env_state, asm, demos, failures), jax.random.split(rng, length))
+    return env_state, asm, demos, failures, tr
+
+
+def make_dt_evaluate(env, nets: DTNetworks, num_episodes: int, deterministic: bool = True):
+    """``evaluate(params, rng, task=None)`` as ``pair_jax.evaluate.make_evaluate``, with
+    the transformer acting on each episode's context."""
+    cfg = nets.cfg
+    steps = env.episode_length
+    shape, dtype = nets.dist.action_shape_dtype()
+
+    def evaluate(params, rng, task: str | None = None):
+        k_reset, k_run = jax.random.split(rng)
+        state = start_states(env, k_reset, num_episodes, task)
+        e, slots = num_episodes, jnp.arange(num_episodes)
+        hist = (jnp.zeros((e, steps) + state.obs.shape[1:]), jnp.zeros((e, steps) + shape, dtype),
+                jnp.zeros((e, steps)))
+
+        def body(carry, key):
+            state, ended, solved, length, (h_obs, h_act, h_rew) = carry
+            ctx = batch_context(h_obs, h_act, h_rew, length, state.obs, cfg.context,
+                                cfg.target_return)
+            action, env_action, _ = nets.act(params, ctx, key, deterministic)
+            obs = state.obs
+            state = jax.vmap(env.step)(state, env_action)
+            i = jnp.minimum(length, steps - 1)
+            hist = (h_obs.at[slots, i].set(obs), h_act.at[slots, i].set(action),
+                    h_rew.at[slots, i].set(state.reward))
+            live = ~ended
+            solved = solved | (live & (state.info["success"] > 0.5))
+            length = length + live.astype(jnp.int32)
+            ended = ended | (state.done > 0.5)
+            return (state, ended, solved, length, hist), None
+
+        init = (state, jnp.zeros(e, bool), jnp.zeros(e, bool), jnp.zeros(e, jnp.int32), hist)
+        (_, _, solved, length, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, steps))
+        return {"success": solved.mean(), "episode_length": length.mean()}
+
+    return evaluate
+
+
+# -------------------------------------------------------------- offline step
+def dt_offline(trainer: phase.PhaseTrainer, ps: phase.PhaseState, demos: EpisodeStore,
+               rng: jax.Array) -> tuple[phase.PhaseState, dict]:
+    """DT's offline step: ``pair.bc.epochs`` epochs of unweighted BC of the transformer's
+    policy on the dataset's contexts (``phase.offline_bc`` with context inputs); the
+    parameters under ``policy`` (the whole shared transformer) move."""
+    cfg = trainer.cfg
+    params, bc_opt_state, metrics = phase.offline_bc(
+        trainer.nets, trainer.bc_optimizer, ps.params, ps.bc_opt_state, demos, rng,
+        cfg.pair.bc, cfg.ppo.gamma, cfg.ppo.gae_lambda, weighted=False,
+        inputs=lambda idx: dataset_contexts(demos, idx, cfg.pair.dt),
+    )
+    return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
+
+
+phase.OFFLINE_STEPS["dt"] = dt_offline
+
+
+class DTTrainer(phase.PhaseTrainer):
+    """``PhaseTrainer`` with a decision transformer as policy and critic (algo phasic_dt):
+    PPO online on contexts, ``dt_offline`` offline."""
+
+    def __init__(self, cfg: TrainConfig):
+        super().__init__(cfg)
+        if self.algo.reduction:
+            raise ConfigError("pair.reduction.enabled: phasic DT does not run task reduction "
+                              "(its policy needs an episode context)")
+        self.nets = make_dt_networks(cfg, self.env.action_size, self.env.action_bins,
+                                     self.env.episode_length)
+        self.evaluate = jax.jit(make_dt_evaluate(self.env, self.nets, cfg.run.eval_episodes),
+                                static_argnames="task")
+
+    def collect(self, ps: phase.PhaseState, rng: jax.Array):
+        return collect_dt(self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler,
+                          ps.demos, ps.failures, rng, self.cfg.ppo.unroll_length)
+
+
+__all__ = ["Context", "DTNetworks", "DTTrainer", "DecisionTransformer", "batch_context",
+           "collect_dt", "dataset_contexts", "dt_offline", "episode_context",
+           "make_dt_evaluate", "make_dt_networks"]
