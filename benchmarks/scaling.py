@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         print("RESULT " + json.dumps(_point(args, args.devices[0])))
         return 0
     import jax
-    from throughput import _versions
+    from throughput import _versions, write_record
 
     visible = jax.device_count()
     rows, failed = [], 0
@@ -196,12 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         "versions": _versions(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
     }
     if args.out and rows:
-        os.makedirs(args.out, exist_ok=True)
-        name = (f"scaling-{args.env}-{args.algo}-{device.device_kind.replace(' ', '_')}-"
-                f"{record['date'][:10]}.json")
-        with open(os.path.join(args.out, name), "w") as f:
-            json.dump(record, f, indent=2)
-        print(f"wrote {os.path.join(args.out, name)}")
+        print("wrote " + write_record(record, args.out, f"scaling-{args.env}-{args.algo}"))
     return 1 if failed or not rows else 0
 
 

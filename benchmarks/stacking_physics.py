@@ -20,13 +20,12 @@ import json
 import os
 import subprocess
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
-from throughput import _peak_bytes, _timed, _versions  # noqa: E402
+from throughput import _peak_bytes, _timed, _versions, write_record
 
 #: one lever at a time against the default 6-cube gripper scene
 LEVERS: dict[str, dict] = {
@@ -154,10 +153,7 @@ def main(argv: list[str] | None = None) -> int:
                 "device": device, "versions": _versions(),
                 "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
             }
-            os.makedirs(args.out, exist_ok=True)
-            fname = f"{record['benchmark']}-{device.replace(' ', '_')}-{record['date'][:10]}.json"
-            with open(os.path.join(args.out, fname), "w") as f:
-                json.dump(record, f, indent=2)
+            write_record(record, args.out, record["benchmark"])
     return 1 if failed or not rows else 0
 
 

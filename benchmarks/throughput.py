@@ -54,6 +54,16 @@ def _peak_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
+def write_record(record: dict, out_dir: str, stem: str) -> str:
+    """Writes ``record`` to ``out_dir/<stem>-<device>-<date>.json``; returns the path."""
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, f"{stem}-{record['device'].replace(' ', '_')}-"
+                                 f"{record['date'][:10]}.json")
+    with open(path, "w") as f:
+        json.dump(record, f, indent=2)
+    return path
+
+
 def _timed(fn, *args, repeats: int):
     """(first-call seconds, median steady seconds, result)."""
     import jax
@@ -238,13 +248,8 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "env_options": args.env_option, "rows": rows,
     }
     if args.out and rows:
-        os.makedirs(args.out, exist_ok=True)
         options = "".join(f"-{o.replace('=', '')}" for o in args.env_option)
-        name = (f"throughput-{args.env}{options}-{device.device_kind.replace(' ', '_')}-"
-                f"{record['date'][:10]}.json")
-        with open(os.path.join(args.out, name), "w") as f:
-            json.dump(record, f, indent=2)
-        print(f"wrote {os.path.join(args.out, name)}")
+        print("wrote " + write_record(record, args.out, f"throughput-{args.env}{options}"))
     return 1 if failed or not rows else 0
 
 

@@ -14,21 +14,10 @@ from jax.sharding import PartitionSpec as P
 import envs_mjx
 from pair_jax import config, parallel, train
 from tests.probe_env import LineReach
+from tests.test_memory import tiny_pair
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def tiny_pair(**changes):
-    base = config.TrainConfig(
-        env="line_reach", algo="pair",
-        ppo=config.PPOConfig(num_envs=8, unroll_length=16, num_minibatches=2),
-        network=config.NetworkConfig(policy_hidden=(16,), value_hidden=(16,)),
-        pair=config.PAIRConfig(online_steps=256,
-                               stores=config.StoreConfig(demo_capacity=48, failure_capacity=16),
-                               reduction=config.ReductionConfig(
-                                   cem=config.CEMConfig(population=32), chunk=8)))
-    return config.replace(base, **changes)
 
 
 def _specs(tree):
