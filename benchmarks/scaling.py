@@ -23,7 +23,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -160,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         print("RESULT " + json.dumps(_point(args, args.devices[0])))
         return 0
     import jax
-    from throughput import _versions, write_record
+    from throughput import _versions, run_worker, write_record
 
     visible = jax.device_count()
     rows, failed = [], 0
@@ -171,14 +170,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.in_process:
             rows.append(_point(args, d))
         else:
-            proc = subprocess.run([sys.executable, os.path.abspath(__file__), *_worker_argv(args, d)],
-                                  capture_output=True, text=True, check=False)
-            lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-            if proc.returncode or not lines:
-                print(f"{d} devices failed:\n{proc.stderr[-3000:]}", file=sys.stderr)
+            row = run_worker(__file__, _worker_argv(args, d), f"{d} devices")
+            if row is None:
                 failed += 1
                 continue
-            rows.append(json.loads(lines[-1][len("RESULT "):]))
+            rows.append(row)
         r = rows[-1]
         print(f"{args.env} {args.algo} | {d} devices | {r['num_envs']:>7} envs | "
               f"{r['steps_per_s']:>13,.0f} steps/s | {r['steps_per_s_per_device']:>12,.0f} per "

@@ -18,14 +18,13 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
-from throughput import _peak_bytes, _timed, _versions, write_record
+from throughput import _peak_bytes, _timed, _versions, run_worker, write_record
 
 #: one lever at a time against the default 6-cube gripper scene
 LEVERS: dict[str, dict] = {
@@ -132,15 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     rows, failed = [], 0
     print(f"{'point':<36} {'envs':>6} | {'control steps/s':>15} | compile | peak GiB", flush=True)
     for name, ov, n in _points(args):
-        cmd = [sys.executable, os.path.abspath(__file__), "--worker", json.dumps(ov),
-               "--num-envs", str(n), "--steps", str(args.steps), "--repeats", str(args.repeats)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if proc.returncode or not lines:
-            print(f"{name} ({n} envs) failed:\n{proc.stderr[-2000:]}", file=sys.stderr, flush=True)
+        row = run_worker(__file__, ["--worker", json.dumps(ov), "--num-envs", str(n), "--steps",
+                                    str(args.steps), "--repeats", str(args.repeats)],
+                         f"{name} ({n} envs)")
+        if row is None:
             failed += 1
             continue
-        r = {"point": name, **json.loads(lines[-1][len("RESULT "):])}
+        r = {"point": name, **row}
         rows.append(r)
         print(f"{name:<36} {n:>6} | {r['control_steps_per_s']:>15,.0f} | {r['compile_s']:>6.1f}s | "
               f"{(r['peak_gpu_bytes'] or 0) / 2**30:.2f}" + ("" if r["finite"] else "  NaN!"),

@@ -54,6 +54,18 @@ def _peak_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
+def run_worker(script: str, argv: list[str], label: str) -> dict | None:
+    """Runs ``script argv`` (a ``--worker`` call) in a fresh process, so that its peak
+    GPU memory is its own; returns its ``RESULT`` row, or None (its stderr printed)."""
+    proc = subprocess.run([sys.executable, os.path.abspath(script), *argv],
+                          capture_output=True, text=True, check=False)
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        print(f"{label} failed:\n{proc.stderr[-3000:]}", file=sys.stderr, flush=True)
+        return None
+    return json.loads(lines[-1][len("RESULT "):])
+
+
 def write_record(record: dict, out_dir: str, stem: str) -> str:
     """Writes ``record`` to ``out_dir/<stem>-<device>-<date>.json``; returns the path."""
     os.makedirs(out_dir, exist_ok=True)
@@ -227,14 +239,11 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
         if args.in_process:
             rows.append(_bench(args, n))
         else:
-            cmd = [sys.executable, os.path.abspath(__file__), "--worker", *_point_args(args, n)]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-            if proc.returncode or not lines:
-                print(f"num_envs={n} failed:\n{proc.stderr[-3000:]}", file=sys.stderr)
+            row = run_worker(__file__, ["--worker", *_point_args(args, n)], f"num_envs={n}")
+            if row is None:
                 failed += 1
                 continue
-            rows.append(json.loads(lines[-1][len("RESULT "):]))
+            rows.append(row)
         r = rows[-1]
         label = " ".join([args.env, *args.env_option])
         print(f"{label:>8} {n:>7} envs | physics {r['physics_steps_per_s']:>12,.0f} steps/s | "

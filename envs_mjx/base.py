@@ -197,17 +197,25 @@ class GoalEnv(Env, abc.ABC):
         return State(pipeline_state=data, obs=obs, reward=zero, done=zero, metrics={}, info=info)
 
     def finish_step(
-        self, state: State, data: mjx.Data, obs: jax.Array, achieved_goal: jax.Array
+        self, state: State, data: mjx.Data, obs: jax.Array, achieved_goal: jax.Array,
+        success: jax.Array | None = None, time_limit: jax.Array | int | None = None,
+        info: dict | None = None,
     ) -> State:
-        """Success, reward, time limit and done after one env step."""
-        goal = state.info["goal"]
-        success = self.reward(achieved_goal, goal)
+        """Success, reward, time limit and done after one env step.
+
+        ``success`` defaults to ``reward(achieved_goal, goal)``; ``time_limit`` to
+        ``episode_length`` (an env whose episodes have limits of their own passes
+        them); ``info`` adds env-specific entries to ``state.info``.
+        """
+        if success is None:
+            success = self.reward(achieved_goal, state.info["goal"])
+        if time_limit is None:
+            time_limit = self.episode_length
         steps = state.info["steps"] + 1
-        truncation = jnp.where(
-            (steps >= self.episode_length) & (success < 0.5), 1.0, 0.0
-        ).astype(jnp.float32)
+        truncation = ((steps >= time_limit) & (success < 0.5)).astype(jnp.float32)
         info = {
             **state.info,
+            **(info or {}),
             "achieved_goal": achieved_goal,
             "success": success,
             "steps": steps,

@@ -934,7 +934,7 @@ class Stacking(GoalEnv):
             at_rest = self.rests_by_simulation(data, target)
         else:
             at_rest = (lin < cfg.rest_lin_speed) & (ang < cfg.rest_ang_speed)
-        return self.finish_step(state, data, obs, achieved, at_rest.astype(jnp.float32))
+        return self.finish_step(state, data, obs, achieved, at_rest=at_rest.astype(jnp.float32))
 
     def _control(self, data: mjx.Data, eef_target: jax.Array, action: jax.Array):
         """Actuator targets and the new eef target (moved, kept near the eef, clipped).
@@ -1002,7 +1002,7 @@ class Stacking(GoalEnv):
         )
         return jnp.linalg.norm(pos(future) - pos(data)) < self.config.rest_sim_tol
 
-    def finish_step(self, state, data, obs, achieved_goal, at_rest=None) -> State:
+    def finish_step(self, state, data, obs, achieved_goal, *, at_rest=None) -> State:
         """Success (in place, eef clear, at rest), reward, own time limit and done."""
         goal = state.info["goal"]
         in_place = self.reward(achieved_goal, goal)
@@ -1010,19 +1010,8 @@ class Stacking(GoalEnv):
             jnp.float32
         )
         rest = jnp.ones((), jnp.float32) if at_rest is None else at_rest
-        success = in_place * eef_clear * rest
-        steps = state.info["steps"] + 1
-        truncation = ((steps >= state.info["time_limit"]) & (success < 0.5)).astype(jnp.float32)
-        info = {
-            **state.info,
-            "achieved_goal": achieved_goal,
-            "success": success,
-            "steps": steps,
-            "truncation": truncation,
-            "at_rest": rest,
-        }
-        done = jnp.maximum(success, truncation)
-        return state.replace(pipeline_state=data, obs=obs, reward=success, done=done, info=info)
+        return super().finish_step(state, data, obs, achieved_goal, in_place * eef_clear * rest,
+                                   state.info["time_limit"], {"at_rest": rest})
 
     # --------------------------------------------------------- observation
     def _obs(self, data: mjx.Data, goal: jax.Array, cube_mask: jax.Array) -> jax.Array:
