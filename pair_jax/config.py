@@ -190,9 +190,14 @@ class ReductionConfig:
     """failed tasks searched and executed at once (bounds memory); 0 = all at once"""
     deterministic: bool = False
     """execute the policy's mode instead of sampling it"""
+    min_level: int = 1
+    """reduce only failed tasks of level (n_to_stack) >= this; envs without levels reduce all"""
 
     def validate(self, where: str = "reduction") -> None:
         _one_of(self, "composition", COMPOSITIONS, where)
+        if not isinstance(self.min_level, int) or self.min_level < 1:
+            raise ConfigError(f"{where}.min_level: must be an integer >= 1, "
+                              f"got {self.min_level!r}")
         if self.horizon is not None and (not isinstance(self.horizon, int) or self.horizon < 1):
             raise ConfigError(f"{where}.horizon: must be a positive integer or None, "
                               f"got {self.horizon!r}")
@@ -365,6 +370,9 @@ class PAIRConfig:
     """c_SL: weight of the SL loss joined to PPO's loss (sil, sir)"""
     sl_value_coef: float = 0.01
     """weight of SIL's value loss 0.5 max(R - V_s, 0)^2 on demonstrations (sil, sir)"""
+    self_success_ratio: float | None = None
+    """keep round(this x reduction episodes) online successes in the dataset, drawn without
+    replacement (authors' stacking: 0.1; algorithms that reduce); None keeps all"""
     stores: StoreConfig = field(default_factory=StoreConfig)
     """dataset and failure buffer capacities"""
     relabel: RelabelConfig = field(default_factory=RelabelConfig)
@@ -385,6 +393,9 @@ class PAIRConfig:
         for name in ("sl_coef", "sl_value_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}.{name}: must be >= 0, got {getattr(self, name)}")
+        ratio = self.self_success_ratio
+        if ratio is not None and not (isinstance(ratio, (int, float)) and ratio >= 0):
+            raise ConfigError(f"{where}.self_success_ratio: must be >= 0 or None, got {ratio!r}")
         self.stores.validate(f"{where}.stores")
         self.relabel.validate(f"{where}.relabel")
         self.reduction.validate(f"{where}.reduction")
@@ -788,21 +799,24 @@ def _stacking(scale: str) -> TrainConfig:
     # curriculum advances while success at the new level is below 0.5. The paper gives
     # no upper bound; 20 PPO iterations (as AntMaze; the authors' code reduces and
     # clones every 10-20 iterations) is the most a phase runs.
+    # As the authors' code: only tasks of >= 2 cubes are reduced, and the dataset keeps
+    # about 0.1 online successes per reduction episode.
     net = NetworkConfig(kind="tokens")
     if scale == "gpu":
         ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=150_000_000, eval_episodes=512, eval_every=5)
         pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True,
+                          self_success_ratio=0.1,
                           stores=StoreConfig(demo_capacity=16384, failure_capacity=8192),
-                          reduction=ReductionConfig(chunk=512))
+                          reduction=ReductionConfig(chunk=512, min_level=2))
         return TrainConfig(env="stacking", algo="pair", ppo=ppo, network=net, run=run,
                            pair=pair, curriculum=CurriculumConfig(enabled=True, n_levels=6))
     ppo = PPOConfig(num_envs=16, unroll_length=32, num_minibatches=4, num_epochs=2,
                     intrinsic_alpha=0.5)
     run = RunConfig(total_env_steps=16 * 2048, eval_every=4, eval_episodes=8)
-    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True,
+    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True, self_success_ratio=0.1,
                       stores=StoreConfig(demo_capacity=64, failure_capacity=16),
-                      reduction=ReductionConfig(cem=CEMConfig(population=64)),
+                      reduction=ReductionConfig(cem=CEMConfig(population=64), min_level=2),
                       bc=BCConfig(epochs=2))
     cur = CurriculumConfig(enabled=True, n_levels=2, window=100, min_episodes=20)
     return TrainConfig(env="stacking", env_options=("n_cubes=2",), algo="pair", ppo=ppo,

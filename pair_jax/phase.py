@@ -60,6 +60,8 @@ from pair_jax.config import (
 )
 from pair_jax.episodes import (
     NUM_PROVENANCES,
+    ONLINE,
+    REDUCTION,
     EpisodeAssembler,
     EpisodeStore,
     assembler_init,
@@ -74,7 +76,7 @@ from pair_jax.episodes import (
 )
 from pair_jax.networks import Networks
 from pair_jax.rollout import env_step, episode_stats
-from pair_jax.curriculum import CurriculumState
+from pair_jax.curriculum import LEVEL_KEY, CurriculumState
 from pair_jax.train import (
     Trainer,
     all_finite,
@@ -249,16 +251,29 @@ def joint_loss(params, nets: Networks, mb: JointBatch, cfg: PPOConfig, sl_coef: 
 
 
 # ------------------------------------------------------------------ augmentation
+def reducible(failures: EpisodeStore, min_level: int) -> jax.Array:
+    """Failure slots task reduction takes on, ``[F]`` bool: the valid ones whose level
+    (``start.extra[LEVEL_KEY]``, stacking's ``n_to_stack``) is ``>= min_level``; every
+    valid slot when the env's snapshots carry no level."""
+    valid = failures.valid
+    extra = failures.data.start.extra
+    if min_level > 1 and isinstance(extra, dict) and LEVEL_KEY in extra:
+        valid = valid & (extra[LEVEL_KEY].reshape(valid.shape) >= min_level)
+    return valid
+
+
 def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: EpisodeStore,
                     rng: jax.Array, cfg: ReductionConfig):
-    """``reduction.reduce_tasks`` on every failure slot, ``cfg.chunk`` tasks at a time.
+    """``reduction.reduce_tasks`` on every ``reducible`` failure slot, ``cfg.chunk`` tasks
+    at a time.
 
-    Chunks without a valid task are skipped (``lax.cond``). Returns
-    ``(ReductionResult [F], scores [F])``; invalid slots neither succeed nor cost steps.
+    Chunks without a task to reduce are skipped (``lax.cond``). Returns
+    ``(ReductionResult [F], scores [F])``; other slots neither succeed nor cost steps.
     """
     cap = failures.capacity
     chunk = cfg.chunk or cap
     data = failures.data
+    tasks = reducible(failures, cfg.min_level)
 
     def run(args):
         start, goal, valid, key = args
@@ -277,9 +292,24 @@ def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: Ep
         return x.reshape((cap // chunk, chunk) + x.shape[1:])
 
     keys = jax.random.split(rng, cap // chunk)
-    xs = jax.tree.map(chunked, (data.start, data.goal, failures.valid))
+    xs = jax.tree.map(chunked, (data.start, data.goal, tasks))
     res, scores = jax.lax.map(skip_or_run, (*xs, keys))
     return jax.tree.map(lambda x: x.reshape((cap,) + x.shape[2:]), (res, scores))
+
+
+def subsample_online(demos: EpisodeStore, rng: jax.Array, ratio: float
+                     ) -> tuple[EpisodeStore, jax.Array]:
+    """Keeps ``round(ratio x reduction episodes)`` of the dataset's online successes (all
+    when fewer), drawn uniformly without replacement; the others' slots are marked empty
+    (``added`` still counts them: it counts additions). Static shapes: a random
+    permutation rank per slot. Returns ``(demos, number dropped)``."""
+    counts = provenance_counts(demos)
+    target = jnp.round(ratio * counts[REDUCTION].astype(jnp.float32)).astype(jnp.int32)
+    online = demos.valid & (demos.data.provenance == ONLINE)
+    order = jnp.where(online, jax.random.uniform(rng, online.shape), 2.0)
+    rank = jnp.argsort(jnp.argsort(order))  # online slots first, in random order
+    drop = online & (rank >= target)
+    return demos.replace(valid=demos.valid & ~drop), jnp.sum(drop.astype(jnp.int32))
 
 
 def augment(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, demos: EpisodeStore,
@@ -287,7 +317,10 @@ def augment(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, demos: EpisodeStore,
     """Relabeled and reduced demonstrations from the failure buffer, into ``demos``.
 
     Relabeled episodes are added before reduced ones, so when the dataset is full
-    the reduction data (the costliest) is what survives the ring buffer.
+    the reduction data (the costliest) is what survives the ring buffer. Only the
+    ``reducible`` failures (level >= ``reduction.min_level``) are reduced; with
+    ``self_success_ratio`` the online successes are then subsampled
+    (``subsample_online``).
 
     Returns:
       ``(demos, metrics, reduction_env_steps)``; the metrics give the dataset's
@@ -306,14 +339,20 @@ def augment(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, demos: EpisodeStore,
         res, scores = reduce_failures(env, act_fn, value_fn, failures, k_reduce, cfg.reduction)
         demos = store_add(demos, res.episode, res.success)
         steps = jnp.sum(res.env_steps).astype(jnp.int32)
-        tried = jnp.maximum(num_failures, 1)
+        num_tasks = jnp.sum(reducible(failures, cfg.reduction.min_level).astype(jnp.int32))
+        tried = jnp.maximum(num_tasks, 1)
         metrics.update({
+            "reduction/tasks": num_tasks,
             "reduction/env_steps": steps,
             "reduction/successes": jnp.sum(res.success.astype(jnp.int32)),
             "reduction/success_rate": jnp.sum(res.success) / tried,
             "reduction/reached_subgoal": jnp.sum(res.reached_subgoal) / tried,
             "reduction/score": jnp.sum(scores) / tried,
         })
+    if algo.reduction and cfg.self_success_ratio is not None:
+        demos, dropped = subsample_online(demos, jax.random.fold_in(rng, 1),
+                                          cfg.self_success_ratio)
+        metrics["data/online_dropped"] = dropped
     counts = provenance_counts(demos)
     for i, name in enumerate(PROVENANCE_NAMES):
         metrics[f"data/{name}"] = counts[i]
@@ -683,5 +722,5 @@ __all__ = [
     "OFFLINE_STEPS", "JointBatch", "PhaseState", "PhaseTrainer", "SLBatch", "augment",
     "awbc_offline", "bc_step", "collect", "trainer_class",
     "dataset_values", "dataset_weights", "joint_loss", "make_bc_optimizer", "offline_bc",
-    "reduce_failures", "sample_sl_batch", "sil_loss",
+    "reduce_failures", "reducible", "sample_sl_batch", "sil_loss", "subsample_online",
 ]
