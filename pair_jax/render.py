@@ -6,7 +6,7 @@ The episodes run as one jitted program on the run's env (the policy's mode unles
 ``--stochastic``); the ``mjx.Data`` of every step comes back to the host, goes into
 a host ``MjData`` (``mjx.get_data``, then ``mj_forward`` so that every derived
 quantity matches ``qpos``) and is drawn by ``mujoco.Renderer`` from the env's
-``top`` camera when it has one. The goal is drawn in every frame: the env's
+``top`` camera when it has one (else its first camera, else a free camera). The goal is drawn in every frame: the env's
 ``goal`` site is moved to it when the model has one in the world body, else a
 sphere of the success radius is added to the renderer's scene. The last frame of
 each episode (and ``--hold`` copies of it) gets a green border if the episode
@@ -239,7 +239,8 @@ def draw(env, episodes: Episodes, width: int = 320, height: int = 240,
     if camera is None:
         import mujoco
 
-        camera = "top" if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top") >= 0 else -1
+        top = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "top")
+        camera = top if top >= 0 else (0 if model.ncam else -1)  # else the model's first
     radius = float(np.clip(getattr(env, "success_threshold", 0.05) or 0.05, 1e-3, 10.0))
     frames = []
     try:
@@ -406,7 +407,7 @@ def build_parser(prog: str = "pair-jax render"):
                    help="cut episodes after this many steps (default: the env's time limit)")
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
-    p.add_argument("--camera", default=None, help="camera name (default: 'top' if the model has it)")
+    p.add_argument("--camera", default=None, help="camera name (default: 'top', else the model's first camera)")
     p.add_argument("--fps", type=float, default=None, help="default: real time (1 / env.dt)")
     p.add_argument("--hold", type=int, default=10,
                    help="extra copies of each episode's last frame")
