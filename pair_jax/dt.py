@@ -55,7 +55,7 @@ from flax import struct
 
 from pair_jax import phase
 from pair_jax.config import ConfigError, DTConfig, TrainConfig
-from pair_jax.episodes import EpisodeStore, assembler_step, episode_start, route_finished
+from pair_jax.episodes import EpisodeStore, record_env_step, route_finished
 from pair_jax.evaluate import start_states
 from pair_jax.networks import MLP, ActionDist
 from pair_jax.rollout import Transition
@@ -314,10 +314,7 @@ def collect_dt(env, nets: DTNetworks, params, env_state, asm, demos, failures, r
         action, env_action, log_prob = nets.act(params, ctx, key)
         next_state = jax.vmap(env.step)(env_state, env_action)
         info = next_state.info
-        starts = jax.vmap(partial(episode_start, goal_env))(next_state)
-        asm, finished, ended = assembler_step(asm, env_state.obs, action,
-                                              info["final_achieved_goal"], info["success"],
-                                              next_state.done, starts)
+        asm, finished, ended = record_env_step(goal_env, asm, env_state.obs, action, next_state)
         next_ctx = batch_context(finished.obs, finished.action, finished.reward,
                                  cur.length + 1, info["final_obs"], cfg.context,
                                  cfg.target_return)

@@ -20,6 +20,7 @@ exactly at the last valid step ``length - 1``.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import jax
@@ -365,6 +366,18 @@ def assembler_step(
     )
     return asm.replace(current=new), finished, ended
 
+
+
+def record_env_step(env: GoalEnv, asm: EpisodeAssembler, obs: jax.Array, action: jax.Array,
+                    next_state: State) -> tuple[EpisodeAssembler, Episodes, jax.Array]:
+    """``assembler_step`` for one step of the auto-resetting envs: ``obs`` and
+    ``action`` before it, ``next_state`` ``[B]`` after it (its ``final_achieved_goal``,
+    ``success`` and ``done``, and the starts of the states the slots continue from).
+    ``env`` is the GoalEnv that ``AutoReset`` wraps (its snapshots)."""
+    info = next_state.info
+    starts = jax.vmap(partial(episode_start, env))(next_state)
+    return assembler_step(asm, obs, action, info["final_achieved_goal"], info["success"],
+                          next_state.done, starts)
 
 def route_finished(
     demos: EpisodeStore, failures: EpisodeStore, finished: Episodes, ended: jax.Array

@@ -65,9 +65,9 @@ from pair_jax.episodes import (
     EpisodeAssembler,
     EpisodeStore,
     assembler_init,
-    assembler_step,
     episode_start,
     provenance_counts,
+    record_env_step,
     route_finished,
     store_add,
     store_clear,
@@ -159,10 +159,7 @@ def collect(env, nets: Networks, params, env_state, asm: EpisodeAssembler,
     def body(carry, key):
         env_state, asm, demos, failures = carry
         next_state, tr = env_step(env, nets, params, env_state, key)
-        starts = jax.vmap(partial(episode_start, goal_env))(next_state)
-        asm, finished, ended = assembler_step(
-            asm, tr.obs, tr.action, tr.achieved_goal, tr.success, tr.done, starts
-        )
+        asm, finished, ended = record_env_step(goal_env, asm, tr.obs, tr.action, next_state)
         demos, failures = route_finished(demos, failures, finished, ended)
         return (next_state, asm, demos, failures), tr
 

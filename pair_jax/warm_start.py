@@ -29,9 +29,9 @@ from pair_jax.episodes import (
     RELABELED,
     EpisodeStore,
     assembler_init,
-    assembler_step,
     episode_start,
     provenance_counts,
+    record_env_step,
     store_add,
     store_valid_steps,
 )
@@ -93,11 +93,7 @@ def build(env: GoalEnv, auto_env, dist: ActionDist, store: EpisodeStore, rng: ja
         k_act, k_relabel = jax.random.split(key)
         action, env_action = random_actions(dist, k_act, cfg.num_envs)
         next_state = jax.vmap(auto_env.step)(env_state, env_action)
-        info = next_state.info
-        starts = jax.vmap(partial(episode_start, env))(next_state)
-        asm, finished, ended = assembler_step(asm, env_state.obs, action,
-                                              info["final_achieved_goal"], info["success"],
-                                              next_state.done, starts)
+        asm, finished, ended = record_env_step(env, asm, env_state.obs, action, next_state)
         store = store_add(store, finished, ended & finished.success)
         relabeled, keep = relabel_episodes(env, finished, k_relabel, strategy,
                                            ended & ~finished.success)
