@@ -106,24 +106,35 @@ def plot(paths: list[str], out: str, metric: str = "eval_success", title: str | 
 
     Raises ``ValueError`` when no run has the metric (the PNG would be empty).
     """
+    return plot_panels(paths, out, [metric], title, ylim)
+
+
+def plot_panels(paths: list[str], out: str, metrics: list[str], title: str | None = None,
+                ylim: tuple[float, float] | None = (-0.02, 1.02)) -> str:
+    """Writes the PNG ``out``: one panel per metric (side by side), one curve per group
+    of runs in each; returns ``out``. Panels no run has values for are left out;
+    raises ``ValueError`` when none is left (the PNG would be empty)."""
     plt = _pyplot()
-    groups = curves(paths, metric)
-    if not groups:
-        raise ValueError(f"no run in {paths} has values of {metric!r}")
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, c in groups.items():
-        n = c["seeds"]
-        ax.plot(c["x"], c["mean"], label=f"{label} ({n} seed{'s' * (n > 1)})")
-        if n > 1:
-            ax.fill_between(c["x"], c["min"], c["max"], alpha=0.25)
-    ax.set_xlabel("env steps (samples)")
-    ax.set_ylabel(metric.replace("_", " "))
-    if ylim is not None:
-        ax.set_ylim(*ylim)
-    ax.grid(alpha=0.3)
-    ax.legend()
+    panels = [(m, curves(paths, m)) for m in metrics]
+    panels = [(m, g) for m, g in panels if g]
+    if not panels:
+        raise ValueError(f"no run in {paths} has values of {' or '.join(map(repr, metrics))}")
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (metric, groups) in zip(axes[0], panels, strict=True):
+        for label, c in groups.items():
+            n = c["seeds"]
+            ax.plot(c["x"], c["mean"], marker="o", markersize=3,
+                    label=f"{label} ({n} seed{'s' * (n > 1)})")
+            if n > 1:
+                ax.fill_between(c["x"], c["min"], c["max"], alpha=0.25)
+        ax.set_xlabel("env steps (samples)")
+        ax.set_ylabel(metric.replace("_", " "))
+        if ylim is not None:
+            ax.set_ylim(*ylim)
+        ax.grid(alpha=0.3)
+        ax.legend()
     if title:
-        ax.set_title(title)
+        fig.suptitle(title) if len(panels) > 1 else axes[0][0].set_title(title)
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     fig.savefig(out, dpi=120)

@@ -1,0 +1,401 @@
+"""One runner for the paper's figures and tables: a named experiment is a list of runs.
+
+Usage (from the repository root; re-running the same command resumes):
+  python experiments/run.py --list                            # the experiments and their runs
+  python experiments/run.py push-fig5 --time-budget 540       # GPU: Figure 5, 3 seeds a run
+  python experiments/run.py antmaze-fig7 --runs pair ppo      # some runs of an experiment
+  python experiments/run.py push-fig5 --scale cpu --total-env-steps 4096 --seeds 1  # CPU smoke
+  python experiments/run.py push-fig5 --report-only           # CSV + PNG of what exists
+  python experiments/run.py stacking-table1 -- --env-options variant=arm   # extra train flags
+
+Each run is ``pair-jax train`` of the experiment's env preset at ``--scale`` with the run's
+algorithm and flags, all its seeds in one program (``run.num_seeds``), under
+``<runs-dir>/<experiment>/<run>/`` (metrics.csv, checkpoints). The runner trains the runs
+in order, each in stages of ``stage_env_steps`` samples (a stage ends at the first
+compiled call past its target, with a checkpoint); evaluation is the trainer's own,
+every ``eval_every`` calls and at the end of every stage (deterministic policy on
+``run.eval_episodes`` fresh tasks, the env's named tasks, and a curriculum's top level).
+A run stops at ``total_env_steps`` or once its seeds' mean evaluation success has been at
+least ``stop_success`` for ``stop_after`` evaluations in a row. No stage starts that
+would pass ``--time-budget`` seconds (judged from the last stage of the same run, or, for
+a run's first stage, from the time already spent); the next command continues where
+this one stopped (same machine: the run directories are the state).
+
+After every stage the runner rewrites, under ``--out`` (``experiments/results``):
+- ``<experiment>.csv``: one row per evaluation and seed: experiment, run, algo, seed,
+  env_steps, wall_s (training wall-clock of that run so far, compilation included),
+  samples_per_s (of that seed; its seeds train together, so the program's throughput is
+  the sum over seeds), eval_success, ``eval_success_<task>`` for each named task, and the
+  curriculum's columns where the env has one;
+- ``<experiment>.png``: success against samples, one panel per success column, one curve
+  per run (mean over seeds, min-max band);
+- ``<experiment>.json``: per run its final samples, wall-clock, samples/s, final success
+  (mean, min, max over seeds) and samples to reach 0.5 / 0.9 mean success, with the
+  device, versions and date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One curve of an experiment: an algorithm and the train flags it adds."""
+
+    label: str
+    """the run's name (its directory, its rows' ``run``, its curve)"""
+    algo: str
+    """``--algo`` of pair-jax train"""
+    flags: tuple[str, ...] = ()
+    """further ``pair-jax train`` flags"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    """A paper figure or table: runs on one env, to one sample budget."""
+
+    env: str
+    """env preset"""
+    runs: tuple[Run, ...]
+    """the curves, trained in this order"""
+    total_env_steps: int
+    """samples per run (per seed) at gpu scale"""
+    stage_env_steps: int
+    """samples per stage at gpu scale (a stage is at least one compiled call)"""
+    seeds: int = 3
+    """seeds per run, trained in one program"""
+    stop_success: float | None = None
+    """stop a run once its mean eval success is at least this ..."""
+    stop_after: int = 3
+    """... for this many evaluations in a row"""
+    cpu_total_env_steps: int = 8192
+    """samples per run at cpu scale (a smoke run)"""
+    note: str = ""
+    """what the paper reports, for the summary"""
+
+
+_FIG6 = (
+    Run("pair", "pair"),
+    Run("awac-scratch", "phasic_awac"),
+    Run("awac-warm", "phasic_awac", ("--pair.warm-start.enabled",)),
+    # the paper gives no DT batch size; 256 keeps its offline phase short
+    Run("dt-scratch", "phasic_dt", ("--pair.bc.batch-size", "256")),
+    Run("dt-warm", "phasic_dt", ("--pair.bc.batch-size", "256", "--pair.warm-start.enabled")),
+)
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "push-fig5": Experiment(
+        "push", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo"), Run("gcsl", "gcsl"),
+                 Run("gcsl_buffer", "gcsl_buffer")),
+        total_env_steps=20_000_000, stage_env_steps=2_000_000,
+        note="Fig. 5: PAIR above SIL above PPO; GCSL fast at first, lower at the end"),
+    "push-fig6": Experiment(
+        "push", _FIG6, total_env_steps=20_000_000, stage_env_steps=2_000_000,
+        note="Fig. 6: phasic AWAC from scratch far below warm-started; phasic DT warm-started "
+             "near PAIR with higher variance"),
+    "antmaze-fig7": Experiment(
+        "antmaze", (Run("pair", "pair"), Run("sir", "sir"), Run("sil", "sil"),
+                    Run("gcsl", "gcsl"), Run("ppo", "ppo")),
+        total_env_steps=100_000_000, stage_env_steps=10_000_000,
+        stop_success=0.9, stop_after=3, cpu_total_env_steps=8192,
+        note="Fig. 7: only methods with task reduction reach non-zero hard-task success, "
+             "PAIR best; GCSL fails"),
+    "antmaze-fig8": Experiment(
+        "antmaze", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
+                    Run("pair_no_reduction", "pair_no_reduction"),
+                    Run("pair_no_relabel", "pair_no_relabel"),
+                    Run("pair-online-x4", "pair", ("--pair.online-steps", str(4 * 20 * 2**18))),
+                    Run("pair-online-x0.25", "pair", ("--pair.online-steps", str(5 * 2**18)))),
+        total_env_steps=100_000_000, stage_env_steps=10_000_000,
+        stop_success=0.9, stop_after=3,
+        note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
+             "matters; phases must not switch too often"),
+    "stacking-table1": Experiment(
+        "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
+                     Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),
+                     Run("sil", "sil")),
+        total_env_steps=150_000_000, stage_env_steps=10_000_000, cpu_total_env_steps=4096,
+        note="Table 1 (6 cubes, 7.5e7 / 1.5e8 samples): PAIR 0.693 / 0.955, PAIR w/o r_int "
+             "0.493 / 0.952, SIR 0.026 / 0.815, SIR w/o r_int 0.003 / 0.688, SIL 0 / 0"),
+}
+"""every named experiment"""
+
+BASE_FIELDS = ("experiment", "run", "algo", "seed", "env_steps", "wall_s", "samples_per_s",
+               "eval_success")
+
+
+def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
+    """The ``TrainConfig`` of one run of the experiment."""
+    from pair_jax import cli
+
+    total = args.total_env_steps or (exp.total_env_steps if args.scale == "gpu"
+                                     else exp.cpu_total_env_steps)
+    return cli.parse_train_args([
+        "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *run.flags,
+        "--run.name", run.label, "--run.runs-dir", os.path.join(args.runs_dir, name),
+        "--run.num-seeds", str(args.seeds or exp.seeds), "--run.seed", str(args.seed),
+        "--run.total-env-steps", str(total), *extra,
+    ])
+
+
+def read_metrics(run_dir: str) -> list[dict]:
+    """A run's metrics.csv rows (empty for a run not started)."""
+    path = os.path.join(run_dir, "metrics.csv")
+    if not os.path.exists(path):
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def evaluation_rows(name: str, run: Run, rows: list[dict]) -> list[dict]:
+    """The experiment CSV's rows of one run: its evaluations, with the run's training
+    wall-clock summed over the commands (``wall_s`` restarts with each resume)."""
+    out, offset, last_wall = [], {}, {}
+    for r in rows:
+        seed = r.get("seed") or "0"
+        wall = float(r["wall_s"])
+        if wall < last_wall.get(seed, 0.0):  # a new train() call: its clock restarted
+            offset[seed] = offset.get(seed, 0.0) + last_wall[seed]
+        last_wall[seed] = wall
+        if r.get("eval_success") in (None, ""):
+            continue
+        total_wall = offset.get(seed, 0.0) + wall
+        env_steps = int(float(r["env_steps"]))
+        row = {"experiment": name, "run": run.label, "algo": run.algo, "seed": int(seed),
+               "env_steps": env_steps, "wall_s": round(total_wall, 1),
+               "samples_per_s": round(env_steps / max(total_wall, 1e-9))}
+        row.update({k: v for k, v in r.items()
+                    if k.startswith("eval_success") or k.startswith("curriculum/")})
+        out.append(row)
+    return out
+
+
+def mean_by_evaluation(rows: list[dict], column: str = "eval_success") -> list[tuple[int, float]]:
+    """``(env_steps, mean over seeds)`` per evaluation of one run (evaluations are
+    matched by their order, seeds of one program evaluating together)."""
+    by_seed: dict[int, list[dict]] = {}
+    for r in rows:
+        by_seed.setdefault(r["seed"], []).append(r)
+    n = min(len(v) for v in by_seed.values()) if by_seed else 0
+    out = []
+    for i in range(n):
+        evs = [v[i] for v in by_seed.values()]
+        out.append((min(e["env_steps"] for e in evs),
+                    sum(float(e[column]) for e in evs) / len(evs)))
+    return out
+
+
+def final_rows(rows: list[dict]) -> list[dict]:
+    """Each seed's last evaluation row."""
+    last: dict[int, dict] = {}
+    for r in rows:
+        if r["seed"] not in last or r["env_steps"] >= last[r["seed"]]["env_steps"]:
+            last[r["seed"]] = r
+    return [last[s] for s in sorted(last)]
+
+
+def should_stop(exp: Experiment, rows: list[dict], total: int) -> bool:
+    """Every seed has spent ``total`` samples, or the seeds' mean success has held
+    ``stop_success`` for ``stop_after`` evaluations."""
+    if rows and min(r["env_steps"] for r in final_rows(rows)) >= total:
+        return True
+    means = mean_by_evaluation(rows)
+    if exp.stop_success is None or len(means) < exp.stop_after:
+        return False
+    return all(m >= exp.stop_success for _, m in means[-exp.stop_after:])
+
+
+def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str]:
+    """Rewrites the experiment's CSV, PNG and JSON summary; returns their paths."""
+    from pair_jax import plotting
+
+    runs_dir = os.path.join(args.runs_dir, name)
+    rows, per_run = [], {}
+    for run in exp.runs:
+        r = evaluation_rows(name, run, read_metrics(os.path.join(runs_dir, run.label)))
+        if r:
+            per_run[run.label] = r
+            rows.extend(r)
+    os.makedirs(args.out, exist_ok=True)
+    columns = list(BASE_FIELDS) + sorted({k for r in rows for k in r} - set(BASE_FIELDS))
+    csv_path = os.path.join(args.out, f"{name}.csv")
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, columns, restval="")
+        w.writeheader()
+        w.writerows(rows)
+    png_path = None
+    success_columns = [c for c in columns if c.startswith("eval_success")]
+    dirs = [os.path.join(runs_dir, label) for label in per_run]
+    if dirs:
+        try:
+            png_path = plotting.plot_panels(dirs, os.path.join(args.out, f"{name}.png"),
+                                            success_columns, title=f"{name} ({exp.env})")
+        except (plotting.MissingDependency, ValueError) as e:
+            print(f"[{name}] no plot: {e}", file=sys.stderr)
+    json_path = os.path.join(args.out, f"{name}.json")
+    with open(json_path, "w") as f:
+        json.dump(summary(name, exp, per_run, success_columns), f, indent=2)
+    return csv_path, png_path, json_path
+
+
+def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
+            success_columns: list[str]) -> dict:
+    """The experiment's JSON summary: per run, its last evaluation and its speed."""
+    import jax
+
+    from pair_jax import __version__
+
+    runs = {}
+    for label, rows in per_run.items():
+        final = final_rows(rows)
+        wall = max(r["wall_s"] for r in final)
+        info = {"seeds": len(final), "env_steps": min(r["env_steps"] for r in final),
+                "wall_s": wall,  # the seeds train together: one clock
+                "samples_per_s_all_seeds": round(sum(r["env_steps"] for r in final)
+                                                 / max(wall, 1e-9))}
+        for col in success_columns:
+            vals = [float(r[col]) for r in final if r.get(col) not in (None, "")]
+            if vals:
+                info[col] = {"mean": sum(vals) / len(vals), "min": min(vals), "max": max(vals)}
+        means = mean_by_evaluation(rows)
+        for threshold in (0.5, 0.9):
+            hit = [s for s, m in means if m >= threshold]
+            info[f"samples_to_{threshold}"] = hit[0] if hit else None
+        runs[label] = info
+    return {"experiment": name, "env": exp.env, "paper": exp.note,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
+            "versions": {"pair_jax": __version__, "jax": jax.__version__,
+                         **_package_versions()},
+            "runs": runs}
+
+
+def _package_versions() -> dict:
+    from importlib import metadata
+
+    out = {}
+    for pkg in ("mujoco", "mujoco-mjx", "brax", "flax", "optax"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
+              deadline: float, first_stage_s: float = 0.0) -> tuple[str, float]:
+    """Trains one run in stages until it is done or the deadline; returns ``('done' or
+    'stopped', seconds of its first stage)``. ``first_stage_s``: what the first stage
+    (compilation included) is expected to take, e.g. the last run's."""
+    from pair_jax import config, train
+
+    cfg = run_config(name, exp, run, args, extra)
+    cfg.validate()
+    total = cfg.run.total_env_steps
+    run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
+    stage = args.stage_env_steps or (exp.stage_env_steps if args.scale == "gpu"
+                                     else max(total // 2, 1))
+    trainer, last_stage, first = None, first_stage_s, None
+    while True:
+        rows = evaluation_rows(name, run, read_metrics(run_dir))
+        if rows and should_stop(exp, rows, total):
+            return "done", first or first_stage_s
+        now = time.time()
+        if now + 1.2 * last_stage > deadline or now >= deadline:
+            return "stopped", first or first_stage_s
+        target = min(total, max((r["env_steps"] for r in rows), default=0) + stage)
+        if trainer is None:
+            trainer = train.Trainer(cfg)
+        t0 = time.time()
+        # train() returns once every seed has spent `target` samples
+        train.train(config.replace(cfg, **{"run.total_env_steps": target}), trainer=trainer)
+        last_stage = time.time() - t0
+        first = first or last_stage
+        write_report(name, exp, args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="experiments/run.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("experiment", nargs="?", help="a name from --list")
+    p.add_argument("--list", action="store_true", help="list the experiments and exit")
+    p.add_argument("--runs", nargs="+", default=None, help="only these runs (labels)")
+    p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"), help="preset scale")
+    p.add_argument("--seeds", type=int, default=0, help="seeds per run (0: the experiment's)")
+    p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--total-env-steps", type=int, default=0,
+                   help="samples per run (0: the experiment's for the scale)")
+    p.add_argument("--stage-env-steps", type=int, default=0,
+                   help="samples per stage (0: the experiment's; cpu: half the run)")
+    p.add_argument("--time-budget", type=float, default=float("inf"),
+                   help="seconds this command may train; no stage starts that would pass it")
+    p.add_argument("--runs-dir", default=os.path.join(ROOT, "runs", "experiments"))
+    p.add_argument("--out", default=os.path.join(ROOT, "experiments", "results"))
+    p.add_argument("--report-only", action="store_true", help="only rewrite CSV, PNG, JSON")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    parser = build_parser()
+    args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    if args.list or not args.experiment:
+        for name, exp in EXPERIMENTS.items():
+            print(f"{name:<16} {exp.env:<9} {', '.join(r.label for r in exp.runs)}")
+        return 0 if args.list else 2
+    if args.experiment not in EXPERIMENTS:
+        print(f"error: experiment: unknown {args.experiment!r}; known: {sorted(EXPERIMENTS)}",
+              file=sys.stderr)
+        return 2
+    exp = EXPERIMENTS[args.experiment]
+    labels = [r.label for r in exp.runs]
+    unknown = sorted(set(args.runs or ()) - set(labels))
+    if unknown:
+        print(f"error: --runs: {unknown} are not runs of {args.experiment}; its runs: {labels}",
+              file=sys.stderr)
+        return 2
+
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir",
+                      os.environ.get("PAIR_JAX_CACHE", os.path.join(ROOT, ".jax_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from pair_jax import config, train
+
+    deadline = time.time() + args.time_budget
+    status, first_stage_s = {}, 0.0
+    if not args.report_only:
+        for run in exp.runs:
+            if args.runs and run.label not in args.runs:
+                continue
+            try:
+                status[run.label], first_stage_s = train_run(
+                    args.experiment, exp, run, args, extra, deadline, first_stage_s)
+            except config.ConfigError as e:
+                print(f"error: {run.label}: invalid config: {e}", file=sys.stderr)
+                return 2
+            except (train.CheckpointError, train.NonFiniteError) as e:
+                print(f"error: {run.label}: {e}", file=sys.stderr)
+                return 1
+            print(f"[{args.experiment}] {run.label}: {status[run.label]}", flush=True)
+    paths = write_report(args.experiment, exp, args)
+    print("wrote " + ", ".join(p for p in paths if p))
+    if any(s != "done" for s in status.values()):
+        print(f"[{args.experiment}] time budget spent; run the same command again to continue")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
