@@ -1,0 +1,154 @@
+"""experiments/run.py: every experiment's runs are valid configs at both scales (the GPU
+scale under a faked 80 GiB device), the CSV bookkeeping (wall-clock across resumes,
+per-evaluation means, stopping), and a tiny CPU run of the runner end to end."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _load_runner():
+    spec = importlib.util.spec_from_file_location("experiments_run",
+                                                  os.path.join(ROOT, "experiments", "run.py"))
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+runner = _load_runner()
+
+
+def _args(**kw):
+    ns = runner.build_parser().parse_args(["push-fig5"])
+    for k, v in kw.items():
+        setattr(ns, k, v)
+    return ns
+
+
+@pytest.mark.parametrize("scale", ["cpu", "gpu"])
+@pytest.mark.parametrize("name", sorted(runner.EXPERIMENTS))
+def test_every_run_is_a_valid_config(name, scale, tmp_path):
+    exp = runner.EXPERIMENTS[name]
+    args = _args(scale=scale, runs_dir=str(tmp_path))
+    for run in exp.runs:
+        cfg = runner.run_config(name, exp, run, args, ["--run.memory-limit-gb", "80"])
+        cfg.validate()
+        assert cfg.algo == run.algo and cfg.env == exp.env
+        assert cfg.run.num_seeds == exp.seeds
+        assert cfg.run.total_env_steps == (exp.total_env_steps if scale == "gpu"
+                                           else exp.cpu_total_env_steps)
+        assert cfg.run_name() == run.label
+        assert cfg.run.runs_dir == os.path.join(str(tmp_path), name)
+
+
+def _write_metrics(path, rows):
+    os.makedirs(path, exist_ok=True)
+    with open(os.path.join(path, "metrics.csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, sorted({k for r in rows for k in r}), restval="")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_evaluation_rows_sum_wall_clock_over_resumes():
+    run = runner.Run("pair", "pair")
+    rows = [  # two seeds; the second command's clock restarts at 0
+        {"env_steps": 10, "seed": 0, "wall_s": 5.0, "eval_success": ""},
+        {"env_steps": 10, "seed": 1, "wall_s": 5.0, "eval_success": ""},
+        {"env_steps": 20, "seed": 0, "wall_s": 9.0, "eval_success": 0.25},
+        {"env_steps": 22, "seed": 1, "wall_s": 9.0, "eval_success": 0.75},
+        {"env_steps": 30, "seed": 0, "wall_s": 3.0, "eval_success": 1.0,
+         "eval_success_hard": 0.5},
+        {"env_steps": 31, "seed": 1, "wall_s": 3.0, "eval_success": 0.5,
+         "eval_success_hard": 0.0},
+    ]
+    out = runner.evaluation_rows("x", run, [{k: str(v) for k, v in r.items()} for r in rows])
+    assert [r["env_steps"] for r in out] == [20, 22, 30, 31]
+    assert [r["wall_s"] for r in out] == [9.0, 9.0, 12.0, 12.0]
+    assert out[2]["samples_per_s"] == round(30 / 12.0)
+    assert out[2]["eval_success_hard"] == "0.5"
+    assert runner.mean_by_evaluation(out) == [(20, 0.5), (30, 0.75)]
+    assert [r["env_steps"] for r in runner.final_rows(out)] == [30, 31]
+
+
+def test_should_stop_on_budget_or_held_success():
+    exp = runner.Experiment("push", (), total_env_steps=100, stage_env_steps=10,
+                            stop_success=0.9, stop_after=2)
+    rows = [{"seed": s, "env_steps": n, "eval_success": v}
+            for n, vs in ((10, (0.9, 1.0)), (20, (0.8, 0.9)), (30, (1.0, 0.9)))
+            for s, v in enumerate(vs)]
+    assert not runner.should_stop(exp, rows, total=100)  # 0.95, 0.85, 0.95: not 2 in a row
+    rows += [{"seed": s, "env_steps": 40, "eval_success": 0.95} for s in (0, 1)]
+    assert runner.should_stop(exp, rows, total=100)
+    plain = runner.Experiment("push", (), total_env_steps=100, stage_env_steps=10)
+    assert not runner.should_stop(plain, rows, total=100)
+    assert runner.should_stop(plain, rows, total=40)  # every seed spent its samples
+    assert not runner.should_stop(plain, rows[:-1], total=40)  # seed 1 has not
+
+
+def test_report_of_existing_runs(tmp_path):
+    pytest.importorskip("matplotlib")
+    exp_dir = tmp_path / "runs" / "push-fig5"
+    for label, ys in (("pair", (0.5, 1.0)), ("ppo", (0.0, 0.25))):
+        _write_metrics(str(exp_dir / label), [
+            {"env_steps": 100 * (i + 1), "seed": s, "wall_s": 10.0 * (i + 1),
+             "eval_success": y + 0.01 * s, "eval_success_hard": y / 2}
+            for i, y in enumerate(ys) for s in (0, 1, 2)])
+    args = _args(runs_dir=str(tmp_path / "runs"), out=str(tmp_path / "out"))
+    csv_path, png, json_path = runner.write_report("push-fig5", runner.EXPERIMENTS["push-fig5"],
+                                                   args)
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 12 and {r["run"] for r in rows} == {"pair", "ppo"}
+    assert list(rows[0])[:8] == list(runner.BASE_FIELDS)
+    assert "eval_success_hard" in rows[0]
+    assert png and os.path.getsize(png) > 1000
+    summary = json.load(open(json_path))
+    pair = summary["runs"]["pair"]
+    assert pair["seeds"] == 3 and pair["env_steps"] == 200
+    assert pair["eval_success"]["min"] == pytest.approx(1.0)
+    assert pair["samples_to_0.5"] == 100 and pair["samples_to_0.9"] == 200
+    assert summary["runs"]["ppo"]["samples_to_0.5"] is None
+
+
+def test_unknown_names_are_refused(capsys):
+    assert runner.main(["no-such-experiment"]) == 2
+    assert "unknown 'no-such-experiment'" in capsys.readouterr().err
+    assert runner.main(["push-fig5", "--runs", "pair", "nope"]) == 2
+    assert "['nope'] are not runs of push-fig5" in capsys.readouterr().err
+
+
+def test_tiny_cpu_run_end_to_end_and_resume(tmp_path):
+    """The runner trains PPO on Push (CPU preset, one seed) in two stages, writes its
+    CSV/JSON, and a second command with a larger budget continues the same run."""
+    common = ["push-fig5", "--scale", "cpu", "--runs", "ppo", "--seeds", "1",
+              "--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
+              "--", "--run.eval-episodes", "8", "--run.iterations-per-call", "1",
+              "--ppo.num-envs", "32", "--ppo.unroll-length", "16"]  # 512 samples a call
+    cut = common.index("--")
+
+    def run(total):
+        return runner.main(common[:cut] + ["--total-env-steps", str(total),
+                                           "--stage-env-steps", "512"] + common[cut:])
+
+    assert run(1024) == 0
+    with open(tmp_path / "out" / "push-fig5.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024]
+    assert all(r["run"] == "ppo" and r["algo"] == "ppo" and r["eval_success"] for r in rows)
+    assert run(1536) == 0
+    with open(tmp_path / "out" / "push-fig5.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024, 1536]
+    walls = [float(r["wall_s"]) for r in rows]
+    assert walls == sorted(walls)
+    summary = json.load(open(tmp_path / "out" / "push-fig5.json"))
+    assert summary["runs"]["ppo"]["env_steps"] == 1536 and summary["backend"] == "cpu"
