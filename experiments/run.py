@@ -149,13 +149,49 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
     ])
 
 
-def read_metrics(run_dir: str) -> list[dict]:
-    """A run's metrics.csv rows (empty for a run not started)."""
-    path = os.path.join(run_dir, "metrics.csv")
-    if not os.path.exists(path):
-        return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+def read_metrics(run_dir: str, name: str = "metrics.csv") -> list[dict]:
+    """A run's metrics.csv rows (empty for a run not started); with ``levels.csv``
+    (curriculum envs) its per-level evaluations are joined to the row of the same
+    seed and env steps as ``eval_success_level_<n>``."""
+    def rows_of(path):
+        if not os.path.exists(path):
+            return []
+        with open(path, newline="") as f:
+            return list(csv.DictReader(f))
+
+    rows = rows_of(os.path.join(run_dir, name))
+    levels = {(r["seed"], r["env_steps"]): r for r in rows_of(os.path.join(run_dir, LEVELS))}
+    for r in rows:
+        r.update({k: v for k, v in levels.get((r.get("seed") or "0", r["env_steps"]), {}).items()
+                  if k.startswith("eval_success_level_")})
+    return rows
+
+
+LEVELS = "levels.csv"
+"""per-level evaluations of a curriculum run, beside its metrics.csv"""
+
+
+def evaluate_levels(trainer, ts, run_dir: str) -> None:
+    """Appends every seed's success on fresh tasks of each curriculum level (the
+    trainer's own evaluation) to ``run_dir/levels.csv``, keyed by seed and env steps."""
+    import jax
+    import numpy as np
+
+    n = trainer.curriculum.n_levels
+    steps = np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))
+    # the seed column as in metrics.csv: absent (read as 0) for a one-seed run
+    seeds = [trainer.cfg.run.seed + k for k in range(len(steps))] if len(steps) > 1 else [0]
+    success = {f"eval_success_level_{lv}": trainer.evaluate_run(
+        ts, 100 + lv, task_params=jax.nn.one_hot(lv - 1, n)) for lv in range(1, n + 1)}
+    path = os.path.join(run_dir, LEVELS)
+    new = not os.path.exists(path)
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, ["seed", "env_steps", *success])
+        if new:
+            w.writeheader()
+        for k, seed in enumerate(seeds):
+            w.writerow({"seed": seed, "env_steps": int(steps[k]),
+                        **{c: float(v[k]) for c, v in success.items()}})
 
 
 def evaluation_rows(name: str, run: Run, rows: list[dict]) -> list[dict]:
@@ -319,8 +355,11 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
             trainer = train.Trainer(cfg)
         t0 = time.time()
         # train() returns once every seed has spent `target` samples
-        train.train(config.replace(cfg, **{"run.total_env_steps": target}), trainer=trainer)
+        ts = train.train(config.replace(cfg, **{"run.total_env_steps": target}),
+                         trainer=trainer)["state"]
         last_stage = time.time() - t0
+        if trainer.curriculum is not None:
+            evaluate_levels(trainer, ts, run_dir)
         first = first or last_stage
         write_report(name, exp, args)
 
