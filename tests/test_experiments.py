@@ -152,3 +152,25 @@ def test_tiny_cpu_run_end_to_end_and_resume(tmp_path):
     assert walls == sorted(walls)
     summary = json.load(open(tmp_path / "out" / "push-fig5.json"))
     assert summary["runs"]["ppo"]["env_steps"] == 1536 and summary["backend"] == "cpu"
+
+
+def test_per_level_evaluation_joins_the_metrics_rows(tmp_path):
+    """On the level probe (levels 1-2 always solved, 3 never) a curriculum run's
+    per-level evaluation reads 1, 1, 0, and lands on the metrics row of its env steps."""
+    import jax
+
+    from pair_jax import config, train
+    from tests.test_curriculum_train import level_cfg
+
+    trainer = train.Trainer(config.replace(level_cfg(tmp_path, easy=2), algo="ppo",
+                                           **{"run.eval_episodes": 16}))
+    ts = trainer.init(jax.random.PRNGKey(0))
+    run_dir = str(tmp_path / "lv")
+    _write_metrics(run_dir, [{"env_steps": 0, "wall_s": 1.0, "eval_success": 0.5},
+                             {"env_steps": 64, "wall_s": 2.0, "eval_success": ""}])
+    runner.evaluate_levels(trainer, ts, run_dir)
+    rows = runner.read_metrics(run_dir)
+    assert [rows[0][f"eval_success_level_{n}"] for n in (1, 2, 3)] == ["1.0", "1.0", "0.0"]
+    assert "eval_success_level_1" not in rows[1]
+    out = runner.evaluation_rows("x", runner.Run("pair", "pair"), rows)
+    assert out[0]["eval_success_level_3"] == "0.0"
