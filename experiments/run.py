@@ -369,7 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", nargs="?", help="a name from --list")
     p.add_argument("--list", action="store_true", help="list the experiments and exit")
-    p.add_argument("--runs", nargs="+", default=None, help="only these runs (labels)")
+    p.add_argument("--runs", nargs="+", default=None,
+                   help="only these runs (labels), trained in this order")
     p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"), help="preset scale")
     p.add_argument("--seeds", type=int, default=0, help="seeds per run (0: the experiment's)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
@@ -416,9 +417,8 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.time() + args.time_budget
     status, first_stage_s = {}, 0.0
     if not args.report_only:
-        for run in exp.runs:
-            if args.runs and run.label not in args.runs:
-                continue
+        by_label = {r.label: r for r in exp.runs}
+        for run in [by_label[label] for label in args.runs] if args.runs else exp.runs:
             try:
                 status[run.label], first_stage_s = train_run(
                     args.experiment, exp, run, args, extra, deadline, first_stage_s)
