@@ -159,6 +159,24 @@ class GoalEnv(Env, abc.ABC):
             jnp.float32
         )
 
+    def success(self, state: State, goal: jax.Array) -> jax.Array:
+        """The env's own success of ``state`` judged under ``goal`` (float 0/1, unbatched).
+
+        What ``state.info['success']`` would say had ``goal`` been the episode's goal;
+        task reduction decides "sub-goal reached" and "goal reached" by it. Default:
+        ``reward(achieved_goal, goal)``; an env whose success asks more of the state
+        than the goal's position (stacking: the hand away, the cube at rest) overrides it.
+        """
+        return self.reward(state.info["achieved_goal"], goal)
+
+    def task_time_limit(self, state: State) -> jax.Array:
+        """The time limit of ``state``'s episode (int32; default ``episode_length``).
+
+        An env whose tasks have limits of their own (stacking: by the cubes to stack)
+        returns that task's; a restored state keeps its task's limit.
+        """
+        return jnp.asarray(self.episode_length, jnp.int32)
+
     def relabel(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
         return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)

@@ -236,6 +236,13 @@ class StackingConfig:
     horizon_per_cube: int = 50
     """time limit per cube to stack (steps) for n_to_stack > 2"""
 
+    # task reduction's sub-goal space
+    subgoal_heights: Literal["placeable", "box"] = "placeable"
+    """'placeable': a sub-goal lies on the table or on top of the goal's tower (the
+    authors'); 'box': any height in the box, the cube may float"""
+    subgoal_tower_radius: float = 0.05
+    """'placeable': sub-goals with xy this close (m) to the goal's go on its tower"""
+
     # arm variant
     ik_damping: float = 0.05
     """'arm': damping (lambda) of the damped-least-squares IK"""
@@ -874,6 +881,12 @@ class Stacking(GoalEnv):
         )
         obs = self._obs(data, goal, extra["cube_mask"])
         state = self.initial_state(data, obs, goal, self.achieved_goal(obs))
+        # at rest at the start: the cubes' speeds (a reset's are 0), as the velocity test
+        v = qvel[self._robot_nv :].reshape(self.n_cubes, 6)
+        cube_rest = (
+            (jnp.linalg.norm(v[:, :3], axis=-1) < self.config.rest_lin_speed)
+            & (jnp.linalg.norm(v[:, 3:], axis=-1) < self.config.rest_ang_speed)
+        ).astype(jnp.float32)
         info = {
             **state.info,
             "cube_mask": extra["cube_mask"],
@@ -881,7 +894,8 @@ class Stacking(GoalEnv):
             "n_to_stack": extra["n_to_stack"],
             "time_limit": time_limit(extra["n_to_stack"], self.config),
             "eef_target": extra["eef_target"],
-            "at_rest": jnp.zeros((), jnp.float32),
+            "at_rest": cube_rest[self.goal_id(goal)],
+            "cube_rest": cube_rest,
         }
         return state.replace(info=info)
 
@@ -918,23 +932,25 @@ class Stacking(GoalEnv):
         def substep(_, carry):
             d, lin, ang = carry
             d = mjx.step(self.sys, d)
-            v = jax.lax.dynamic_slice(d.qvel, (self._robot_nv + 6 * target,), (6,))
+            v = d.qvel[self._robot_nv :].reshape(self.n_cubes, 6)
             return (
                 d,
-                jnp.maximum(lin, jnp.linalg.norm(v[:3])),
-                jnp.maximum(ang, jnp.linalg.norm(v[3:])),
+                jnp.maximum(lin, jnp.linalg.norm(v[:, :3], axis=-1)),
+                jnp.maximum(ang, jnp.linalg.norm(v[:, 3:], axis=-1)),
             )
 
-        zero = jnp.zeros((), jnp.float32)
+        zero = jnp.zeros((self.n_cubes,), jnp.float32)
         data, lin, ang = jax.lax.fori_loop(0, cfg.substeps, substep, (data, zero, zero))
         data = self._park_absent(data, state.info["cube_mask"])
         obs = self._obs(data, state.info["goal"], state.info["cube_mask"])
         achieved = self.achieved_goal(obs)
         if cfg.rest_check == "simulate":
-            at_rest = self.rests_by_simulation(data, target)
+            cube_rest = self.rests_by_simulation_all(data)
         else:
-            at_rest = (lin < cfg.rest_lin_speed) & (ang < cfg.rest_ang_speed)
-        return self.finish_step(state, data, obs, achieved, at_rest=at_rest.astype(jnp.float32))
+            cube_rest = (lin < cfg.rest_lin_speed) & (ang < cfg.rest_ang_speed)
+        cube_rest = cube_rest.astype(jnp.float32)
+        return self.finish_step(state, data, obs, achieved, at_rest=cube_rest[target],
+                                cube_rest=cube_rest)
 
     def _control(self, data: mjx.Data, eef_target: jax.Array, action: jax.Array):
         """Actuator targets and the new eef target (moved, kept near the eef, clipped).
@@ -993,25 +1009,56 @@ class Stacking(GoalEnv):
         Simulates ``rest_sim_time`` further on a copy of ``data`` with the same
         controls and compares the target cube's position.
         """
+        return self.rests_by_simulation_all(data)[target]
+
+    def rests_by_simulation_all(self, data: mjx.Data) -> jax.Array:
+        """``rests_by_simulation`` for every cube at once (one look-ahead), ``[n]`` bool."""
 
         def pos(d):
-            return jax.lax.dynamic_slice(d.qpos, (self._robot_nq + 7 * target,), (3,))
+            return d.qpos[self._robot_nq :].reshape(self.n_cubes, 7)[:, :3]
 
         future = jax.lax.fori_loop(
             0, self._rest_sim_steps, lambda _, d: mjx.step(self.sys, d), data
         )
-        return jnp.linalg.norm(pos(future) - pos(data)) < self.config.rest_sim_tol
+        return jnp.linalg.norm(pos(future) - pos(data), axis=-1) < self.config.rest_sim_tol
 
-    def finish_step(self, state, data, obs, achieved_goal, *, at_rest=None) -> State:
-        """Success (in place, eef clear, at rest), reward, own time limit and done."""
-        goal = state.info["goal"]
-        in_place = self.reward(achieved_goal, goal)
+    def _success(self, obs: jax.Array, goal: jax.Array, rest: jax.Array) -> jax.Array:
+        """In place (position and id), eef clear of the goal and at rest (float 0/1).
+
+        ``obs`` must be seen under ``goal`` (its achieved goal names the goal's cube).
+        """
+        in_place = self.reward(self.achieved_goal(obs), goal)
         eef_clear = (jnp.linalg.norm(obs[:3] - goal[:3]) > self.config.eef_clearance).astype(
             jnp.float32
         )
+        return in_place * eef_clear * rest
+
+    def finish_step(self, state, data, obs, achieved_goal, *, at_rest=None,
+                    cube_rest=None) -> State:
+        """Success (in place, eef clear, at rest), reward, own time limit and done.
+
+        ``at_rest``: the target's rest flag (default 1); ``cube_rest``: every cube's
+        ``[n]`` (default: ``at_rest`` for all), kept in ``info['cube_rest']`` for
+        ``success`` under other goals.
+        """
+        goal = state.info["goal"]
         rest = jnp.ones((), jnp.float32) if at_rest is None else at_rest
-        return super().finish_step(state, data, obs, achieved_goal, in_place * eef_clear * rest,
-                                   state.info["time_limit"], {"at_rest": rest})
+        if cube_rest is None:
+            cube_rest = jnp.full((self.n_cubes,), rest, jnp.float32)
+        return super().finish_step(state, data, obs, achieved_goal,
+                                   self._success(obs, goal, rest), state.info["time_limit"],
+                                   {"at_rest": rest, "cube_rest": cube_rest})
+
+    def success(self, state: State, goal: jax.Array) -> jax.Array:
+        """The env's success of ``state`` under ``goal``: ``goal``'s cube in place, the eef
+        more than ``eef_clearance`` from the goal and that cube at rest (its
+        ``info['cube_rest']``); equals ``info['success']`` under the state's own goal."""
+        rest = state.info["cube_rest"][self.goal_id(goal)]
+        return self._success(self.relabel(state.obs, goal), goal, rest)
+
+    def task_time_limit(self, state: State) -> jax.Array:
+        """The episode's own limit (``info['time_limit']``: by its ``n_to_stack``)."""
+        return state.info["time_limit"]
 
     # --------------------------------------------------------- observation
     def _obs(self, data: mjx.Data, goal: jax.Array, cube_mask: jax.Array) -> jax.Array:
@@ -1149,12 +1196,30 @@ class Stacking(GoalEnv):
         return low, high
 
     def project_subgoal(self, state: State, subgoal):
-        """Clips the position to the bounds and snaps the id to a present non-base cube."""
+        """Snaps the id to a present non-base cube and the position to a placeable one.
+
+        With ``subgoal_heights="placeable"`` (the authors' sub-goal space): a sub-goal
+        whose xy lies within ``subgoal_tower_radius`` of the goal's goes on top of the
+        goal's tower (xy the goal's, z the level above the other cubes standing within
+        a half cube of the goal's xy); any other sits on the table (z = 0.025) at its
+        clipped xy. The box's z is then unused. ``"box"``: the position clipped to
+        the bounds (the cube may float). Overlap with other cubes is not checked.
+        """
         low, high = self.subgoal_bounds(state)
         pos = jnp.clip(subgoal[:3], low[:3], high[:3])
         movable = (state.info["cube_mask"] > 0.5) & (state.info["base_mask"] < 0.5)
         scores = jnp.where(movable, subgoal[3:], -jnp.inf)
-        return jnp.concatenate([pos, jax.nn.one_hot(jnp.argmax(scores), self.n_cubes)])
+        sid = jnp.argmax(scores)
+        if self.config.subgoal_heights == "placeable":
+            goal_xy = state.info["goal"][:2]
+            cubes = self.tokens(state.obs, self.n_cubes)[1][:, :3]
+            others = (state.info["cube_mask"] > 0.5) & (jnp.arange(self.n_cubes) != sid)
+            column = others & (jnp.linalg.norm(cubes[:, :2] - goal_xy, axis=-1) < HALF)
+            near = jnp.linalg.norm(pos[:2] - goal_xy) < self.config.subgoal_tower_radius
+            level = jnp.where(near, jnp.sum(column), 0)
+            xy = jnp.where(near, goal_xy, pos[:2])
+            pos = jnp.concatenate([xy, tower_height(level)[None]])
+        return jnp.concatenate([pos, jax.nn.one_hot(sid, self.n_cubes)])
 
 
 def _validate(cfg: StackingConfig) -> None:
@@ -1167,6 +1232,8 @@ def _validate(cfg: StackingConfig) -> None:
         raise ValueError(f"StackingConfig.variant must be 'gripper' or 'arm', got {cfg.variant!r}")
     if cfg.rest_check not in ("velocity", "simulate"):
         raise ValueError("StackingConfig.rest_check must be 'velocity' or 'simulate'")
+    if cfg.subgoal_heights not in ("placeable", "box"):
+        raise ValueError("StackingConfig.subgoal_heights must be 'placeable' or 'box'")
     if cfg.substeps < 1 or cfg.action_bins < 2 or cfg.placement_candidates < 1:
         raise ValueError(
             "StackingConfig.substeps >= 1, action_bins >= 2, placement_candidates >= 1"

@@ -9,8 +9,10 @@ For a failed task ``(s_0, g)``:
    value of ``env.imagine(s_0, s_B)`` (``s_0`` with its goal object moved to ``s_B``)
    under goal ``g``. ``(+)`` is "product" (paper) or "min" (authors' code).
 2. ``execute_reduction``: restore ``s_0`` with goal ``s_B``, run the policy until
-   ``s_B`` is reached, switch the goal to ``g`` and continue; one time limit covers
-   both segments. The stitched trajectory, every observation relabeled to ``g``, is
+   ``s_B`` is reached, switch the goal to ``g`` and continue; one time limit, the
+   restored task's own (``env.task_time_limit``), covers both segments. "Reached" is
+   the env's own success under that goal (``env.success``: for stacking the cube in
+   place, the hand away and the cube at rest), not the goal-position reward. The stitched trajectory, every observation relabeled to ``g``, is
    a demonstration for ``g`` when ``g`` is reached. Its env steps count toward the
    sample budget whether it succeeds or not.
 
@@ -108,7 +110,14 @@ def cem_maximize(
 
 
 def compose(first: jax.Array, second: jax.Array, op: str) -> jax.Array:
-    """Composed value ``V(s_0, s_B) (+) V(s_B, g)``: "product" (paper) or "min" (code)."""
+    """Composed value ``V(s_0, s_B) (+) V(s_B, g)``: "product" (paper) or "min" (code).
+
+    Both values are first clipped to ``[0, 1]``, the range of the sparse 0/1 value
+    (a critic's raw estimates leave it, most often early in training; unclipped, two
+    negative estimates would multiply to a high score).
+    """
+    first = jnp.clip(first, 0.0, 1.0)
+    second = jnp.clip(second, 0.0, 1.0)
     if op == "product":
         return first * second
     if op == "min":
@@ -231,11 +240,12 @@ def execute_reduction(
 ) -> ReductionResult:
     """Runs the policy from ``snapshot`` to ``subgoal``, then to ``goal`` (one task).
 
-    The env must be the bare GoalEnv (no auto-reset wrapper): its own ``done`` and
-    time limit are ignored here; the episode ends when ``goal`` is reached (in either
-    segment) or after ``horizon`` steps in all. Static shapes: a ``lax.scan`` of
-    ``horizon`` steps; past the end the env keeps stepping, but those steps are
-    masked out and not counted.
+    The env must be the bare GoalEnv (no auto-reset wrapper): its own ``done`` is
+    ignored here; the episode ends when ``goal`` is reached (in either segment, by
+    ``env.success``) or after the restored task's time limit
+    (``env.task_time_limit``, at most ``horizon``) in all. Static shapes: a
+    ``lax.scan`` of ``horizon`` steps; past the end the env keeps stepping, but those
+    steps are masked out and not counted.
 
     Args:
       env: the GoalEnv.
@@ -245,15 +255,18 @@ def execute_reduction(
       subgoal: ``s_B``, ``[G]``.
       goal: the final goal ``g``, ``[G]``.
       rng: PRNG key for the policy.
-      horizon: steps for both segments together (static); to go into an
-        ``EpisodeStore`` it must equal the store's episode length.
+      horizon: the buffer length (static): at most this many steps for both
+        segments together; to go into an ``EpisodeStore`` it must equal the store's
+        episode length. The task's own time limit stops the episode earlier.
 
     Returns:
       A ``ReductionResult`` (reward 1 at the last step exactly when successful).
     """
     state0 = env.restore(snapshot, subgoal)
-    start_achieved = state0.info["achieved_goal"]
-    at_subgoal = env.reward(start_achieved, subgoal) > 0.5
+    # the achieved goal under g (stacking's names the goal's cube), for relabeling
+    start_achieved = env.restore(snapshot, goal).info["achieved_goal"]
+    limit = jnp.minimum(env.task_time_limit(state0), horizon)
+    at_subgoal = env.success(state0, subgoal) > 0.5
     state0 = _switch_goal(env, state0, goal, at_subgoal)
     carry = _ExecCarry(
         state=state0,
@@ -268,10 +281,10 @@ def execute_reduction(
         policy_action, env_action = act_fn(c.state.obs[None], key)
         policy_action = jax.tree.map(lambda a: a[0], policy_action)
         nxt = env.step(c.state, env_action[0])
-        achieved = nxt.info["achieved_goal"]
-        reached_goal = env.reward(achieved, goal) > 0.5
-        switch = ~c.toward_goal & ~reached_goal & (env.reward(achieved, subgoal) > 0.5)
+        reached_goal = env.success(nxt, goal) > 0.5
+        switch = ~c.toward_goal & ~reached_goal & (env.success(nxt, subgoal) > 0.5)
         nxt = _switch_goal(env, nxt, goal, switch)
+        achieved = nxt.info["achieved_goal"]
         steps = c.steps + active.astype(jnp.int32)
         record = (
             env.relabel(c.state.obs, goal),
@@ -282,7 +295,7 @@ def execute_reduction(
         c = _ExecCarry(
             state=nxt,
             toward_goal=c.toward_goal | (active & switch),
-            finished=c.finished | (active & (reached_goal | (steps >= horizon))),
+            finished=c.finished | (active & (reached_goal | (steps >= limit))),
             success=c.success | (active & reached_goal),
             steps=steps,
         )

@@ -492,6 +492,89 @@ def test_execute_reduction_fails_on_unreachable_subgoal():
     np.testing.assert_array_equal(good.episode.obs[:8, 0], np.arange(8))
 
 
+class DwellChain(ChainEnv):
+    """A chain whose success also asks that the position was held for one step (as
+    stacking's asks the cube to be at rest): ``reward`` alone says "in place"."""
+
+    def _start(self, pos, goal):
+        state = super()._start(pos, goal)
+        return state.replace(info={**state.info, "still": jnp.ones((), jnp.float32)})
+
+    def step(self, state, action):
+        move = jnp.round(jnp.clip(action, -1.0, 1.0))
+        pos = jnp.clip(state.pipeline_state["pos"] + move, 0.0, self.size - 1.0)
+        still = (move[0] == 0).astype(jnp.float32)
+        success = self.reward(pos, state.info["goal"]) * still
+        obs = jnp.concatenate([pos, state.info["goal"]])
+        return self.finish_step(state, {"pos": pos}, obs, pos, success=success,
+                                info={"still": still})
+
+    def success(self, state, goal):
+        return self.reward(state.info["achieved_goal"], goal) * state.info["still"]
+
+
+def test_execute_reduction_judges_reaching_by_the_envs_success():
+    """Sub-goal and goal count as reached when the env's success says so (one more
+    step at each), not when the goal-position reward does."""
+    env = DwellChain(size=10, episode_length=20)
+    res = _execute(env, toward_goal_act(), 3, 0, 6, 20)
+    ep = res.episode
+    # 3 -> 0 (3 steps), hold (1), 0 -> 6 (6 steps), hold (1)
+    assert bool(res.success) and bool(res.reached_subgoal) and int(res.env_steps) == 11
+    np.testing.assert_array_equal(ep.obs[:11, 0], [3, 2, 1, 0, 0, 1, 2, 3, 4, 5, 6])
+    np.testing.assert_array_equal(ep.reward, (np.arange(20) == 10).astype(np.float32))
+    # the horizon binds as before: 11 steps needed, 10 allowed
+    short = _execute(env, toward_goal_act(), 3, 0, 6, 10)
+    assert not bool(short.success) and bool(short.reached_subgoal)
+    assert int(short.env_steps) == 10 and not bool(short.episode.reward.any())
+
+
+class LimitChain(ChainEnv):
+    """A chain whose tasks have their own time limits: 8 steps from positions >= 3,
+    else ``episode_length`` (as stacking's depend on the cubes to stack)."""
+
+    def _start(self, pos, goal):
+        state = super()._start(pos, goal)
+        limit = jnp.where(pos[0] >= 3, 8, self.episode_length).astype(jnp.int32)
+        return state.replace(info={**state.info, "time_limit": limit})
+
+    def task_time_limit(self, state):
+        return state.info["time_limit"]
+
+
+def test_execute_reduction_stops_at_the_tasks_own_time_limit():
+    env = LimitChain(size=10, episode_length=20)
+    act = toward_goal_act()
+    res = _execute(env, act, 3, 0, 6, 20)  # needs 9 steps, the task allows 8
+    assert not bool(res.success) and bool(res.reached_subgoal) and int(res.env_steps) == 8
+    assert res.episode.mask.shape == (20,) and int(res.episode.length) == 8
+    np.testing.assert_array_equal(res.episode.mask, np.arange(20) < 8)
+    assert not bool(res.episode.reward.any())
+    ok = _execute(env, act, 2, 0, 6, 20)  # from 2 the limit is 20: 2 + 6 steps
+    assert bool(ok.success) and int(ok.env_steps) == 8
+
+
+def test_composition_clips_values_to_the_unit_interval():
+    """Two negative estimates must lose to two small positive ones (product and min)."""
+    first, second = jnp.array([-1.0, 0.1, 2.0]), jnp.array([-1.0, 0.1, 0.5])
+    np.testing.assert_allclose(reduction.compose(first, second, "product"), [0.0, 0.01, 0.5])
+    np.testing.assert_allclose(reduction.compose(first, second, "min"), [0.0, 0.1, 0.5])
+    assert int(jnp.argmax(reduction.compose(first[:2], second[:2], "product"))) == 1
+    # in the search: V = 0.1 within 4 steps of the goal, -1 beyond; from 0 to goal 4
+    # every sub-goal > 4 scores (-1) x (-1) = 1 unclipped; clipped, one in [0, 4] wins
+    env = ChainEnv(size=10, episode_length=20)
+
+    def value_fn(obs):
+        return jnp.where(jnp.abs(obs[..., 1] - obs[..., 0]) <= 4, 0.1, -1.0)
+
+    cfg = ReductionConfig(composition="product", cem=CEMConfig(population=64, iterations=1))
+    start = env.reset_task(None, jnp.array([0.0]), jnp.array([4.0]))
+    search = jax.jit(reduction.search_subgoal, static_argnums=(0, 1, 5))
+    subgoal, score = search(env, value_fn, start, jnp.array([4.0]), jax.random.PRNGKey(0), cfg)
+    assert 0.0 <= float(subgoal[0]) <= 4.0
+    np.testing.assert_allclose(score, 0.01, rtol=1e-6)
+
+
 @pytest.mark.parametrize("composition", ["product", "min"])
 def test_search_subgoal_finds_midpoint_and_reduce_tasks(composition):
     env = ChainEnv(size=10, episode_length=20)

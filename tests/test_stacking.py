@@ -162,6 +162,7 @@ def make_rollout(env: Stacking, horizon: int):
             "obs": state.obs,
             "success": state.info["success"],
             "at_rest": state.info["at_rest"],
+            "success_under_goal": env.success(state, state.info["goal"]),
             "truncation": state.info["truncation"],
             "done": state.done,
             "pen_cubes": pen_cubes,
@@ -575,6 +576,9 @@ def test_success_fires_exactly_under_the_three_conditions(env, constructed):
     assert reward[:, 1].all() and not reward[:, 2].any()
     eef_far = np.linalg.norm(out["obs"][:, :, :3] - goal[None, :, :3], axis=-1) > 0.1
     np.testing.assert_array_equal(s, reward * eef_far * out["at_rest"])
+    # the contract's success under the state's own goal is the env's success (task
+    # reduction judges by it): never while the cube is held at the goal (B)
+    np.testing.assert_array_equal(out["success_under_goal"], s)
     # own time limits: C (started 3 steps before it) truncates on its 3rd step, B (never
     # successful) on its 100th; successes (A, D) are not truncations
     trunc = out["truncation"]
@@ -700,6 +704,47 @@ def test_imagine_subgoal_bounds_and_projection(env, random_play):
     assert proj[3:].sum() == 1 and movable[int(proj[3:].argmax())]
     for bad in np.flatnonzero(~movable):  # base or absent cubes are never chosen
         assert movable[int(env.project_subgoal(state, wild.at[3 + bad].set(100.0))[3:].argmax())]
+
+
+
+def _placeable(env, state, sub) -> bool:
+    """On the table (z = half a cube), or on top of the cubes standing at the goal's
+    xy, centred there."""
+    cubes = np.asarray(Stacking.tokens(state.obs, env.n_cubes)[1][:, :3])
+    present = np.asarray(state.info["cube_mask"]) > 0.5
+    sid, goal_xy = int(np.argmax(sub[3:])), np.asarray(state.info["goal"][:2])
+    if abs(sub[2] - HALF) < 1e-6 and np.linalg.norm(sub[:2] - goal_xy) >= 0.05:
+        return True
+    column = present & (np.arange(env.n_cubes) != sid)
+    column &= np.linalg.norm(cubes[:, :2] - goal_xy, axis=-1) < HALF
+    return bool(np.allclose(sub[:2], goal_xy) and np.isclose(sub[2], tower_height(column.sum())))
+
+
+def test_projected_subgoals_are_placeable(env, samples):
+    """Sub-goals drawn uniformly over the box (as the CEM's first population) and
+    projected lie on the table or on top of the goal's tower, never in the air."""
+    proj = jax.jit(jax.vmap(env.project_subgoal, in_axes=(None, 0)))
+    rng = np.random.default_rng(0)
+    towers = 0
+    for b in range(8):
+        state = _take(samples, b)
+        low, high = (np.asarray(x) for x in env.subgoal_bounds(state))
+        raw = rng.uniform(low, high, size=(256, env.goal_size)).astype(np.float32)
+        # a quarter aimed at the goal's tower
+        raw[:64, :2] = np.asarray(state.info["goal"][:2]) + rng.uniform(-0.04, 0.04, (64, 2))
+        subs = np.asarray(proj(state, jnp.asarray(raw)))
+        assert all(_placeable(env, state, sub) for sub in subs), b
+        n_base = int(np.asarray(state.info["base_mask"]).sum())
+        on_tower = subs[:64]
+        np.testing.assert_allclose(on_tower[:, :2], np.broadcast_to(state.info["goal"][:2], (64, 2)))
+        assert np.all(on_tower[:, 2] >= float(tower_height(n_base)) - 1e-6)
+        towers += n_base > 0
+    assert towers >= 2  # some of the tasks had a base to build on
+    # the old box (floating cubes) stays available
+    box = dataclasses.replace(env.config, subgoal_heights="box")
+    wild = jnp.concatenate([jnp.array([0.4, 0.1, 0.2]), jax.nn.one_hot(0, env.n_cubes)])
+    floating = Stacking(box).project_subgoal(_take(samples, 0), wild)
+    np.testing.assert_allclose(floating[2], 0.2)
 
 
 def test_named_task(env):
