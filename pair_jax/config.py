@@ -111,7 +111,10 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     """global-norm gradient clipping"""
     normalize_advantages: bool = True
-    """standardise advantages within each minibatch"""
+    """standardise the PPO advantages (over advantage_norm_scope)"""
+    advantage_norm_scope: Literal["batch", "minibatch"] = "batch"
+    """standardise over the whole batch of an iteration (the authors' code) or within each
+    minibatch (brax's, this project's earlier default)"""
     intrinsic_alpha: float = 0.0
     """alpha of the value-difference intrinsic reward alpha*(V_s(s')-V_s(s)); 0 turns it off"""
     intrinsic_zero_at_episode_end: bool = False

@@ -73,7 +73,7 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
     log_prob = nets.dist.log_prob(out, batch.action)
     entropy = nets.dist.entropy(out)
     adv = batch.advantage
-    if cfg.normalize_advantages:
+    if cfg.normalize_advantages and cfg.advantage_norm_scope == "minibatch":
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     ratio = jnp.exp(log_prob - batch.log_prob)
     surrogate = jnp.minimum(
@@ -121,14 +121,29 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     )
 
 
+def normalize_batch_advantages(batch):
+    """``batch`` with its advantages standardised over the whole batch (for a batch
+    that joins a PPO batch with other data, e.g. ``phase.JointBatch``: its ``rl`` part)."""
+    if hasattr(batch, "rl"):
+        return batch.replace(rl=normalize_batch_advantages(batch.rl))
+    adv = batch.advantage
+    return batch.replace(advantage=(adv - adv.mean()) / (adv.std() + 1e-8))
+
+
 def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg: PPOConfig,
            loss_fn=ppo_loss):
     """``num_epochs`` x ``num_minibatches`` gradient steps on one batch.
+
+    With ``normalize_advantages`` and ``advantage_norm_scope="batch"`` the advantages
+    are standardised once over the whole batch (the authors'), else per minibatch in
+    ``ppo_loss``.
 
     ``batch`` leaves are ``[N, ...]`` with ``N`` divisible by ``num_minibatches``.
     ``loss_fn(params, nets, minibatch, cfg) -> (loss, metrics)``.
     Returns ``(params, opt_state, metrics)`` with metrics averaged over all steps.
     """
+    if cfg.normalize_advantages and cfg.advantage_norm_scope == "batch":
+        batch = normalize_batch_advantages(batch)
     n = batch.obs.shape[0]
     mb = n // cfg.num_minibatches
 

@@ -512,3 +512,15 @@ def test_long_random_episodes_stay_finite_and_in_the_maze(env, fns):
         new = xy_to_cell(xy)
         assert np.all(np.abs(new - cells).sum(-1) <= 1)  # moves only to a neighbour cell
         cells = new
+
+
+def test_success_and_time_limit_are_the_reward_and_episode_length(env, rollout):
+    """Task reduction judges by ``env.success`` and stops at ``env.task_time_limit``;
+    here they are the goal reward and ``episode_length``, so reduction is as before."""
+    for s in rollout[1:]:
+        achieved = s.info["achieved_goal"]
+        for goal in (s.info["goal"], achieved, achieved + 0.04, achieved + 1.0):
+            np.testing.assert_array_equal(jax.vmap(env.success)(s, goal),
+                                          env.reward(achieved, goal))
+        np.testing.assert_array_equal(jax.vmap(env.success)(s, s.info["goal"]), s.info["success"])
+        assert int(env.task_time_limit(s)) == env.episode_length

@@ -151,3 +151,29 @@ def test_update_lowers_loss_and_leaves_obs_stats():
     assert float(loss1) < float(loss0)
     assert metrics["grad_norm"].shape == ()
     jax.tree_util.tree_map(np.testing.assert_array_equal, new["obs_stats"], params["obs_stats"])
+
+
+def test_advantages_standardised_over_the_batch_not_the_minibatch():
+    """The authors normalise per batch: a minibatch of uniformly good advantages stays
+    positive (per minibatch it would be centred to 0)."""
+    batch = ppo.Batch(
+        obs=jnp.zeros((4, 1)), action=jnp.zeros((4, 1), jnp.int32), log_prob=jnp.zeros(4),
+        advantage=jnp.array([1.0, 1.0, 3.0, 3.0]),
+        return_total=jnp.zeros(4), return_sparse=jnp.zeros(4),
+        value_total=jnp.zeros(4), value_sparse=jnp.zeros(4),
+    )
+    np.testing.assert_allclose(ppo.normalize_batch_advantages(batch).advantage,
+                               [-1.0, -1.0, 1.0, 1.0], rtol=1e-6)
+    # the loss leaves batch-normalised advantages alone (scope "batch"), so a minibatch
+    # of two equal advantages is not centred to zero
+    nets = make_networks(NetworkConfig(policy_hidden=(4,), value_hidden=(4,)), 1, 3)
+    params = nets.init(jax.random.PRNGKey(0), 1)
+    own = nets.dist.log_prob(nets.policy_out(params, batch.obs), batch.action)  # ratio 1
+    mb = jax.tree_util.tree_map(lambda x: x[2:], ppo.normalize_batch_advantages(
+        batch.replace(log_prob=own)))
+    scoped = ppo.ppo_loss(params, nets, mb, PPOConfig())[1]["loss/policy"]
+    raw = ppo.ppo_loss(params, nets, mb, PPOConfig(normalize_advantages=False))[1]["loss/policy"]
+    per_mb = ppo.ppo_loss(params, nets, mb, PPOConfig(advantage_norm_scope="minibatch"))
+    np.testing.assert_allclose(scoped, raw, rtol=1e-6)
+    assert float(scoped) < -0.5 and abs(float(per_mb[1]["loss/policy"])) < 1e-6
+

@@ -195,3 +195,15 @@ def test_auto_reset_starts_fresh_tasks(env):
     np.testing.assert_array_equal(np.asarray(s.info["final_achieved_goal"]),
                                   np.asarray(s.info["final_obs"])[:, 2:4])
     assert np.all(np.any(np.asarray(s.info["goal"])[at_limit] != first_goal[at_limit], axis=-1))
+
+
+def test_success_and_time_limit_are_the_reward_and_episode_length(env, random_states):
+    """Task reduction judges by ``env.success`` and stops at ``env.task_time_limit``;
+    here they are the goal reward and ``episode_length``, so reduction is as before."""
+    for s in random_states[1:]:
+        achieved = s.info["achieved_goal"]
+        for goal in (s.info["goal"], achieved, achieved + 0.04, achieved + 1.0):
+            np.testing.assert_array_equal(jax.vmap(env.success)(s, goal),
+                                          env.reward(achieved, goal))
+        np.testing.assert_array_equal(jax.vmap(env.success)(s, s.info["goal"]), s.info["success"])
+        assert int(env.task_time_limit(s)) == env.episode_length
