@@ -9,8 +9,10 @@ driven by 8 torque motors.
 * Observation ``[qpos (15), qvel (14), goal (2)]``: qpos holds the torso's xyz
   position and orientation quaternion, then the 8 joint angles.
 * Action 8-D, continuous, in ``[-1, 1]``; the env sends the torque command
-  ``action_scale * action`` (N m, gear 1). The paper's policy output clipped to
-  ``[-30, 30]`` is our action times 30.
+  ``action_scale * action`` (N m, gear 1). The paper clips raw policy outputs to
+  ``[-30, 30]``: the same torque range, but not the same exploration (a Gaussian
+  over ``[-1, 1]`` with log-std -0.5 explores with about 18 N m; see the README's
+  departures).
 * Goal: a 2-D xy position; achieved goal: the torso's xy (its centre of mass).
   Reward 1 and episode end when the two are less than 2 m apart; at most 500 steps
   (0.1 s each, 50 s of simulated time).
@@ -167,7 +169,7 @@ class AntMazeConfig:
     success_threshold: float = 2.0
     """torso-goal distance (m) under which the episode succeeds"""
     action_scale: float = 30.0
-    """joint torque (N m) commanded by action +-1; the paper clips to [-30, 30]"""
+    """joint torque (N m) commanded by action +-1; the paper clips raw outputs to [-30, 30]"""
     substeps: int = 5
     """physics steps per control step (20 ms each: a 0.1 s control period)"""
     start_margin: float = 1.0

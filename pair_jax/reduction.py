@@ -12,9 +12,10 @@ For a failed task ``(s_0, g)``:
    ``s_B`` is reached, switch the goal to ``g`` and continue; one time limit, the
    restored task's own (``env.task_time_limit``), covers both segments. "Reached" is
    the env's own success under that goal (``env.success``: for stacking the cube in
-   place, the hand away and the cube at rest), not the goal-position reward. The stitched trajectory, every observation relabeled to ``g``, is
-   a demonstration for ``g`` when ``g`` is reached. Its env steps count toward the
-   sample budget whether it succeeds or not.
+   place, the hand away and the cube at rest), not the goal-position reward. The
+   stitched trajectory, every observation relabeled to ``g``, is a demonstration for
+   ``g`` when ``g`` is reached. Its env steps count toward the sample budget whether
+   it succeeds or not.
 
 Everything is for one task, with static shapes; ``reduce_tasks`` vmaps it over many.
 """

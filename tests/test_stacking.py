@@ -736,7 +736,8 @@ def test_projected_subgoals_are_placeable(env, samples):
         assert all(_placeable(env, state, sub) for sub in subs), b
         n_base = int(np.asarray(state.info["base_mask"]).sum())
         on_tower = subs[:64]
-        np.testing.assert_allclose(on_tower[:, :2], np.broadcast_to(state.info["goal"][:2], (64, 2)))
+        goal_xy = np.broadcast_to(state.info["goal"][:2], (64, 2))
+        np.testing.assert_allclose(on_tower[:, :2], goal_xy)
         assert np.all(on_tower[:, 2] >= float(tower_height(n_base)) - 1e-6)
         towers += n_base > 0
     assert towers >= 2  # some of the tasks had a base to build on
