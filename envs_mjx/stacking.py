@@ -67,6 +67,11 @@ when a cube comes to rest. ``info['at_rest']`` holds it. Reward 0/1; the episode
 success. ``reward(achieved_goal, goal)`` is the position (3 cm) and id part only:
 the eef-distance and rest conditions are conditions on the state, outside the goal,
 so a relabelled transition's reward is 1 when the named cube was in place.
+``success(state, goal)`` is the full success under any goal (each cube's rest flag is
+kept in ``info['cube_rest']``); task reduction judges sub-goals and goals by it.
+Task reduction's sub-goals (``project_subgoal``) name a present non-base cube and lie
+on the table, or on top of the goal's tower when their xy is within
+``subgoal_tower_radius`` of the goal's (``subgoal_heights="box"``: anywhere in the box).
 
 Time limit: 100 steps for ``n_to_stack <= 2``, else ``50 n_to_stack``;
 ``info['time_limit']`` holds the episode's own limit and truncation uses it;
