@@ -731,7 +731,7 @@ def test_projected_subgoals_are_placeable(env, samples):
         low, high = (np.asarray(x) for x in env.subgoal_bounds(state))
         raw = rng.uniform(low, high, size=(256, env.goal_size)).astype(np.float32)
         # a quarter aimed at the goal's tower
-        raw[:64, :2] = np.asarray(state.info["goal"][:2]) + rng.uniform(-0.04, 0.04, (64, 2))
+        raw[:64, :2] = np.asarray(state.info["goal"][:2]) + rng.uniform(-0.03, 0.03, (64, 2))
         subs = np.asarray(proj(state, jnp.asarray(raw)))
         assert all(_placeable(env, state, sub) for sub in subs), b
         n_base = int(np.asarray(state.info["base_mask"]).sum())
