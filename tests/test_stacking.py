@@ -878,3 +878,29 @@ def test_arm_stacks_through_the_discrete_actions():
         arm, _scripted_layouts(arm), [RANDOM, NOISY, RANDOM, NOISY], 2, jax.random.PRNGKey(8)
     )
     assert np.all(np.isfinite(out["obs"])) and out["pen_cubes"].max() < 5e-3
+
+
+@pytest.mark.slow
+def test_reduction_needs_the_release_and_stops_at_the_tasks_own_limit(env):
+    """The target held at the goal (constructed state B) is in place by position, but
+    the env's success needs the hand away: holding still, task reduction toward that
+    goal never succeeds, and it stops at the 1-cube task's 100 steps, not the 6-cube
+    env's 300 (the buffer keeps 300)."""
+    from pair_jax import reduction
+
+    start, goal = env.compose(_constructed_layouts(env)[1])
+    state = jax.jit(env.reset_task)(jax.random.PRNGKey(0), start, goal)
+    assert float(env.reward(state.info["achieved_goal"], goal)) == 1.0
+    assert float(env.success(state, goal)) == 0.0
+
+    def hold(obs, rng):
+        bins = jnp.full((obs.shape[0], 4), (env.action_bins - 1) // 2, jnp.int32)
+        return bins, bins_to_action(bins, env.action_bins)
+
+    run = jax.jit(reduction.execute_reduction, static_argnums=(0, 1, 6))
+    res = run(env, hold, env.snapshot(state), goal, goal, jax.random.PRNGKey(1),
+              env.episode_length)
+    assert env.episode_length == 300 and res.episode.mask.shape == (300,)
+    assert not bool(res.success) and not bool(res.reached_subgoal)
+    assert int(res.env_steps) == 100 and int(res.episode.length) == 100
+
