@@ -87,7 +87,7 @@ def run_ours(env_name, num_envs, unroll, iterations, minibatches, epochs, hidden
     from pair_jax import config
     from pair_jax.train import Trainer
 
-    cfg = config.replace(config.preset(env_name, "gpu"), **{
+    cfg = config.replace(config.preset(env_name, "gpu"), algo="ppo", **{
         "ppo.num_envs": num_envs, "ppo.unroll_length": unroll, "ppo.num_minibatches": minibatches,
         "ppo.num_epochs": epochs, "run.iterations_per_call": 1,
         "network.policy_hidden": hidden, "network.value_hidden": hidden,

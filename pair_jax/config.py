@@ -471,8 +471,8 @@ class TrainConfig:
     """env config overrides as KEY=VALUE, typed by the env's config class (e.g.
     n_cubes=2 variant=arm rest_check=simulate)"""
     algo: Literal["pair", "pair_no_rint", "pair_no_reduction", "pair_no_relabel", "ppo",
-                  "sil", "sir", "gcsl", "gcsl_buffer", "phasic_awac", "phasic_dt"] = "ppo"
-    """algorithm (pair_jax.algorithms): pair and its ablations; ppo; sil / sir (SL joined
+                  "sil", "sir", "gcsl", "gcsl_buffer", "phasic_awac", "phasic_dt"] = "pair"
+    """algorithm (pair_jax.algorithms): pair (the default) and its ablations; ppo; sil / sir (SL joined
     to PPO); gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases);
     phasic_awac / phasic_dt (offline-RL variants of PAIR's SL phase, Sec. 6.1)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
@@ -763,7 +763,7 @@ def _push(scale: str) -> TrainConfig:
         run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
         pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction,
                           stores=StoreConfig(demo_capacity=2048, failure_capacity=512))
-    return TrainConfig(env="push", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
+    return TrainConfig(env="push", algo="pair", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
 
 
 def _antmaze(scale: str) -> TrainConfig:
@@ -788,7 +788,7 @@ def _antmaze(scale: str) -> TrainConfig:
                           reduction=ReductionConfig(cem=CEMConfig(population=256)))
     # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
     pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
-    return TrainConfig(env="antmaze", ppo=ppo, network=net, run=run, pair=pair)
+    return TrainConfig(env="antmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
 
 
 def _stacking(scale: str) -> TrainConfig:
@@ -824,6 +824,9 @@ def _stacking(scale: str) -> TrainConfig:
 
 
 _PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking}
+
+CPU_SMOKE_PRESETS = frozenset({"antmaze", "stacking"})
+"""envs whose CPU preset only checks the pipeline (too small to solve the task)"""
 
 
 def register_preset(env: str, fn) -> None:

@@ -21,7 +21,7 @@ from pair_jax import cli, render, train
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = [
-    "--env", "push", "--scale", "cpu", "--ppo.num-envs", "8", "--ppo.unroll-length", "8",
+    "--env", "push", "--scale", "cpu", "--algo", "ppo", "--ppo.num-envs", "8", "--ppo.unroll-length", "8",
     "--ppo.num-minibatches", "2", "--ppo.num-epochs", "2", "--network.policy-hidden", "32", "32",
     "--network.value-hidden", "32", "32", "--run.iterations-per-call", "2",
     "--run.checkpoint-every", "1", "--run.eval-every", "0", "--ppo.intrinsic-alpha", "0.5",

@@ -19,7 +19,7 @@ envs_mjx.registry.setdefault("level_line", LevelLine)
 
 def level_cfg(tmp_path=None, easy: int = 3, **changes) -> config.TrainConfig:
     cfg = config.TrainConfig(
-        env="level_line", env_options=(f"easy_levels={easy}",),
+        env="level_line", algo="ppo", env_options=(f"easy_levels={easy}",),
         ppo=config.PPOConfig(num_envs=16, unroll_length=4, num_minibatches=2, num_epochs=1),
         network=config.NetworkConfig(policy_hidden=(8,), value_hidden=(8,)),
         curriculum=config.CurriculumConfig(enabled=True, n_levels=3, window=64, min_episodes=16),
@@ -175,7 +175,7 @@ def test_stacking_presets_and_their_checks():
     with pytest.raises(config.ConfigError, match="env_options: .*n_cubes must be in"):
         train.Trainer(config.replace(cpu, env_options=("n_cubes=99",)))
     with pytest.raises(config.ConfigError, match="curriculum.enabled: env 'push' has no"):
-        train.Trainer(config.replace(config.preset("push", "cpu"),
+        train.Trainer(config.replace(config.preset("push", "cpu"), algo="ppo",
                                      **{"curriculum.enabled": True, "curriculum.n_levels": 1}))
 
 

@@ -16,7 +16,7 @@ from pair_jax.train import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = [
-    "--env", "push", "--scale", "cpu", "--ppo.num-envs", "8", "--ppo.unroll-length", "8",
+    "--env", "push", "--scale", "cpu", "--algo", "ppo", "--ppo.num-envs", "8", "--ppo.unroll-length", "8",
     "--ppo.num-minibatches", "2", "--ppo.num-epochs", "1", "--network.policy-hidden", "16",
     "--network.value-hidden", "16", "--run.iterations-per-call", "1", "--run.checkpoint-every", "1",
     "--run.eval-every", "0", "--run.total-env-steps", str(64 * 40), "--run.name", "k",

@@ -67,7 +67,7 @@ def test_absurd_config_is_refused_naming_the_fields(monkeypatch):
     for env in ("push", "antmaze"):  # the paper's GPU presets fit
         for algo in ("ppo", "pair"):
             config.replace(config.preset(env, "gpu"), algo=algo).validate()
-    huge = config.replace(config.preset("push", "gpu"), **{"ppo.num_envs": 2**20,
+    huge = config.replace(config.preset("push", "gpu"), algo="ppo", **{"ppo.num_envs": 2**20,
                                                          "ppo.unroll_length": 512})
     with pytest.raises(config.ConfigError,
                        match=r"memory: .* more than the memory of the device \(Fake GPU\) "

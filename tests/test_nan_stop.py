@@ -47,7 +47,7 @@ envs_mjx.registry.setdefault("line_reach", LineReach)
 
 def tiny(tmp, env):
     return config.TrainConfig(
-        env=env,
+        env=env, algo="ppo",
         ppo=config.PPOConfig(num_envs=8, unroll_length=8, num_minibatches=2, num_epochs=1),
         network=config.NetworkConfig(policy_hidden=(16,), value_hidden=(16,)),
         run=config.RunConfig(name="nan", runs_dir=str(tmp), total_env_steps=5 * PER_CALL,

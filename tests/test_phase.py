@@ -108,7 +108,7 @@ def test_cli_lists_and_parses_the_pair_fields(capsys):
 
 
 def test_trainer_dispatches_on_algo():
-    base = config.TrainConfig(env="line_reach", ppo=config.PPOConfig(num_envs=4, unroll_length=8,
+    base = config.TrainConfig(env="line_reach", algo="ppo", ppo=config.PPOConfig(num_envs=4, unroll_length=8,
                                                                      num_minibatches=2),
                               pair=config.PAIRConfig(online_steps=64))
     assert type(train.Trainer(base)) is train.Trainer

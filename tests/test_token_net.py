@@ -116,4 +116,4 @@ def test_token_config_is_checked():
     with pytest.raises(config.ConfigError, match="network.kind: 'tokens' needs object tokens"):
         from pair_jax import train
 
-        train.Trainer(config.replace(config.preset("push", "cpu"), **{"network.kind": "tokens"}))
+        train.Trainer(config.replace(config.preset("push", "cpu"), algo="ppo", **{"network.kind": "tokens"}))

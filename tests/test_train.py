@@ -19,7 +19,7 @@ envs_mjx.registry.setdefault("line_reach", LineReach)
 def tiny_push(tmp_path, **changes):
     cfg = config.preset("push", "cpu")
     base = {
-        "ppo.num_envs": 8, "ppo.unroll_length": 8, "ppo.num_minibatches": 2, "ppo.num_epochs": 2,
+        "algo": "ppo", "ppo.num_envs": 8, "ppo.unroll_length": 8, "ppo.num_minibatches": 2, "ppo.num_epochs": 2,
         "network.policy_hidden": (32, 32), "network.value_hidden": (32, 32),
         "run.iterations_per_call": 2, "run.checkpoint_every": 1, "run.eval_every": 0,
         "run.runs_dir": str(tmp_path), "run.name": "tiny", "run.progress": False,
@@ -145,7 +145,7 @@ def test_nonfinite_metrics_stop_with_location():
 # ------------------------------------------------------------------------ learning
 def test_ppo_learns_line_reach(tmp_path):
     cfg = config.TrainConfig(
-        env="line_reach",
+        env="line_reach", algo="ppo",
         ppo=config.PPOConfig(num_envs=32, unroll_length=32, num_minibatches=4, num_epochs=4,
                              learning_rate=3e-3, intrinsic_alpha=0.5),
         network=config.NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32)),
