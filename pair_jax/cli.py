@@ -28,16 +28,73 @@ def _default_scale() -> str:
     return "gpu" if jax.default_backend() == "gpu" else "cpu"
 
 
+def _shape(cfg) -> str:
+    return (f"{cfg.ppo.num_envs} envs x {cfg.ppo.unroll_length} steps per PPO iteration, "
+            f"{cfg.run.total_env_steps:,} samples")
+
+
+def scale_line(cfg, scale: str, gpu_found: bool) -> str:
+    """The first line of ``train``: which preset scale runs (and why), and for a CPU
+    smoke preset what the paper-scale one needs. ``cfg`` is the run's config."""
+    from pair_jax import config
+
+    where = "a GPU found" if gpu_found else "no GPU found"
+    head = f"[{cfg.env}] {cfg.algo} | {where}"
+    if scale == "gpu":
+        return f"{head}: the paper-scale GPU preset ({_shape(cfg)})"
+    if cfg.env not in config.CPU_SMOKE_PRESETS:
+        return (f"{head}: the CPU preset ({_shape(cfg)}); --scale gpu is the paper's "
+                "batch (needs a GPU)")
+    gpu = config.preset(cfg.env, "gpu")
+    return (f"{head}: a small CPU smoke preset ({_shape(cfg)}): it checks the pipeline end to "
+            f"end, it does not solve {cfg.env}. The paper-scale preset (--scale gpu: "
+            f"{_shape(gpu)}) needs a CUDA GPU (.venv/bin/pip install -e '.[cuda]')")
+
+
+def finish_lines(cfg, result: dict, wall_s: float) -> list[str]:
+    """The last lines of ``train``: what the run reached, and what to run next."""
+    m, run_dir = result.get("metrics") or {}, result["run_dir"]
+    reached = [f"{m['env_steps']:,} env steps"] if "env_steps" in m else []
+    if "eval_success" in m:
+        reached.append(f"evaluation success {m['eval_success']:.3f} on "
+                       f"{cfg.run.eval_episodes} fresh tasks")
+    if "train_success" in m:
+        reached.append(f"train success {m['train_success']:.3f}")
+    done = ", ".join(reached) if reached else "nothing left to run"
+    tool = _tool()
+    lines = [f"[{cfg.run_name()}] done in {wall_s:.0f}s: {done}", "next:"]
+    lines += [f"  {tool} evaluate {run_dir}  # success on 256 fresh tasks",
+              f"  {tool} render {run_dir} -o {cfg.env}.mp4  # a video of the policy",
+              f"  {tool} plot {run_dir} -o {cfg.env}.png  # success vs samples",
+              f"  make train ENV={cfg.env} ARGS=\"--scale gpu\"  # the paper-scale preset (on a GPU)"]
+    return lines
+
+
+def _tool() -> str:
+    """How to call ``pair-jax`` from here: the script next to this Python (relative to
+    the working directory when below it, e.g. ``.venv/bin/pair-jax``), else its name."""
+    script = os.path.join(os.path.dirname(sys.executable), "pair-jax")
+    if not os.path.exists(script):
+        return "pair-jax"
+    rel = os.path.relpath(script)
+    return rel if not rel.startswith("..") else script
+
+
+def _pre_args(argv: list[str]):
+    """``(--env / --scale namespace, the other arguments)``."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--env", default="push")
+    pre.add_argument("--scale", default="auto", choices=_SCALES)
+    return pre.parse_known_args(argv)
+
+
 def parse_train_args(argv: list[str]):
     """``(TrainConfig, rest)`` from ``--env`` / ``--scale`` and the generated flags."""
     import tyro
 
     from pair_jax import config
 
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--env", default="push")
-    pre.add_argument("--scale", default="auto", choices=_SCALES)
-    known, rest = pre.parse_known_args(argv)
+    known, rest = _pre_args(argv)
     # JAX's multi-process runtime starts before anything touches a backend (--scale auto)
     from pair_jax import parallel
 
@@ -60,19 +117,30 @@ def parse_train_args(argv: list[str]):
 
 
 def cmd_train(argv: list[str]) -> int:
-    from pair_jax import config, train
+    import time
 
+    from pair_jax import config, parallel, train
+
+    t0 = time.time()
     cfg = parse_train_args(argv)
     try:
         cfg.validate()
     except config.ConfigError as e:
         print(f"error: invalid config: {e}", file=sys.stderr)
         return 2
+    main = parallel.is_main_process()
+    gpu = _default_scale() == "gpu"
+    if main:  # before anything compiles
+        requested = _pre_args(argv)[0].scale
+        print(scale_line(cfg, ("gpu" if gpu else "cpu") if requested == "auto" else requested,
+                         gpu), flush=True)
     try:
-        train.train(cfg)
+        result = train.train(cfg)
     except (train.CheckpointError, train.NonFiniteError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    if main:
+        print("\n".join(finish_lines(cfg, result, time.time() - t0)), flush=True)
     return 0
 
 

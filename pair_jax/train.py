@@ -489,6 +489,55 @@ class TensorBoardLog:
             self.writer = None
 
 
+#: JAX's events whose time spans are compilation: tracing, lowering, XLA compile (or a
+#: persistent-cache load)
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+
+def union_seconds(spans: list[tuple[float, float]]) -> float:
+    """Length of the union of ``(start, end)`` intervals (a nested jit traced inside
+    another's trace counts once)."""
+    total, reach = 0.0, -math.inf
+    for start, end in sorted(spans):
+        if end > reach:
+            total += end - max(start, reach)
+            reach = end
+    return total
+
+
+class CompileClock:
+    """Seconds JAX has spent compiling since this clock started: the union of the time
+    spans of ``COMPILE_EVENTS`` (jax.monitoring), so that progress can leave them out."""
+
+    def __init__(self):
+        self.spans: list[tuple[float, float]] = []
+        self.listening = True
+        jax.monitoring.register_event_time_span_listener(self._listen)
+
+    def _listen(self, event: str, start: float, end: float, **_: Any) -> None:
+        if event in COMPILE_EVENTS:
+            self.spans.append((start, end))
+
+    def seconds(self) -> float:
+        return union_seconds(self.spans)
+
+    def close(self) -> None:
+        unregister = getattr(jax.monitoring, "unregister_event_time_span_listener", None)
+        if unregister is not None and self.listening:
+            unregister(self._listen)
+        self.listening = False
+
+
+def eta_seconds(elapsed_s: float, compile_s: float, done_steps: int, left_steps: int) -> float:
+    """Seconds until ``left_steps`` more env steps at the rate of the ``done_steps`` of this
+    process so far, compilation (``compile_s`` of ``elapsed_s``) not counted."""
+    if done_steps <= 0:
+        return math.inf
+    return max(elapsed_s - compile_s, 0.0) * max(left_steps, 0) / done_steps
+
+
 def _fmt_time(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -547,6 +596,14 @@ def train(cfg: TrainConfig, out=sys.stdout, trainer: Trainer | None = None) -> d
     from ``cfg`` at most in the resumable fields (``run.total_env_steps``, ...), so that
     a driver running one run in stages compiles once.
     """
+    clock = CompileClock()  # from here: building the trainer traces too
+    try:
+        return _train(cfg, out, trainer, clock)
+    finally:
+        clock.close()
+
+
+def _train(cfg: TrainConfig, out, trainer: Trainer | None, clock: CompileClock) -> dict:
     if trainer is None:
         trainer = Trainer(cfg)
     else:
@@ -558,7 +615,7 @@ def train(cfg: TrainConfig, out=sys.stdout, trainer: Trainer | None = None) -> d
     os.makedirs(run_dir, exist_ok=True)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
     try:
-        return _run(cfg, trainer, ckpt, run_dir, out)
+        return _run(cfg, trainer, ckpt, run_dir, out, clock)
     finally:
         ckpt.close()
 
@@ -573,7 +630,8 @@ class NullLog:
         pass
 
 
-def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out) -> dict:
+def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out,
+         clock: CompileClock) -> dict:
     main = parallel.is_main_process()  # several processes: the first one logs
     if not main:
         out = io.StringIO()
@@ -599,7 +657,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
                          resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
         tbs = _tensorboard_logs(run_dir, seeds, resume, out)
     try:
-        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs)
+        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs, clock)
     finally:
         for tb in tbs:
             tb.close()
@@ -641,13 +699,16 @@ def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
-          calls: int, log: MetricsLog, tbs: list[TensorBoardLog]) -> dict:
+          calls: int, log: MetricsLog, tbs: list[TensorBoardLog],
+          clock: CompileClock | None = None) -> dict:
     seeds = seed_numbers(cfg)
     many = len(seeds) > 1
     total = cfg.run.total_env_steps
     last: dict[str, Any] = {}
     t_start = time.time()
+    compile_at_start = clock.seconds() if clock is not None else 0.0
     steps_at_start = min(_per_seed(ts.env_steps))
+    first_line = True
     while min(_per_seed(ts.env_steps)) < total:
         t0 = time.time()
         steps_before = _per_seed(ts.env_steps)
@@ -691,10 +752,15 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             rows.append(row)
         last = rows[0] if not many else mean_row(rows)
         if cfg.run.progress:
-            done_frac = (min(env_steps) - steps_at_start) / max(total - steps_at_start, 1)
-            eta = (time.time() - t_start) * max(1 - done_frac, 0.0) / max(done_frac, 1e-9)
+            compiling = clock.seconds() - compile_at_start if clock is not None else 0.0
+            eta = eta_seconds(time.time() - t_start, compiling, min(env_steps) - steps_at_start,
+                              total - min(env_steps))
             seeds_part = f"{len(rows)} seeds | " if many else ""
-            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)} | ETA {_fmt_time(eta)}",
+            tail = f"ETA {_fmt_time(eta)}"
+            if first_line and clock is not None:  # the run so far is mostly compilation
+                tail += f" (compilation {clock.seconds():.0f}s, not counted)"
+            first_line = False
+            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)} | {tail}",
                   file=out, flush=True)
         if calls % cfg.run.checkpoint_every == 0 or final:
             counters = {"calls": calls, "env_steps": min(env_steps)}

@@ -1,0 +1,157 @@
+"""A newcomer's first run: PAIR by default, the first line (scale, compilation), the ETA
+without compilation, the last lines (what was reached, what next), and (slow) that the
+CPU preset of Push learns."""
+
+import io
+import math
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pair_jax import cli, config, train
+
+
+# --------------------------------------------------------------- PAIR by default
+def test_pair_is_the_default_and_ppo_one_flag_away():
+    assert config.TrainConfig().algo == "pair"
+    for env in ("push", "antmaze", "stacking"):
+        for scale in ("cpu", "gpu"):
+            assert config.preset(env, scale).algo == "pair", (env, scale)
+    cfg = cli.parse_train_args(["--env", "push", "--scale", "cpu"])
+    assert cfg.algo == "pair" and cfg.run_name() == "push-pair-s0"
+    assert cli.parse_train_args(["--env", "push", "--scale", "cpu", "--algo", "ppo"]).algo == "ppo"
+
+
+# ------------------------------------------------------------------- first line
+def test_first_line_names_the_cpu_smoke_preset_and_what_the_gpu_one_needs():
+    for env in ("antmaze", "stacking"):
+        cfg = config.preset(env, "cpu")
+        line = cli.scale_line(cfg, "cpu", gpu_found=False)
+        p, g = cfg.ppo, config.preset(env, "gpu")
+        assert line.startswith(f"[{env}] pair | no GPU found: a small CPU smoke preset "
+                               f"({p.num_envs} envs x {p.unroll_length} steps per PPO "
+                               f"iteration, {cfg.run.total_env_steps:,} samples)"), line
+        assert (f"--scale gpu: {g.ppo.num_envs} envs x {g.ppo.unroll_length} steps per PPO "
+                f"iteration, {g.run.total_env_steps:,} samples) needs a CUDA GPU") in line
+    push = cli.scale_line(config.preset("push", "cpu"), "cpu", gpu_found=False)
+    assert push.startswith("[push] pair | no GPU found: the CPU preset (64 envs x 32 steps")
+    assert "smoke" not in push
+    gpu = cli.scale_line(config.preset("antmaze", "gpu"), "gpu", gpu_found=True)
+    assert gpu == ("[antmaze] pair | a GPU found: the paper-scale GPU preset (4096 envs x 64 "
+                   "steps per PPO iteration, 200,000,000 samples)")
+
+
+def test_train_prints_the_scale_line_before_anything_compiles(monkeypatch, capsys, tmp_path):
+    called = []
+
+    def fake_train(cfg):
+        called.append(capsys.readouterr().out)  # what was printed before training began
+        return {"metrics": {}, "run_dir": str(tmp_path / "r")}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(cli, "_default_scale", lambda: "cpu")
+    assert cli.main(["train", "--env", "antmaze", "--run.runs-dir", str(tmp_path)]) == 0
+    assert called[0].splitlines()[0].startswith("[antmaze] pair | no GPU found: a small CPU "
+                                                "smoke preset")
+
+
+# ---------------------------------------------------------- compilation and ETA
+def test_union_seconds_counts_nested_spans_once():
+    assert train.union_seconds([]) == 0.0
+    assert train.union_seconds([(5.0, 12.0), (0.0, 10.0), (2.0, 3.0), (20.0, 21.0)]) == 13.0
+
+
+def test_eta_leaves_out_compilation():
+    # 20,480 of 204,800 steps in 70 s, 50 s of them compiling: 20 s per 20,480 steps
+    assert train.eta_seconds(70.0, 50.0, 20_480, 184_320) == pytest.approx(180.0)
+    assert train.eta_seconds(70.0, 0.0, 20_480, 184_320) == pytest.approx(630.0)
+    assert train.eta_seconds(10.0, 2.0, 100, 0) == 0.0
+    assert math.isinf(train.eta_seconds(10.0, 2.0, 0, 100))
+
+
+def test_compile_clock_counts_a_compile_and_stops_when_closed():
+    clock = train.CompileClock()
+    jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)(jnp.ones(17)).block_until_ready()
+    seen = clock.seconds()
+    assert seen > 0
+    clock.close()
+    jax.jit(lambda x: jnp.cos(x) * 5.0 - 2.0)(jnp.ones(19)).block_until_ready()
+    assert clock.seconds() == seen
+
+
+class _FakeClock:
+    """Wall clock and compile clock of a fake run: time moves only inside run_call."""
+
+    def __init__(self):
+        self.now, self.compiled = 1000.0, 0.0
+
+    def time(self):
+        return self.now
+
+    def seconds(self):
+        return self.compiled
+
+
+class _FakeTrainer:
+    """1000 env steps a call: the first call takes 60 s, 50 of them compiling; later 10 s."""
+
+    env = SimpleNamespace(tasks={})
+    curriculum = None
+
+    def __init__(self, clock):
+        self.clock = clock
+
+    def run_call(self, ts, total):
+        first = int(ts.env_steps) == 0
+        self.clock.now += 60.0 if first else 10.0
+        self.clock.compiled += 50.0 if first else 0.0
+        ts = SimpleNamespace(env_steps=np.int32(ts.env_steps + 1000),
+                             iteration=np.int32(ts.iteration + 1))
+        metrics = {"successes": np.array([1.0]), "episodes": np.array([4.0]),
+                   "finite_obs": np.array([True]), "finite_params": np.array([True])}
+        return ts, metrics, np.ones(1, bool)
+
+
+def test_progress_eta_and_first_line_compilation_on_fake_timings(monkeypatch):
+    clock = _FakeClock()
+    monkeypatch.setattr(train, "time", clock)
+    cfg = config.replace(config.TrainConfig(), **{"run.total_env_steps": 4000,
+                                                  "run.eval_every": 0, "run.name": "x"})
+    out = io.StringIO()
+    ts = SimpleNamespace(env_steps=np.int32(0), iteration=np.int32(0))
+    ckpt = SimpleNamespace(save=lambda *a: None)
+    train._loop(cfg, _FakeTrainer(clock), ckpt, "unused", out, ts, 0, train.NullLog(),
+                [train.NullLog()], clock)
+    etas = [line.split("| ETA ")[1] for line in out.getvalue().splitlines()]
+    # call 1: 10 s of work for 1000 steps, 3000 left; then 20 s / 2000, 30 s / 3000, done
+    assert etas == ["0m30s (compilation 50s, not counted)", "0m20s", "0m10s", "0m00s"]
+
+
+# -------------------------------------------------------------------- last lines
+def test_last_lines_say_what_was_reached_and_what_next():
+    cfg = config.preset("push", "cpu")
+    result = {"run_dir": "runs/push-pair-s0",
+              "metrics": {"env_steps": 204_800, "eval_success": 0.984, "train_success": 0.869}}
+    lines = cli.finish_lines(cfg, result, 171.4)
+    assert lines[0] == ("[push-pair-s0] done in 171s: 204,800 env steps, evaluation success "
+                        "0.984 on 64 fresh tasks, train success 0.869")
+    text = "\n".join(lines[1:])
+    for part in ("evaluate runs/push-pair-s0", "render runs/push-pair-s0 -o push.mp4",
+                 "plot runs/push-pair-s0 -o push.png", 'make train ENV=push ARGS="--scale gpu"'):
+        assert part in text, part
+    assert "nothing left to run" in cli.finish_lines(cfg, {"run_dir": "r", "metrics": {}}, 1)[0]
+
+
+# ---------------------------------------------------------------------- learning
+@pytest.mark.slow
+def test_push_cpu_preset_learns(tmp_path):
+    """What `make train ENV=push` runs on a CPU: PAIR reaches evaluation success >= 0.8."""
+    cfg = config.replace(config.preset("push", "cpu"),
+                         **{"run.runs_dir": str(tmp_path), "run.progress": False})
+    assert cfg.algo == "pair"
+    metrics = train.train(cfg, out=io.StringIO())["metrics"]
+    assert metrics["env_steps"] >= cfg.run.total_env_steps
+    assert metrics["eval_success"] >= 0.8, metrics
