@@ -11,6 +11,7 @@ saved config is compatible with the requested one, and says what differs.
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import jax
@@ -127,6 +128,7 @@ class Checkpointer:
                 args=ocp.args.Composite(state=ocp.args.StandardRestore(_pack(abstract_state))),
             )
         except Exception as e:
+            _ignore_abandoned_reads()
             raise CheckpointError(f"checkpoint {where} could not be read: {e}") from e
         packed = restored["state"]
         _check_shapes(packed, _pack(abstract_state), where)
@@ -134,6 +136,30 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _abandoned_read(unraisable) -> bool:
+    """An array read that orbax gave up on when a sibling read failed: orbax closes its
+    event loop at once, and tensorstore's callback then meets the closed loop."""
+    e = unraisable.exc_value
+    return (unraisable.object is None and isinstance(e, RuntimeError)
+            and str(e) == "Event loop is closed")
+
+
+def _ignore_abandoned_reads() -> None:
+    """After a failed restore, drops the 'Event loop is closed' errors of its abandoned
+    reads (printed as 'Exception ignored' later); every other unraisable goes on to the
+    hook that was there."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_abandoned_reads", False):
+        return
+
+    def hook(unraisable):
+        if not _abandoned_read(unraisable):
+            previous(unraisable)
+
+    hook._drops_abandoned_reads = True
+    sys.unraisablehook = hook
 
 
 def _pack(state: Any) -> dict[str, Any]:

@@ -155,3 +155,39 @@ def test_push_cpu_preset_learns(tmp_path):
     metrics = train.train(cfg, out=io.StringIO())["metrics"]
     assert metrics["env_steps"] >= cfg.run.total_env_steps
     assert metrics["eval_success"] >= 0.8, metrics
+
+
+# ------------------------------------------------------------------ clean output
+def test_a_refused_checkpoint_leaves_no_event_loop_is_closed_behind(tmp_path, monkeypatch):
+    """A restore that fails mid-read (orbax gives up on the other reads and closes its
+    event loop) must not print 'Event loop is closed' later, from tensorstore's thread."""
+    import gc
+    import os
+    import sys
+    import time
+
+    from pair_jax.checkpoint import CheckpointError, Checkpointer
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    cfg = config.preset("push", "cpu")
+    state = {f"a{i}": jnp.full((64, 300 + i), float(i)) for i in range(60)}
+    abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype,
+                                                           sharding=a.sharding), state)
+    ckpt = Checkpointer(str(tmp_path / "ck"), 1)
+    ckpt.save(1, state, cfg, {"calls": 1, "env_steps": 0})
+    ckpt.close()
+    files = [os.path.join(d, f) for d, _, fs in sorted(os.walk(tmp_path / "ck" / "1" / "state"))
+             for f in sorted(fs) if not f.startswith("_") and "manifest" not in f]
+    for path in files[2::3]:  # a third of the data files
+        with open(path, "wb") as f:
+            f.write(b"garbage")
+    for _ in range(4):  # the race is lost most times; without the fix: dozens of them
+        ckpt = Checkpointer(str(tmp_path / "ck"), 1)
+        with pytest.raises(CheckpointError):
+            ckpt.restore(1, abstract, cfg)
+        ckpt.close()
+        time.sleep(0.3)
+        gc.collect()
+    closed = [u for u in seen if "Event loop is closed" in str(u.exc_value)]
+    assert not closed, closed
