@@ -103,6 +103,7 @@ class Checkpointer:
     def restore(self, step: int, abstract_state: Any, config: TrainConfig):
         """Returns ``(state, meta)``; raises CheckpointError if unusable."""
         where = os.path.join(self.directory, str(step))
+        _ignore_abandoned_reads()  # before reading: they can arrive before orbax raises
         try:
             meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))[
                 "meta"
@@ -128,7 +129,6 @@ class Checkpointer:
                 args=ocp.args.Composite(state=ocp.args.StandardRestore(_pack(abstract_state))),
             )
         except Exception as e:
-            _ignore_abandoned_reads()
             raise CheckpointError(f"checkpoint {where} could not be read: {e}") from e
         packed = restored["state"]
         _check_shapes(packed, _pack(abstract_state), where)
@@ -147,9 +147,9 @@ def _abandoned_read(unraisable) -> bool:
 
 
 def _ignore_abandoned_reads() -> None:
-    """After a failed restore, drops the 'Event loop is closed' errors of its abandoned
-    reads (printed as 'Exception ignored' later); every other unraisable goes on to the
-    hook that was there."""
+    """Drops the 'Event loop is closed' errors of the reads a failed restore abandons
+    (else printed as 'Exception ignored', during or after the restore); every other
+    unraisable goes on to the hook that was there. Installed once, by the first restore."""
     previous = sys.unraisablehook
     if getattr(previous, "_drops_abandoned_reads", False):
         return
