@@ -11,6 +11,7 @@ saved config is compatible with the requested one, and says what differs.
 from __future__ import annotations
 
 import os
+import sys
 from typing import Any
 
 import jax
@@ -102,6 +103,7 @@ class Checkpointer:
     def restore(self, step: int, abstract_state: Any, config: TrainConfig):
         """Returns ``(state, meta)``; raises CheckpointError if unusable."""
         where = os.path.join(self.directory, str(step))
+        _ignore_abandoned_reads()  # before reading: they can arrive before orbax raises
         try:
             meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))[
                 "meta"
@@ -134,6 +136,30 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+
+def _abandoned_read(unraisable) -> bool:
+    """An array read that orbax gave up on when a sibling read failed: orbax closes its
+    event loop at once, and tensorstore's callback then meets the closed loop."""
+    e = unraisable.exc_value
+    return (unraisable.object is None and isinstance(e, RuntimeError)
+            and str(e) == "Event loop is closed")
+
+
+def _ignore_abandoned_reads() -> None:
+    """Drops the 'Event loop is closed' errors of the reads a failed restore abandons
+    (else printed as 'Exception ignored', during or after the restore); every other
+    unraisable goes on to the hook that was there. Installed once, by the first restore."""
+    previous = sys.unraisablehook
+    if getattr(previous, "_drops_abandoned_reads", False):
+        return
+
+    def hook(unraisable):
+        if not _abandoned_read(unraisable):
+            previous(unraisable)
+
+    hook._drops_abandoned_reads = True
+    sys.unraisablehook = hook
 
 
 def _pack(state: Any) -> dict[str, Any]:
