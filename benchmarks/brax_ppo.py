@@ -1,14 +1,16 @@
 """brax's own PPO trainer on our env, side by side with ours, at the same PPO work.
 
 Usage (on the GPU machine):
-  python benchmarks/brax_ppo.py --env antmaze --num-envs 4096 --unroll 64 --iterations 6
+  python benchmarks/brax_ppo.py --env antmaze --num-envs 4096 --unroll 64 --iterations 4
 
 Both trainers collect ``num_envs x unroll`` transitions per iteration and run
 ``epochs x minibatches`` Adam steps on it with 256-256 MLPs; brax's steps/s is its
-own ``training/sps`` (compile excluded), ours is timed the same way (steady calls
-after compilation). Our envs are passed to ``brax.training.agents.ppo.train``
-unchanged, which also shows that they satisfy brax's ``Env`` interface. Writes
-JSON under ``benchmarks/results/``.
+own ``training/sps`` of its steady epochs (one iteration per epoch, the first, which
+compiles, left out; evaluation off, so the run is bounded by ``--iterations``), ours
+the median of steady calls after an AOT compile timed apart. Our trainer's env
+object is passed to ``brax.training.agents.ppo.train`` unchanged, which also shows
+that it satisfies brax's ``Env`` interface. Writes one JSON record under
+``benchmarks/results/`` (written after ours already, so a cut-off brax run keeps it).
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
-import json
 import os
+import statistics
 import sys
 import time
 
@@ -42,19 +44,26 @@ def _shim_removed_jax_apis() -> None:
         )
 
 
-def run_brax(env, num_envs, unroll, iterations, minibatches, epochs, hidden):
+def run_brax(env, num_envs, unroll, iterations, minibatches, epochs, hidden,
+             num_eval_envs: int = 16) -> dict:
+    """brax's PPO for ``iterations`` iterations, one per brax "epoch" (``num_evals =
+    iterations + 1``, evaluation off), so that its first epoch carries the compile and
+    the others are steady. Returns its median steady ``training/sps`` and the first
+    epoch's seconds (compile + one iteration)."""
     _shim_removed_jax_apis()
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    sps = []
+    sps, walltimes = [], []
 
     def progress(step, metrics):
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
+            walltimes.append(float(metrics["training/walltime"]))
 
     batch_envs = num_envs // minibatches  # brax: batch_size x num_minibatches trajectories
     per_iter = num_envs * unroll
+    t0 = time.perf_counter()
     ppo.train(
         environment=env,
         num_timesteps=per_iter * iterations,
@@ -70,7 +79,8 @@ def run_brax(env, num_envs, unroll, iterations, minibatches, epochs, hidden):
         normalize_observations=True,
         max_grad_norm=0.5,
         num_evals=iterations + 1,
-        num_eval_envs=128,
+        num_eval_envs=num_eval_envs,
+        run_evals=False,
         progress_fn=progress,
         network_factory=functools.partial(
             ppo_networks.make_ppo_networks,
@@ -78,69 +88,107 @@ def run_brax(env, num_envs, unroll, iterations, minibatches, epochs, hidden):
         ),
     )
     steady = sps[1:] or sps
-    return sorted(steady)[len(steady) // 2] if steady else float("nan")
+    return {
+        "steps_per_s": statistics.median(steady) if steady else float("nan"),
+        "first_epoch_s": walltimes[0] if walltimes else float("nan"),
+        "epochs": len(sps), "wall_s": time.perf_counter() - t0,
+    }
 
 
-def run_ours(env_name, num_envs, unroll, iterations, minibatches, epochs, hidden):
+def ours_config(env_name, num_envs, unroll, minibatches, epochs, hidden, scale="gpu"):
+    """Our PPO at brax's settings (one iteration per call)."""
+    from pair_jax import config
+
+    return config.replace(config.preset(env_name, scale), **{
+        "algo": "ppo", "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
+        "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
+        "run.iterations_per_call": 1, "run.progress": False,
+        "network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden),
+    }).validate()
+
+
+def run_ours(cfg, iterations) -> tuple[dict, object]:
+    """Our steady env steps/s (compile timed apart: AOT) and the trainer (whose env
+    brax then trains on)."""
     import jax
 
-    from pair_jax import config
     from pair_jax.train import Trainer
 
-    cfg = config.replace(config.preset(env_name, "gpu"), **{
-        "ppo.num_envs": num_envs, "ppo.unroll_length": unroll, "ppo.num_minibatches": minibatches,
-        "ppo.num_epochs": epochs, "run.iterations_per_call": 1,
-        "network.policy_hidden": hidden, "network.value_hidden": hidden,
-    })
     trainer = Trainer(cfg)
     ts = trainer.init(jax.random.PRNGKey(0))
-    ts, _ = jax.block_until_ready(trainer.train_call(ts))  # compile
+    t0 = time.perf_counter()
+    compiled = trainer.train_call.lower(ts).compile()
+    compile_s = time.perf_counter() - t0
+    ts, _ = jax.block_until_ready(compiled(ts))  # warm-up
     times = []
-    for _ in range(iterations):
+    for _ in range(max(iterations, 1)):
         t0 = time.perf_counter()
-        ts, m = jax.block_until_ready(trainer.train_call(ts))
+        ts, _ = jax.block_until_ready(compiled(ts))
         times.append(time.perf_counter() - t0)
-    times.sort()
-    return num_envs * unroll / times[len(times) // 2]
+    per_iter = cfg.ppo.num_envs * cfg.ppo.unroll_length
+    return {"steps_per_s": per_iter / statistics.median(times), "compile_s": compile_s}, trainer
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="antmaze")
     p.add_argument("--num-envs", type=int, default=4096)
     p.add_argument("--unroll", type=int, default=64)
-    p.add_argument("--iterations", type=int, default=5)
+    p.add_argument("--iterations", type=int, default=4,
+                   help="timed iterations of each trainer (brax: the first one compiles too)")
     p.add_argument("--minibatches", type=int, default=32)
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"),
+                   help="preset of our trainer's other PPO settings")
+    p.add_argument("--num-eval-envs", type=int, default=16,
+                   help="brax's evaluator envs (built, not run: evaluation is off)")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     import jax
 
-    import envs_mjx
+    from benchmarks.throughput import _versions, write_record
 
     hidden = tuple(args.hidden)
-    ours = run_ours(args.env, args.num_envs, args.unroll, args.iterations, args.minibatches,
-                    args.epochs, hidden)
-    print(f"ours: {ours:,.0f} env steps/s", flush=True)
-    brax = run_brax(envs_mjx.make(args.env), args.num_envs, args.unroll, args.iterations,
-                    args.minibatches, args.epochs, hidden)
-    print(f"brax: {brax:,.0f} env steps/s", flush=True)
+    cfg = ours_config(args.env, args.num_envs, args.unroll, args.minibatches, args.epochs, hidden,
+                      args.scale)
     device = jax.devices()[0]
     record = {
         "benchmark": "brax_ppo_vs_ours", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "device": device.device_kind, "env": args.env, "num_envs": args.num_envs,
+        "device": device.device_kind, "platform": device.platform, "versions": _versions(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "env": args.env, "num_envs": args.num_envs,
         "unroll_length": args.unroll, "num_minibatches": args.minibatches, "num_epochs": args.epochs,
-        "hidden": list(hidden), "ours_steps_per_s": ours, "brax_steps_per_s": brax,
-        "ours_over_brax": ours / brax, "peak_gpu_bytes": (device.memory_stats() or {}).get("peak_bytes_in_use"),
+        "hidden": list(hidden), "iterations": args.iterations, "rows": [],
+        "ours_steps_per_s": None, "brax_steps_per_s": None, "ours_over_brax": None,
     }
-    os.makedirs(args.out, exist_ok=True)
-    name = f"brax-ppo-{args.env}-{device.device_kind.replace(' ', '_')}-{record['date'][:10]}.json"
-    with open(os.path.join(args.out, name), "w") as f:
-        json.dump(record, f, indent=2)
-    print(f"wrote {os.path.join(args.out, name)}")
+
+    def save():
+        record["peak_gpu_bytes"] = (device.memory_stats() or {}).get("peak_bytes_in_use")
+        if args.out:
+            return write_record(record, args.out, f"brax-ppo-{args.env}")
+        return None
+
+    ours, trainer = run_ours(cfg, args.iterations)
+    record.update({"ours_steps_per_s": ours["steps_per_s"], "ours_compile_s": ours["compile_s"]})
+    record["rows"].append({"trainer": "ours", **ours})
+    save()  # ours is kept even if brax's run is cut off
+    print(f"ours: {ours['steps_per_s']:,.0f} env steps/s (compile {ours['compile_s']:.1f} s)",
+          flush=True)
+    brax = run_brax(trainer.env, args.num_envs, args.unroll, args.iterations, args.minibatches,
+                    args.epochs, hidden, args.num_eval_envs)
+    record.update({"brax_steps_per_s": brax["steps_per_s"],
+                   "brax_first_epoch_s": brax["first_epoch_s"],
+                   "ours_over_brax": ours["steps_per_s"] / brax["steps_per_s"]})
+    record["rows"].append({"trainer": "brax", **brax})
+    print(f"brax: {brax['steps_per_s']:,.0f} env steps/s (first epoch, with its compile, "
+          f"{brax['first_epoch_s']:.1f} s); ours / brax = {record['ours_over_brax']:.2f}",
+          flush=True)
+    path = save()
+    if path:
+        print(f"wrote {path}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

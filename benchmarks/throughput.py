@@ -193,7 +193,25 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"),
                    help="directory of the JSON record; '' writes none")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    add_speed_arguments(p)
     return p
+
+
+def add_speed_arguments(p: argparse.ArgumentParser) -> None:
+    """The modes of ``benchmarks/speed.py`` (issue 16); each writes its own JSON record."""
+    g = p.add_argument_group("speed modes (benchmarks/speed.py)")
+    g.add_argument("--breakdown", action="store_true",
+                   help="time rollout / physics / GAE / update loop / iteration, each its own "
+                        "jitted program on one state, at each --num-envs")
+    g.add_argument("--profile-dir", default=None, metavar="DIR",
+                   help="with --breakdown: a jax.profiler trace of one PPO iteration into DIR")
+    g.add_argument("--levers", nargs="*", default=None, metavar="NAME",
+                   help="the training call with one lever at a time against the default, at "
+                        "the first --num-envs (no names: every lever of speed.LEVERS)")
+    g.add_argument("--seeds", type=int, nargs="+", default=None, metavar="K",
+                   help="steps/s of run.num_seeds = K at a fixed per-seed batch (first --num-envs)")
+    g.add_argument("--point-timeout", type=float, default=None, metavar="S",
+                   help="seconds after which one worker (point, lever) is given up")
 
 
 def _point_args(args, n: int) -> list[str]:
@@ -231,6 +249,10 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     if args.worker:
         print("RESULT " + json.dumps(_bench(args, args.num_envs[0])))
         return 0
+    if args.breakdown or args.levers is not None or args.seeds or args.profile_dir:
+        from benchmarks import speed
+
+        return speed.main(args)
 
     import jax
 

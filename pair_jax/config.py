@@ -62,10 +62,15 @@ class NetworkConfig:
     token_ffn_residual: bool = True
     """tokens: residual around each block's feed-forward layer (transformer; the
     authors' code has none)"""
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    """mlp: dtype of the MLPs' matmuls (params, outputs and Adam stay float32)"""
 
     def validate(self, where: str = "network") -> None:
         if self.kind not in ("mlp", "tokens"):
             raise ConfigError(f"{where}.kind: must be 'mlp' or 'tokens', got {self.kind!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"{where}.compute_dtype: must be 'float32' or 'bfloat16', got "
+                              f"{self.compute_dtype!r}")
         if self.kind == "mlp":
             hidden = self.policy_hidden + self.value_hidden
             if not self.policy_hidden or not self.value_hidden or min(hidden) < 1:
@@ -116,6 +121,13 @@ class PPOConfig:
     """alpha of the value-difference intrinsic reward alpha*(V_s(s')-V_s(s)); 0 turns it off"""
     intrinsic_zero_at_episode_end: bool = False
     """no intrinsic reward on an episode's last step (the authors' code; the paper: False)"""
+    flatten_adam: bool = False
+    """one Adam update on all parameters raveled into one vector (optax.flatten)"""
+    fuse_policy_value: bool = False
+    """mlp: the policy's and critic's first layers as one matmul in the PPO loss"""
+    minibatch_gather: Literal["epoch", "minibatch"] = "epoch"
+    """'epoch': gather the whole shuffled batch once per epoch, then split it; 'minibatch':
+    split the shuffled index and gather each minibatch in its own step"""
 
 
 # ------------------------------------------------------------- PAIR building blocks
@@ -508,6 +520,9 @@ class TrainConfig:
                   "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
                   "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
         batch = p.num_envs * p.unroll_length
+        if p.minibatch_gather not in ("epoch", "minibatch"):
+            raise ConfigError(f"ppo.minibatch_gather: must be 'epoch' or 'minibatch', got "
+                              f"{p.minibatch_gather!r}")
         if batch % p.num_minibatches:
             raise ConfigError(
                 f"ppo.num_minibatches: batch num_envs x unroll_length = {p.num_envs} x "

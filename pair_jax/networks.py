@@ -44,13 +44,18 @@ class MLP(nn.Module):
     out: int
     activation: str = "tanh"
     out_scale: float = 1.0
+    dtype: Any = None
+    """matmul dtype (None: the input's); params and the output stay float32"""
 
     @nn.compact
     def __call__(self, x):
         act = _ACTIVATIONS[self.activation]
         for width in self.hidden:
-            x = act(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)))(x))
-        return nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+            x = act(nn.Dense(width, kernel_init=nn.initializers.orthogonal(math.sqrt(2)),
+                             dtype=self.dtype)(x))
+        x = nn.Dense(self.out, kernel_init=nn.initializers.orthogonal(self.out_scale),
+                     dtype=self.dtype)(x)
+        return x.astype(jnp.float32)
 
 
 class GaussianPolicy(nn.Module):
@@ -60,10 +65,12 @@ class GaussianPolicy(nn.Module):
     action_size: int
     activation: str
     init_log_std: float
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x):
-        mean = MLP(self.hidden, self.action_size, self.activation, out_scale=0.01)(x)
+        mean = MLP(self.hidden, self.action_size, self.activation, out_scale=0.01,
+                   dtype=self.dtype)(x)
         log_std = self.param(
             "log_std", nn.initializers.constant(self.init_log_std), (self.action_size,)
         )
@@ -77,10 +84,12 @@ class CategoricalPolicy(nn.Module):
     action_size: int
     bins: int
     activation: str
+    dtype: Any = None
 
     @nn.compact
     def __call__(self, x):
-        logits = MLP(self.hidden, self.action_size * self.bins, self.activation, out_scale=0.01)(x)
+        logits = MLP(self.hidden, self.action_size * self.bins, self.activation, out_scale=0.01,
+                     dtype=self.dtype)(x)
         return logits.reshape(logits.shape[:-1] + (self.action_size, self.bins))
 
 
@@ -180,6 +189,30 @@ class Networks:
         v = self.value.apply(params["value"], *self._inputs(params, obs))
         return v[..., 0], v[..., 1]
 
+    def policy_and_values(self, params, obs):
+        """``(policy_out, (V_total, V_sparse))`` with the two MLPs' first layers as one
+        matmul (``ppo.fuse_policy_value``); two calls for the token networks."""
+        if self.tokenize is not None:
+            return self.policy_out(params, obs), self.values(params, obs)
+        x = self._norm(params, obs)
+        pol = params["policy"]["params"]
+        pi = pol["MLP_0"]
+        v = params["value"]["params"]
+        act = _ACTIVATIONS[self.value.activation]
+        dtype = self.value.dtype or x.dtype
+        width = pi["Dense_0"]["kernel"].shape[1]
+        kernel = jnp.concatenate([pi["Dense_0"]["kernel"], v["Dense_0"]["kernel"]], axis=1)
+        bias = jnp.concatenate([pi["Dense_0"]["bias"], v["Dense_0"]["bias"]])
+        h = act(x.astype(dtype) @ kernel.astype(dtype) + bias.astype(dtype))
+        out_pi = _mlp_rest(pi, h[..., :width], act, dtype)
+        out_v = _mlp_rest(v, h[..., width:], act, dtype)
+        if self.dist.bins is None:
+            log_std = jnp.broadcast_to(pol["log_std"], out_pi.shape)
+            out = (out_pi, log_std)
+        else:
+            out = out_pi.reshape(out_pi.shape[:-1] + (self.dist.action_size, self.dist.bins))
+        return out, (out_v[..., 0], out_v[..., 1])
+
     def act(self, params, obs, rng, deterministic: bool = False):
         """``(policy_action, env_action, log_prob)`` for ``obs [..., O]``."""
         out = self.policy_out(params, obs)
@@ -194,6 +227,17 @@ class Networks:
         return {**params, "obs_stats": stats}
 
 
+def _mlp_rest(p: dict, h: jax.Array, act: Callable, dtype) -> jax.Array:
+    """``MLP``'s layers after the first (params ``p``, first hidden activations ``h``)."""
+    n = len(p)
+    for i in range(1, n):
+        d = p[f"Dense_{i}"]
+        h = h @ d["kernel"].astype(dtype) + d["bias"].astype(dtype)
+        if i < n - 1:
+            h = act(h)
+    return h.astype(jnp.float32)
+
+
 def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
                   tokenize: Callable | None = None) -> Networks:
     """Builds the networks for an env's action space.
@@ -204,11 +248,14 @@ def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
         if tokenize is None:
             raise ValueError("network.kind 'tokens' needs the env's object_tokens")
         return _token_networks(cfg, action_size, action_bins, tokenize)
+    dtype = None if cfg.compute_dtype == "float32" else jnp.dtype(cfg.compute_dtype)
     if action_bins is None:
-        policy = GaussianPolicy(cfg.policy_hidden, action_size, cfg.activation, cfg.init_log_std)
+        policy = GaussianPolicy(cfg.policy_hidden, action_size, cfg.activation, cfg.init_log_std,
+                                dtype)
     else:
-        policy = CategoricalPolicy(cfg.policy_hidden, action_size, action_bins, cfg.activation)
-    value = MLP(cfg.value_hidden, 2, cfg.activation, out_scale=1.0)
+        policy = CategoricalPolicy(cfg.policy_hidden, action_size, action_bins, cfg.activation,
+                                   dtype)
+    value = MLP(cfg.value_hidden, 2, cfg.activation, out_scale=1.0, dtype=dtype)
     return Networks(policy, value, ActionDist(action_size, action_bins), cfg.normalize_observations)
 
 

@@ -69,7 +69,11 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
     Returns:
       ``(loss, metrics)``.
     """
-    out = nets.policy_out(params, batch.obs)
+    if cfg.fuse_policy_value:
+        out, (v_total, v_sparse) = nets.policy_and_values(params, batch.obs)
+    else:
+        out = nets.policy_out(params, batch.obs)
+        v_total, v_sparse = nets.values(params, batch.obs)
     log_prob = nets.dist.log_prob(out, batch.action)
     entropy = nets.dist.entropy(out)
     adv = batch.advantage
@@ -81,7 +85,6 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
     )
     policy_loss = -surrogate.mean()
 
-    v_total, v_sparse = nets.values(params, batch.obs)
     value_loss = value_loss_fn(v_total, batch.value_total, batch.return_total, cfg.value_clip_eps)
     sparse_loss = value_loss_fn(
         v_sparse, batch.value_sparse, batch.return_sparse, cfg.value_clip_eps
@@ -114,11 +117,13 @@ def value_loss_fn(value, old_value, target, clip_eps: float):
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
-    """Adam after global-norm clipping (not element-wise ``optax.clip``)."""
-    return optax.chain(
+    """Adam after global-norm clipping (not element-wise ``optax.clip``); with
+    ``cfg.flatten_adam`` on all parameters raveled into one vector (``optax.flatten``)."""
+    opt = optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm),
         optax.adam(cfg.learning_rate, eps=cfg.adam_eps),
     )
+    return optax.flatten(opt) if cfg.flatten_adam else opt
 
 
 def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg: PPOConfig,
@@ -139,8 +144,14 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
         )
         return (params, opt_state), metrics
 
+    def minibatch_step(carry, index):  # ppo.minibatch_gather == "minibatch"
+        minibatch = parallel.constrain(jax.tree_util.tree_map(lambda x: x[index], batch))
+        return sgd_step(carry, minibatch)
+
     def epoch(carry, key):
         perm = jax.random.permutation(key, n)
+        if cfg.minibatch_gather == "minibatch":
+            return jax.lax.scan(minibatch_step, carry, perm.reshape(cfg.num_minibatches, mb))
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((cfg.num_minibatches, mb) + x.shape[1:]), batch
         )

@@ -1,0 +1,303 @@
+"""The speed benchmarks of issue 16 (benchmarks/speed.py, phase_split.py, brax_ppo.py)
+and the config options of their levers, at tiny sizes on the CPU.
+
+The benchmark modes run on the chain env (tests/chain_env.py, registered with a tiny
+preset for this module) so that nothing compiles MJX; what they measure is not
+checked (no timed tests), only that each mode writes its record with the keys the
+README's tables read. The levers' options are checked for what they change.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs_mjx
+from pair_jax import config, ppo
+from pair_jax.config import (
+    BCConfig,
+    CEMConfig,
+    NetworkConfig,
+    PAIRConfig,
+    PPOConfig,
+    ReductionConfig,
+    RunConfig,
+    StoreConfig,
+    TrainConfig,
+)
+from pair_jax.networks import make_networks
+from tests.chain_env import ChainEnv
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from benchmarks import phase_split, speed, throughput  # noqa: E402
+
+
+def _chain_preset(scale: str) -> TrainConfig:
+    ppo_cfg = PPOConfig(num_envs=8, unroll_length=4, num_minibatches=2, num_epochs=1,
+                        intrinsic_alpha=0.5)
+    pair = PAIRConfig(online_steps=2 * 32,
+                      stores=StoreConfig(demo_capacity=16, failure_capacity=8),
+                      reduction=ReductionConfig(chunk=4, cem=CEMConfig(population=8)),
+                      bc=BCConfig(epochs=1, batch_size=8))
+    net = NetworkConfig(policy_hidden=(16,), value_hidden=(16,))
+    return TrainConfig(env="chain", ppo=ppo_cfg, network=net, pair=pair,
+                       run=RunConfig(iterations_per_call=2, progress=False))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def chain_registered():
+    envs_mjx.registry["chain"] = ChainEnv
+    config.register_preset("chain", _chain_preset)
+    yield
+    del envs_mjx.registry["chain"]
+    config._PRESETS.pop("chain", None)
+
+
+def _argv(tmp_path, *extra: str) -> list[str]:
+    return ["--env", "chain", "--scale", "cpu", "--num-envs", "8", "--unroll", "4",
+            "--minibatches", "2", "--epochs", "1", "--iterations", "2", "--repeats", "1",
+            "--in-process", "--out", str(tmp_path), *extra]
+
+
+def _args(tmp_path, *extra: str):
+    return throughput.build_parser().parse_args(_argv(tmp_path, *extra))
+
+
+def _record(tmp_path, stem: str) -> dict:
+    (path,) = glob.glob(os.path.join(str(tmp_path), f"{stem}-*.json"))
+    with open(path) as f:
+        return json.load(f)
+
+
+# ------------------------------------------------------------------ the modes
+def test_breakdown_writes_every_part(tmp_path):
+    assert throughput.main(_argv(tmp_path, "--breakdown")) == 0  # through the command
+    rec = _record(tmp_path, "breakdown-chain")
+    assert rec["benchmark"] == "throughput_breakdown"
+    (row,) = rec["rows"]
+    assert set(row["parts"]) == {"rollout", "physics", "gae", "update", "iteration"}
+    for part in row["parts"].values():
+        assert part["seconds"] > 0 and part["compile_s"] > 0 and part["steps_per_s"] > 0
+    shares = [row["parts"][k]["share"] for k in ("rollout", "gae", "update")]
+    assert sum(shares) == pytest.approx(1.0)
+    assert row["adam_steps"] == 2 and row["batch"] == 32 and row["minibatch"] == 16
+    assert not glob.glob(os.path.join(ROOT, "benchmarks", "results", "breakdown-chain-*"))
+
+
+def test_levers_write_one_row_each(tmp_path):
+    levers = ["unroll64", "bf16", "flatten_adam", "fuse_policy_value", "donate",
+              "minibatch_gather", "code_levers"]
+    assert speed.main(_args(tmp_path, "--levers", *levers)) == 0
+    rec = _record(tmp_path, "levers-chain")
+    assert [r["lever"] for r in rec["rows"]] == ["default", *levers]
+    for r in rec["rows"]:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and "peak_gpu_bytes" in r
+        assert r["over_default"] > 0
+    by = {r["lever"]: r for r in rec["rows"]}
+    # unroll 64: 4x the batch, the same Adam steps (minibatch 4x bigger), same samples/call
+    assert by["unroll64"]["unroll_length"] == 64 and by["unroll64"]["num_minibatches"] == 2
+    assert by["unroll64"]["minibatch"] == 4 * by["default"]["minibatch"]
+    assert by["unroll64"]["iterations_per_call"] == 1  # 2 x 4 // 64 -> at least 1
+
+
+def test_unknown_lever_is_one_clear_error(tmp_path, capsys):
+    assert speed.main(_args(tmp_path, "--levers", "warp_drive")) == 2
+    assert "--levers: unknown ['warp_drive']" in capsys.readouterr().err
+
+
+def test_seeds_rows(tmp_path):
+    assert speed.main(_args(tmp_path, "--seeds", "1", "2")) == 0
+    rec = _record(tmp_path, "seeds-chain")
+    assert [r["num_seeds"] for r in rec["rows"]] == [1, 2]
+    assert rec["num_envs_per_seed"] == 8
+    for r in rec["rows"]:
+        assert r["steps_per_s"] == pytest.approx(r["num_seeds"] * r["steps_per_s_per_seed"])
+    assert rec["rows"][0]["over_one_seed"] == pytest.approx(1.0)
+
+
+def test_phase_split_parts_and_ratio(tmp_path):
+    assert phase_split.main(["--env", "chain", "--scale", "cpu", "--repeats", "1",
+                             "--out", str(tmp_path)]) == 0
+    rec = _record(tmp_path, "phase-split-chain")
+    (row,) = rec["rows"]
+    assert set(row["parts"]) == set(phase_split.PARTS)
+    assert sum(p["share"] for p in row["parts"].values()) == pytest.approx(1.0)
+    assert row["online_iterations"] == 2 and row["parts"]["online"]["env_steps"] == 64
+    assert row["cem_share"] == row["parts"]["cem_search"]["share"]
+    assert row["phase_samples_per_s"] > 0 and row["ppo_samples_per_s"] > 0
+    assert row["phase_over_ppo"] == pytest.approx(
+        row["phase_samples_per_s"] / row["ppo_samples_per_s"])
+    assert row["phase_env_steps"] == 64 + row["reduction_env_steps"]
+
+
+def test_phase_split_without_reduction(tmp_path):
+    assert phase_split.main(["--env", "chain", "--scale", "cpu", "--no-reduction",
+                             "--repeats", "1", "--out", str(tmp_path)]) == 0
+    (row,) = _record(tmp_path, "phase-split-chain")["rows"]
+    assert "cem_search" not in row["parts"] and row["cem_share"] == 0.0
+    assert row["reduction_env_steps"] == 0
+
+
+def test_search_and_execute_match_reduce_failures():
+    """The split's search + execution are the phase's reduction cut in two: same keys,
+    same sub-goal scores, successes and env steps."""
+    from pair_jax import phase
+    from pair_jax.train import Trainer
+
+    cfg = phase_split.phase_config("chain", "cpu")
+    trainer = Trainer(cfg)
+    ps = trainer.init(jax.random.PRNGKey(0))
+    ps, _ = trainer.train_call(ps)  # a phase: the failure buffer is filled
+    valid = np.asarray(phase.reducible(ps.failures, 1))
+    assert valid.sum() > 0
+    key = jax.random.PRNGKey(3)
+    res, scores = phase.reduce_failures(trainer.env, trainer.act_fn(ps.params),
+                                        trainer.value_fn(ps.params), ps.failures, key,
+                                        cfg.pair.reduction)
+    subgoals, my_scores = phase_split.search_all(trainer, ps, key)
+    out = phase_split.execute_all(trainer, ps, subgoals, key)
+    assert subgoals.shape == (8, 1)
+    np.testing.assert_allclose(my_scores, scores, rtol=1e-6)
+    np.testing.assert_array_equal(out.env_steps, res.env_steps)
+    np.testing.assert_array_equal(out.success, res.success)
+    np.testing.assert_array_equal(np.asarray(out.env_steps)[~valid], 0)
+    assert np.all(np.asarray(out.env_steps)[valid] >= 1)
+
+
+# ------------------------------------------------------------- the lever options
+def _obs(n=32, size=6, seed=0):
+    return jax.random.normal(jax.random.PRNGKey(seed), (n, size))
+
+
+@pytest.mark.parametrize("bins", [None, 5])
+def test_bf16_compute_close_to_f32_and_params_stay_f32(bins):
+    f32 = make_networks(NetworkConfig(policy_hidden=(64, 32), value_hidden=(64, 32)), 3, bins)
+    bf16 = make_networks(NetworkConfig(policy_hidden=(64, 32), value_hidden=(64, 32),
+                                       compute_dtype="bfloat16"), 3, bins)
+    params = f32.init(jax.random.PRNGKey(0), 6)
+    params_bf = bf16.init(jax.random.PRNGKey(0), 6)
+    for a, b in zip(jax.tree.leaves(ppo.trainable(params)),
+                    jax.tree.leaves(ppo.trainable(params_bf)), strict=True):
+        assert b.dtype == jnp.float32
+        np.testing.assert_array_equal(a, b)  # same init: only the compute differs
+    obs = _obs()
+    v32, v16 = f32.values(params, obs), bf16.values(params, obs)
+    assert v16[0].dtype == jnp.float32
+    np.testing.assert_allclose(v16[0], v32[0], atol=0.05, rtol=0.05)
+    out32 = jax.tree.leaves(f32.policy_out(params, obs))[0]
+    out16 = jax.tree.leaves(bf16.policy_out(params, obs))[0]
+    assert out16.dtype == jnp.float32
+    np.testing.assert_allclose(out16, out32, atol=0.02)
+    assert not np.array_equal(np.asarray(v16[0]), np.asarray(v32[0]))  # really bf16
+    # the gradients (and so Adam's state) are float32
+    rest = {"obs_stats": params["obs_stats"]}
+    grads = jax.grad(lambda p: bf16.values({**p, **rest}, obs)[0].sum())(ppo.trainable(params))
+    assert {g.dtype for g in jax.tree.leaves(grads["value"])} == {jnp.dtype(jnp.float32)}
+
+
+def test_bad_compute_dtype_is_one_clear_error():
+    cfg = config.replace(config.preset("push", "cpu"), **{"network.compute_dtype": "float16"})
+    with pytest.raises(config.ConfigError, match="network.compute_dtype"):
+        cfg.validate()
+    cfg = config.replace(config.preset("push", "cpu"), **{"ppo.minibatch_gather": "batch"})
+    with pytest.raises(config.ConfigError, match="ppo.minibatch_gather"):
+        cfg.validate()
+
+
+@pytest.mark.parametrize("bins", [None, 5])
+def test_fused_policy_value_matches_two_calls(bins):
+    nets = make_networks(NetworkConfig(policy_hidden=(24, 16), value_hidden=(24, 16)), 3, bins)
+    params = nets.init(jax.random.PRNGKey(1), 6)
+    obs = _obs()
+    out, (vt, vs) = nets.policy_and_values(params, obs)
+    ref_out = nets.policy_out(params, obs)
+    ref_vt, ref_vs = nets.values(params, obs)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(ref_out), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(vt, ref_vt, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(vs, ref_vs, rtol=1e-5, atol=1e-6)
+
+
+def _update_setup(bins=5, **ppo_changes):
+    nets = make_networks(NetworkConfig(policy_hidden=(16,), value_hidden=(16,)), 2, bins)
+    params = nets.init(jax.random.PRNGKey(0), 4)
+    n = 32
+    k = jax.random.split(jax.random.PRNGKey(1), 6)
+    batch = ppo.Batch(
+        obs=jax.random.normal(k[0], (n, 4)),
+        action=jax.random.randint(k[1], (n, 2), 0, bins),
+        log_prob=-jnp.abs(jax.random.normal(k[2], (n,))) - 1.0,
+        advantage=jax.random.normal(k[3], (n,)),
+        return_total=jax.random.normal(k[4], (n,)),
+        return_sparse=jax.random.uniform(k[5], (n,)),
+        value_total=jnp.zeros((n,)), value_sparse=jnp.zeros((n,)),
+    )
+    cfg = PPOConfig(num_minibatches=4, num_epochs=2, **ppo_changes)
+    opt = ppo.make_optimizer(cfg)
+    return nets, params, batch, cfg, opt
+
+
+def _run_update(**ppo_changes):
+    nets, params, batch, cfg, opt = _update_setup(**ppo_changes)
+    opt_state = opt.init(ppo.trainable(params))
+    return ppo.update(params, opt_state, batch, jax.random.PRNGKey(2), nets, opt, cfg)
+
+
+def _assert_trees_close(a, b, **tol):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(x, y, **tol)
+
+
+def test_flatten_adam_same_update():
+    p_ref, _, m_ref = _run_update()
+    p_flat, s_flat, m_flat = _run_update(flatten_adam=True)
+    _assert_trees_close(p_flat, p_ref, rtol=1e-5, atol=1e-6)
+    _assert_trees_close(m_flat, m_ref, rtol=1e-4, atol=1e-6)
+    # the optimiser state really is one vector per moment
+    leaves = [x for x in jax.tree.leaves(s_flat) if x.ndim == 1]
+    total = sum(x.size for x in jax.tree.leaves(ppo.trainable(p_ref)))
+    assert any(x.size == total for x in leaves)
+
+
+def test_minibatch_gather_same_update():
+    """Gathering each minibatch in its step visits the same minibatches in the same
+    order as gathering the shuffled batch once per epoch."""
+    p_ref, _, m_ref = _run_update()
+    p_mb, _, m_mb = _run_update(minibatch_gather="minibatch")
+    _assert_trees_close(p_mb, p_ref, rtol=1e-5, atol=1e-6)
+    _assert_trees_close(m_mb, m_ref, rtol=1e-5, atol=1e-6)
+    # and both differ from no update at all (the check can fail)
+    _, params, *_ = _update_setup()
+    assert not np.allclose(p_ref["value"]["params"]["Dense_0"]["kernel"],
+                           params["value"]["params"]["Dense_0"]["kernel"])
+
+
+def test_fused_loss_same_update():
+    p_ref, _, m_ref = _run_update()
+    p_fused, _, m_fused = _run_update(fuse_policy_value=True)
+    _assert_trees_close(p_fused, p_ref, rtol=1e-4, atol=1e-6)
+    _assert_trees_close(m_fused, m_ref, rtol=1e-4, atol=1e-6)
+
+
+# ------------------------------------------------------------ brax side by side
+@pytest.mark.slow
+def test_brax_side_by_side_record(tmp_path):
+    from benchmarks import brax_ppo
+
+    assert brax_ppo.main(["--env", "chain", "--scale", "cpu", "--num-envs", "8", "--unroll", "4",
+                          "--minibatches", "2", "--epochs", "1", "--hidden", "16",
+                          "--iterations", "3", "--out", str(tmp_path)]) == 0
+    rec = _record(tmp_path, "brax-ppo-chain")
+    assert rec["ours_steps_per_s"] > 0 and rec["brax_steps_per_s"] > 0
+    assert rec["ours_over_brax"] == pytest.approx(rec["ours_steps_per_s"] / rec["brax_steps_per_s"])
+    assert [r["trainer"] for r in rec["rows"]] == ["ours", "brax"]
+    assert rec["rows"][1]["epochs"] == 3
