@@ -129,7 +129,7 @@ def run_ours(cfg, iterations) -> tuple[dict, object]:
     return {"steps_per_s": per_iter / statistics.median(times), "compile_s": compile_s}, trainer
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="antmaze")
     p.add_argument("--num-envs", type=int, default=4096)
@@ -144,7 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-eval-envs", type=int, default=16,
                    help="brax's evaluator envs (built, not run: evaluation is off)")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
 
     import jax
 

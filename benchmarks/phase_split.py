@@ -4,21 +4,23 @@ Usage (on the GPU machine):
   python benchmarks/phase_split.py --env antmaze            # the GPU preset's phase
   python benchmarks/phase_split.py --env push --reduction   # Push with task reduction on
 
-Each part is its own jitted program on the same ``PhaseState`` (the state after one
-whole phase, so that the failure buffer and the dataset are full), compiled apart
-(AOT ``lower().compile()``), then the median of ``--repeats`` steady calls:
+Each part is its own jitted program, compiled apart (AOT ``lower().compile()``):
 
-- ``online``: one online PPO iteration (``PhaseTrainer.iteration``: collect with episode
-  routing, GAE, the update), times the phase's ``online_iterations``;
+- ``online``: the online phase (``PhaseTrainer.online_phase``: ``online_iterations`` x
+  collect with episode routing, GAE, the update), run once from a fresh state; its end
+  state (failure buffer and dataset full) feeds every other part, each timed as the
+  median of ``--repeats`` calls after a warm-up;
 - ``relabel``: hindsight relabeling of the failure buffer into the dataset;
 - ``cem_search``: the sub-goal search of every reducible failure (``search_subgoal``,
   in the preset's chunks, chunks without a task skipped as ``reduce_failures`` does);
 - ``reduction_rollouts``: the two-segment executions from those sub-goals;
-- ``bc``: the offline step on the dataset (advantage-weighted BC).
+- ``bc``: the offline step on the dataset those made (advantage-weighted BC); with
+  ``--bc-epochs N`` timed with N epochs and scaled to the config's.
 
-The whole phase (``train_call``) is timed once more on its own, and its samples/s
-(online plus reduction env steps over the phase's seconds) is set beside PPO's
-(the online iteration's). Prints a table and writes JSON under ``benchmarks/results/``.
+With ``--whole-phase`` (default) the whole phase (``train_call``) is timed once more on
+its own from the fresh state; its samples/s (online plus reduction env steps over the
+phase's seconds, or over the parts' sum without it) is set beside PPO's (the online
+phase's). Prints a table and writes JSON under ``benchmarks/results/``.
 """
 
 from __future__ import annotations
@@ -140,39 +142,40 @@ def _timed(fn, args: tuple, repeats: int):
     return compile_s, statistics.median(times), out
 
 
-def phase_split(cfg, repeats: int = 2, phase_repeats: int = 1) -> dict:
-    """The split of one phase of ``cfg`` (see the module docstring) as a JSON row."""
+def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
+                bc_epochs: int | None = None) -> dict:
+    """The split of one phase of ``cfg`` (see the module docstring) as a JSON row.
+
+    ``whole_phase``: also compile and time the whole phase (``train_call``) once;
+    ``bc_epochs``: time the offline step with this many epochs and scale it to the
+    config's ``pair.bc.epochs`` (the epochs cost the same; bounds the benchmark)."""
     import jax
     import jax.numpy as jnp
 
-    from pair_jax import relabel
-    from pair_jax.episodes import store_add
+    from pair_jax import config, relabel
+    from pair_jax.episodes import store_add, store_clear
     from pair_jax.train import Trainer
 
     trainer = Trainer(cfg)
     algo = trainer.algo
-    ps = trainer.init(jax.random.PRNGKey(0))
-    # the whole phase: compiled apart, then timed (its state feeds the parts)
-    t0 = time.perf_counter()
-    whole = trainer.train_call.lower(ps).compile()
-    phase_compile = time.perf_counter() - t0
-    times = []
-    for _ in range(max(phase_repeats, 1)):
-        t0 = time.perf_counter()
-        new, metrics = jax.block_until_ready(whole(ps))
-        times.append(time.perf_counter() - t0)
-    phase_s = statistics.median(times)
-    ps = new
-    metrics = jax.device_get(metrics)
+    ps0 = trainer.init(jax.random.PRNGKey(0))
+    ps0 = ps0.replace(demos=store_clear(ps0.demos), failures=store_clear(ps0.failures))
     n_online = trainer.online_iterations
     online_steps = n_online * trainer.steps_per_iteration
-    reduction_steps = int(metrics.get("reduction/env_steps", 0))
     parts: dict[str, dict] = {}
     key = jax.random.PRNGKey(1)
 
-    c, s, _ = _timed(lambda p: trainer.iteration(p)[0], (ps,), repeats)
-    parts["online"] = {"seconds": s * n_online, "seconds_per_iteration": s, "compile_s": c,
+    # the online phase, once (its end state, with the failure buffer full, feeds the rest)
+    t0 = time.perf_counter()
+    online = jax.jit(lambda p: trainer.online_phase(p)).lower(ps0).compile()
+    c = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ps, online_metrics = jax.block_until_ready(online(ps0))
+    s = time.perf_counter() - t0
+    parts["online"] = {"seconds": s, "seconds_per_iteration": s / n_online, "compile_s": c,
                        "iterations": n_online, "env_steps": online_steps}
+    demos = ps.demos
+    reduction_steps = 0
     if algo.relabel:
         strategy = cfg.pair.relabel.strategy
 
@@ -181,23 +184,47 @@ def phase_split(cfg, repeats: int = 2, phase_repeats: int = 1) -> dict:
                                                       p.failures.valid)
             return store_add(p.demos, episodes, keep)
 
-        c, s, _ = _timed(relabel_fn, (ps, key), repeats)
+        c, s, demos = _timed(relabel_fn, (ps, key), repeats)
         parts["relabel"] = {"seconds": s, "compile_s": c}
     if algo.reduction and cfg.pair.reduction.enabled:
         c, s, (subgoals, _) = _timed(lambda p, k: search_all(trainer, p, k), (ps, key), repeats)
         parts["cem_search"] = {"seconds": s, "compile_s": c}
         c, s, res = _timed(lambda p, b, k: execute_all(trainer, p, b, k), (ps, subgoals, key),
                            repeats)
+        reduction_steps = int(jnp.sum(res.env_steps))
         parts["reduction_rollouts"] = {"seconds": s, "compile_s": c,
-                                       "env_steps": int(jnp.sum(res.env_steps))}
+                                       "env_steps": reduction_steps,
+                                       "successes": int(jnp.sum(res.success))}
+        demos = jax.jit(store_add)(demos, res.episode, res.success)
+    transitions = None
     if algo.offline_bc:
-        c, s, _ = _timed(lambda p, d, k: trainer.offline_step(p, d, k)[0].params,
-                         (ps, ps.demos, key), repeats)
-        parts["bc"] = {"seconds": s, "compile_s": c}
+        full_epochs = cfg.pair.bc.epochs
+        timed_epochs = bc_epochs or full_epochs
+        bc_trainer = trainer
+        if timed_epochs != full_epochs:
+            bc_trainer = Trainer(config.replace(cfg, **{"pair.bc.epochs": timed_epochs}))
+        c, s, bc_metrics = _timed(lambda p, d, k: bc_trainer.offline_step(p, d, k)[1],
+                                  (ps, demos, key), repeats)
+        parts["bc"] = {"seconds": s * full_epochs / max(timed_epochs, 1), "compile_s": c,
+                       "epochs": full_epochs, "epochs_timed": timed_epochs,
+                       "steps": int(bc_metrics["bc/steps"]) * full_epochs // max(timed_epochs, 1)}
+    from pair_jax.episodes import store_valid_steps
+
+    transitions = int(jnp.sum(store_valid_steps(demos)))
     total = sum(p["seconds"] for p in parts.values())
     for p in parts.values():
         p["share"] = p["seconds"] / total
-    ppo_sps = trainer.steps_per_iteration / parts["online"]["seconds_per_iteration"]
+    measured = None
+    phase_compile = None
+    if whole_phase:
+        t0 = time.perf_counter()
+        whole = trainer.train_call.lower(ps0).compile()
+        phase_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jax.block_until_ready(whole(ps0))
+        measured = time.perf_counter() - t0
+    phase_s = measured if measured is not None else total
+    ppo_sps = online_steps / parts["online"]["seconds"]
     phase_sps = (online_steps + reduction_steps) / phase_s
     p = cfg.ppo
     return {
@@ -209,12 +236,13 @@ def phase_split(cfg, repeats: int = 2, phase_repeats: int = 1) -> dict:
         "cem_iterations": cfg.pair.reduction.cem.iterations,
         "failure_capacity": cfg.pair.stores.failure_capacity,
         "demo_capacity": cfg.pair.stores.demo_capacity,
-        "failures": int(metrics.get("data/failures", 0)),
-        "reduction_tasks": int(metrics.get("reduction/tasks", 0)),
-        "dataset_transitions": int(metrics.get("data/transitions", 0)),
-        "bc_steps": int(metrics.get("bc/steps", 0)),
+        "bc_batch_size": cfg.pair.bc.batch_size,
+        "failures": int(jnp.sum(ps.failures.valid)),
+        "online_episodes": int(online_metrics["episodes"]),
+        "dataset_transitions": transitions,
         "parts": parts, "parts_seconds": total,
-        "phase_seconds": phase_s, "phase_compile_s": phase_compile,
+        "phase_seconds": phase_s, "phase_seconds_measured": measured,
+        "phase_compile_s": phase_compile,
         "phase_env_steps": online_steps + reduction_steps, "reduction_env_steps": reduction_steps,
         "phase_samples_per_s": phase_sps, "ppo_samples_per_s": ppo_sps,
         "phase_over_ppo": phase_sps / ppo_sps,
@@ -224,8 +252,9 @@ def phase_split(cfg, repeats: int = 2, phase_repeats: int = 1) -> dict:
 
 
 def print_row(row: dict) -> None:
-    print(f"{row['env']} {row['algo']}: phase {row['phase_seconds']:.2f} s "
-          f"(compile {row['phase_compile_s']:.1f} s), {row['phase_samples_per_s']:,.0f} samples/s"
+    how = "measured" if row["phase_seconds_measured"] is not None else "sum of the parts"
+    print(f"{row['env']} {row['algo']}: phase {row['phase_seconds']:.2f} s ({how}), "
+          f"{row['phase_samples_per_s']:,.0f} samples/s"
           f" = {row['phase_over_ppo']:.0%} of PPO's {row['ppo_samples_per_s']:,.0f}", flush=True)
     for name in PARTS:
         part = row["parts"].get(name)
@@ -248,7 +277,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a config override, repeatable (e.g. ppo.num_envs=256); values are "
                         "read as Python literals where they parse")
     p.add_argument("--repeats", type=int, default=2, help="timed calls of each part")
-    p.add_argument("--phase-repeats", type=int, default=1, help="timed calls of the whole phase")
+    p.add_argument("--whole-phase", action=argparse.BooleanOptionalAction, default=True,
+                   help="also compile and time the whole phase once (else: the sum of the parts)")
+    p.add_argument("--bc-epochs", type=int, default=None,
+                   help="time the offline step with this many epochs, scaled to the config's")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"),
                    help="directory of the JSON record; '' writes none")
     return p
@@ -279,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     except config.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    row = phase_split(cfg, args.repeats, args.phase_repeats)
+    row = phase_split(cfg, args.repeats, args.whole_phase, args.bc_epochs)
     print_row(row)
     device = jax.devices()[0]
     record = {

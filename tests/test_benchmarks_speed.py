@@ -93,20 +93,30 @@ def test_breakdown_writes_every_part(tmp_path):
     assert not glob.glob(os.path.join(ROOT, "benchmarks", "results", "breakdown-chain-*"))
 
 
+def test_levers_record(tmp_path):
+    assert speed.main(_args(tmp_path, "--levers", "unroll64", "donate")) == 0
+    rec = _record(tmp_path, "levers-chain")
+    assert [r["lever"] for r in rec["rows"]] == ["default", "unroll64", "donate"]
+    for r in rec["rows"]:
+        assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and "peak_gpu_bytes" in r
+    assert rec["rows"][0]["over_default"] == 1.0
+    by = {r["lever"]: r for r in rec["rows"]}
+    # unroll 64: the same Adam steps (epochs x minibatches), so minibatches 64 / 4 = 16x
+    # bigger, and the same samples per call (2 x 4 // 64 -> at least one iteration)
+    assert by["unroll64"]["unroll_length"] == 64 and by["unroll64"]["num_minibatches"] == 2
+    assert by["unroll64"]["minibatch"] == 16 * by["default"]["minibatch"]
+    assert by["unroll64"]["iterations_per_call"] == 1
+
+
+@pytest.mark.slow
 def test_levers_write_one_row_each(tmp_path):
-    levers = ["unroll64", "bf16", "flatten_adam", "fuse_policy_value", "donate",
-              "minibatch_gather", "code_levers"]
+    levers = ["bf16", "flatten_adam", "fuse_policy_value", "minibatch_gather", "code_levers"]
     assert speed.main(_args(tmp_path, "--levers", *levers)) == 0
     rec = _record(tmp_path, "levers-chain")
     assert [r["lever"] for r in rec["rows"]] == ["default", *levers]
     for r in rec["rows"]:
         assert r["steps_per_s"] > 0 and r["compile_s"] > 0 and "peak_gpu_bytes" in r
         assert r["over_default"] > 0
-    by = {r["lever"]: r for r in rec["rows"]}
-    # unroll 64: 4x the batch, the same Adam steps (minibatch 4x bigger), same samples/call
-    assert by["unroll64"]["unroll_length"] == 64 and by["unroll64"]["num_minibatches"] == 2
-    assert by["unroll64"]["minibatch"] == 4 * by["default"]["minibatch"]
-    assert by["unroll64"]["iterations_per_call"] == 1  # 2 x 4 // 64 -> at least 1
 
 
 def test_unknown_lever_is_one_clear_error(tmp_path, capsys):
@@ -301,3 +311,30 @@ def test_brax_side_by_side_record(tmp_path):
     assert rec["ours_over_brax"] == pytest.approx(rec["ours_steps_per_s"] / rec["brax_steps_per_s"])
     assert [r["trainer"] for r in rec["rows"]] == ["ours", "brax"]
     assert rec["rows"][1]["epochs"] == 3
+
+
+# ------------------------------------------------------------------ the GPU script
+def test_gpu_script_commands_parse(tmp_path):
+    """Every command of benchmarks/gpu_speed.sh (DRY_RUN) is accepted by its parser, and
+    every lever it names exists."""
+    import shlex
+    import subprocess
+
+    from benchmarks import brax_ppo
+
+    env = {**os.environ, "DRY_RUN": "1", "OUT": str(tmp_path), "PYTHON": "python3"}
+    subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_speed.sh")], env=env,
+                   check=True, capture_output=True)
+    with open(tmp_path / "log.txt") as f:
+        commands = [shlex.split(ln[4:]) for ln in f if ln.startswith("CMD ")]
+    parsers = {"throughput.py": throughput.build_parser(), "phase_split.py":
+               phase_split.build_parser(), "brax_ppo.py": brax_ppo.build_parser()}
+    seen = set()
+    for cmd in commands:
+        script = os.path.basename(cmd[1])
+        args = parsers[script].parse_args(cmd[2:])
+        assert args.out == str(tmp_path)
+        if script == "throughput.py" and args.levers is not None:
+            assert set(args.levers) <= set(speed.LEVERS)
+        seen.add(script)
+    assert len(commands) == 7 and seen == set(parsers)
