@@ -93,6 +93,7 @@ def test_breakdown_writes_every_part(tmp_path):
     assert not glob.glob(os.path.join(ROOT, "benchmarks", "results", "breakdown-chain-*"))
 
 
+@pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
 def test_levers_record(tmp_path):
     assert speed.main(_args(tmp_path, "--levers", "unroll64", "donate")) == 0
     rec = _record(tmp_path, "levers-chain")
@@ -124,6 +125,7 @@ def test_unknown_lever_is_one_clear_error(tmp_path, capsys):
     assert "--levers: unknown ['warp_drive']" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
 def test_seeds_rows(tmp_path):
     assert speed.main(_args(tmp_path, "--seeds", "1", "2")) == 0
     rec = _record(tmp_path, "seeds-chain")
@@ -134,6 +136,7 @@ def test_seeds_rows(tmp_path):
     assert rec["rows"][0]["over_one_seed"] == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
 def test_phase_split_parts_and_ratio(tmp_path):
     assert phase_split.main(["--env", "chain", "--scale", "cpu", "--repeats", "1",
                              "--out", str(tmp_path)]) == 0
@@ -149,6 +152,7 @@ def test_phase_split_parts_and_ratio(tmp_path):
     assert row["phase_env_steps"] == 64 + row["reduction_env_steps"]
 
 
+@pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
 def test_phase_split_without_reduction(tmp_path):
     assert phase_split.main(["--env", "chain", "--scale", "cpu", "--no-reduction",
                              "--repeats", "1", "--out", str(tmp_path)]) == 0
