@@ -61,6 +61,10 @@ run breakdown_push 110 $TP $PUSH --breakdown --repeats 3 --profile-dir /tmp/spee
     --out "$OUT"
 if [ -d /tmp/speed-profile ]; then
   tar -czf "$OUT/profile-push.tgz" -C /tmp speed-profile && rm -rf /tmp/speed-profile
+  if [ "$(stat -c %s "$OUT/profile-push.tgz")" -gt 15000000 ]; then  # 16 MiB a file comes back
+    echo "profile-push.tgz over 15 MB: dropped (its summary is in the breakdown JSON)" | tee -a "$LOG"
+    rm -f "$OUT/profile-push.tgz"
+  fi
 fi
 # shellcheck disable=SC2086
 run levers_push 250 $TP $PUSH --iterations 2 --repeats 2 --levers $LEVERS --point-timeout 60 \

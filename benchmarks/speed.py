@@ -161,10 +161,40 @@ def profile(trainer, ts, directory: str) -> dict:
 
     compiled, _ = _compile(jax.jit(trainer.iteration), ts)
     jax.block_until_ready(compiled(ts))
-    with jax.profiler.trace(directory):
+    with jax.profiler.trace(directory):  # also writes the *.trace.json.gz summarized here
         jax.block_until_ready(compiled(ts))
     size = sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(directory) for f in fs)
-    return {"dir": directory, "bytes": size}
+    return {"dir": directory, "bytes": size, **summarize_trace(directory)}
+
+
+def summarize_trace(directory: str, top: int = 25) -> dict:
+    """The trace's busiest events per process (host, each device): total and count of
+    each event name's complete ("X") events in the ``*.trace.json.gz`` under
+    ``directory``, the ``top`` largest by total time, in ms."""
+    import collections
+    import glob
+    import gzip
+
+    paths = glob.glob(os.path.join(directory, "**", "*.trace.json.gz"), recursive=True)
+    if not paths:
+        return {"processes": {}}
+    with gzip.open(sorted(paths)[-1]) as f:
+        events = json.load(f)["traceEvents"]
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    totals: dict = collections.defaultdict(lambda: collections.defaultdict(lambda: [0.0, 0]))
+    for e in events:
+        if e.get("ph") == "X" and "dur" in e:
+            t = totals[names.get(e["pid"], str(e["pid"]))][e.get("name", "?")]
+            t[0] += e["dur"] / 1e3
+            t[1] += 1
+    out = {}
+    for proc, by_name in totals.items():
+        rows = sorted(by_name.items(), key=lambda kv: -kv[1][0])
+        out[proc] = {"events": sum(c for _, c in by_name.values()),
+                     "top": [{"name": n[:120], "total_ms": t, "count": c}
+                             for n, (t, c) in rows[:top]]}
+    return {"processes": out}
 
 
 def e2e(cfg, repeats: int, donate: bool = False) -> dict:

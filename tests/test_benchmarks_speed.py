@@ -80,7 +80,8 @@ def _record(tmp_path, stem: str) -> dict:
 
 # ------------------------------------------------------------------ the modes
 def test_breakdown_writes_every_part(tmp_path):
-    assert throughput.main(_argv(tmp_path, "--breakdown")) == 0  # through the command
+    prof = str(tmp_path / "prof")
+    assert throughput.main(_argv(tmp_path, "--breakdown", "--profile-dir", prof)) == 0
     rec = _record(tmp_path, "breakdown-chain")
     assert rec["benchmark"] == "throughput_breakdown"
     (row,) = rec["rows"]
@@ -90,6 +91,8 @@ def test_breakdown_writes_every_part(tmp_path):
     shares = [row["parts"][k]["share"] for k in ("rollout", "gae", "update")]
     assert sum(shares) == pytest.approx(1.0)
     assert row["adam_steps"] == 2 and row["batch"] == 32 and row["minibatch"] == 16
+    assert row["profile"]["dir"] == prof and row["profile"]["bytes"] > 0
+    assert any(p["top"] for p in row["profile"]["processes"].values())
     assert not glob.glob(os.path.join(ROOT, "benchmarks", "results", "breakdown-chain-*"))
 
 
