@@ -71,7 +71,7 @@ run levers_push 250 $TP $PUSH --iterations 2 --repeats 2 --levers $LEVERS --poin
     --out "$OUT"
 run breakdown_ant 110 $TP --env antmaze --num-envs 4096 --unroll 64 --minibatches 32 \
     --epochs 10 --hidden 256 256 --breakdown --repeats 2 --out "$OUT"
-run phase_ant 200 $PY "$HERE/phase_split.py" --env antmaze --repeats 1 --bc-epochs 1 \
+run phase_ant 200 $PY "$HERE/phase_split.py" --env antmaze --repeats 0 --bc-epochs 1 \
     --no-whole-phase --out "$OUT"
 run phase_push 100 $PY "$HERE/phase_split.py" --env push --repeats 2 --out "$OUT"
 run brax 200 $PY "$HERE/brax_ppo.py" --env antmaze --num-envs 4096 --unroll 64 \

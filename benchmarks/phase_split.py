@@ -127,13 +127,15 @@ def execute_all(trainer, ps, subgoals, rng):
 
 
 def _timed(fn, args: tuple, repeats: int):
-    """(compile s, median steady s, output) of ``jax.jit(fn)(*args)``."""
+    """(compile s, median steady s, output) of ``jax.jit(fn)(*args)``; ``repeats`` 0: the
+    first call after the (AOT) compilation is the one timed, no warm-up."""
     import jax
 
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    out = jax.block_until_ready(compiled(*args))  # warm-up, excluded
+    if repeats > 0:
+        out = jax.block_until_ready(compiled(*args))  # warm-up, excluded
     times = []
     for _ in range(max(repeats, 1)):
         t0 = time.perf_counter()
@@ -276,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="a config override, repeatable (e.g. ppo.num_envs=256); values are "
                         "read as Python literals where they parse")
-    p.add_argument("--repeats", type=int, default=2, help="timed calls of each part")
+    p.add_argument("--repeats", type=int, default=2,
+                   help="timed calls of each part after a warm-up (0: one call, no warm-up)")
     p.add_argument("--whole-phase", action=argparse.BooleanOptionalAction, default=True,
                    help="also compile and time the whole phase once (else: the sum of the parts)")
     p.add_argument("--bc-epochs", type=int, default=None,
