@@ -77,7 +77,7 @@ run phase_push 100 $PY "$HERE/phase_split.py" --env push --repeats 2 --out "$OUT
 run brax 200 $PY "$HERE/brax_ppo.py" --env antmaze --num-envs 4096 --unroll 64 \
     --minibatches 32 --epochs 10 --hidden 256 256 --iterations 3 --out "$OUT"
 run seeds 100 $TP --env push --num-envs 4096 --unroll 16 --minibatches 32 --epochs 10 \
-    --hidden 400 300 --iterations 2 --repeats 2 --seeds 1 2 4 --point-timeout 45 --out "$OUT"
+    --hidden 400 300 --iterations 2 --repeats 2 --seeds 1 2 4 --point-timeout 60 --out "$OUT"
 # one JSON for all parts (keyed by each record's usual file name, so that the lead can
 # write them to benchmarks/results/), to stay within the files that come back
 $PY - "$OUT" <<'PYEOF' >>"$LOG" 2>&1
