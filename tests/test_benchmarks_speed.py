@@ -79,6 +79,7 @@ def _record(tmp_path, stem: str) -> dict:
 
 
 # ------------------------------------------------------------------ the modes
+@pytest.mark.slow  # ~35-120 s on a busy 2-core CPU
 def test_breakdown_writes_every_part(tmp_path):
     prof = str(tmp_path / "prof")
     assert throughput.main(_argv(tmp_path, "--breakdown", "--profile-dir", prof)) == 0
