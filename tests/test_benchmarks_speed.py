@@ -41,6 +41,13 @@ sys.path.insert(0, ROOT)
 from benchmarks import phase_split, speed, throughput  # noqa: E402
 
 
+class ShortChain(ChainEnv):
+    """Episodes of 6 steps, so that a phase of 2 x 4 steps ends (and fails) some."""
+
+    def __init__(self):
+        super().__init__(size=8, episode_length=6)
+
+
 def _chain_preset(scale: str) -> TrainConfig:
     ppo_cfg = PPOConfig(num_envs=8, unroll_length=4, num_minibatches=2, num_epochs=1,
                         intrinsic_alpha=0.5)
@@ -55,7 +62,7 @@ def _chain_preset(scale: str) -> TrainConfig:
 
 @pytest.fixture(scope="module", autouse=True)
 def chain_registered():
-    envs_mjx.registry["chain"] = ChainEnv
+    envs_mjx.registry["chain"] = ShortChain
     config.register_preset("chain", _chain_preset)
     yield
     del envs_mjx.registry["chain"]
@@ -154,6 +161,7 @@ def test_phase_split_parts_and_ratio(tmp_path):
     assert row["phase_over_ppo"] == pytest.approx(
         row["phase_samples_per_s"] / row["ppo_samples_per_s"])
     assert row["phase_env_steps"] == 64 + row["reduction_env_steps"]
+    assert row["failures"] > 0 and row["reduction_env_steps"] > 0  # reduction really ran
 
 
 @pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
