@@ -6,6 +6,9 @@ and ``meta`` (format version, config, counters). Orbax writes to a temporary
 directory and renames it on completion, so a run killed mid-save leaves the last
 complete checkpoint intact. Restoring checks the format version and that the
 saved config is compatible with the requested one, and says what differs.
+Each step also holds digests of its arrays and files (``pair_jax.ckpt_integrity``);
+restoring verifies them and refuses a damaged checkpoint (``CorruptCheckpointError``),
+naming the damaged entries and the older checkpoints a resume could use instead.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from pair_jax import ckpt_integrity
 from pair_jax.config import TrainConfig
 
 FORMAT_VERSION = 1
@@ -43,6 +47,17 @@ RESUMABLE_FIELDS = {
 
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used for the requested run."""
+
+
+class CorruptCheckpointError(CheckpointError):
+    """A checkpoint whose files or arrays differ from the digests recorded when saved."""
+
+
+def _short(e: BaseException, limit: int = 300) -> str:
+    """The first line of a library error, cut to ``limit`` characters (TensorStore's
+    errors carry kilobytes of spec)."""
+    text = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return text if len(text) <= limit else text[:limit] + " ..."
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -89,25 +104,60 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def all_steps(self) -> list[int]:
+        return sorted(self._manager.all_steps())
+
     def save(self, step: int, state: Any, config: TrainConfig, counters: dict[str, Any]) -> None:
         meta = {"format_version": FORMAT_VERSION, "config": config.to_dict(), **counters}
+        packed = _pack(state)
         self._manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_pack(state)), meta=ocp.args.JsonSave(meta)
+                state=ocp.args.StandardSave(packed), meta=ocp.args.JsonSave(meta),
+                integrity=ocp.args.JsonSave(ckpt_integrity.record(packed, meta)),
             ),
         )
         self._manager.wait_until_finished()
+        if jax.process_index() == 0:
+            ckpt_integrity.write_files_record(os.path.join(self.directory, str(step)))
+
+    def _corrupt(self, step: int, damaged: list[str]) -> CorruptCheckpointError:
+        where = os.path.join(self.directory, str(step))
+        shown = ", ".join(damaged[:5]) + (f" and {len(damaged) - 5} more" if len(damaged) > 5
+                                          else "")
+        older = [s for s in self.all_steps() if s < step]
+        if older:
+            hint = (f"older checkpoints: {', '.join(map(str, older))}; remove {where} to "
+                    f"resume (or evaluate) from checkpoint {older[-1]} instead")
+        else:
+            hint = "no older checkpoint exists; start a new run (another run.name)"
+        return CorruptCheckpointError(
+            f"checkpoint {where} is damaged ({shown} differ from the digests recorded when "
+            f"it was saved); {hint}")
+
+    def _restore_item(self, step: int, **items):
+        return self._manager.restore(step, args=ocp.args.Composite(**items))
 
     def restore(self, step: int, abstract_state: Any, config: TrainConfig):
         """Returns ``(state, meta)``; raises CheckpointError if unusable."""
         where = os.path.join(self.directory, str(step))
+        damaged = ckpt_integrity.damaged_files(where)
+        if damaged:  # before orbax reads anything: a named file, not a TensorStore error
+            raise self._corrupt(step, damaged)
+        has_record = os.path.isdir(os.path.join(where, "integrity"))
         try:
-            meta = self._manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))[
-                "meta"
-            ]
+            items = {"meta": ocp.args.JsonRestore()}
+            if has_record:
+                items["integrity"] = ocp.args.JsonRestore()
+            got = self._restore_item(step, **items)
+            meta, record = got["meta"], got.get("integrity") if has_record else None
         except Exception as e:  # orbax raises several types for unreadable files
-            raise CheckpointError(f"checkpoint {where} has no readable metadata: {e}") from e
+            if damaged is not None or has_record:
+                raise self._corrupt(step, ["metadata (unreadable)"]) from e
+            raise CheckpointError(f"checkpoint {where} has no readable metadata: {_short(e)}"
+                                  ) from e
+        if record is not None and ckpt_integrity.json_digest(meta) != record.get("meta"):
+            raise self._corrupt(step, ["item meta"])
         if meta.get("format_version") != FORMAT_VERSION:
             raise CheckpointError(
                 f"checkpoint {where} has format version {meta.get('format_version')!r}; "
@@ -127,9 +177,15 @@ class Checkpointer:
                 args=ocp.args.Composite(state=ocp.args.StandardRestore(_pack(abstract_state))),
             )
         except Exception as e:
-            raise CheckpointError(f"checkpoint {where} could not be read: {e}") from e
+            if record is not None:
+                raise self._corrupt(step, ["array data (unreadable)"]) from e
+            raise CheckpointError(f"checkpoint {where} could not be read: {_short(e)}") from e
         packed = restored["state"]
         _check_shapes(packed, _pack(abstract_state), where)
+        if record is not None:
+            damaged = ckpt_integrity.damaged_arrays(packed, record)
+            if damaged:
+                raise self._corrupt(step, damaged)
         return _unpack(packed, abstract_state), meta
 
     def close(self) -> None:

@@ -10,16 +10,69 @@ Re-running the same command (same run name) resumes from the last checkpoint.
 ``benchmarks/throughput.py``; ``plot`` is ``pair_jax.plotting``. Each subcommand
 imports what it needs only when it runs (``render`` must choose MuJoCo's OpenGL
 backend before ``mujoco`` is imported).
+
+Every user-facing error leaves through ``main``: one line on stderr, exit code 2 for
+bad input (flags, config, env options, unknown names), 1 for a run or checkpoint
+that failed; ``--debug`` (anywhere on the command line) shows the traceback instead.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import sys
 
 _SCALES = ("auto", "cpu", "gpu")
+
+# errors that are the user's input (exit 2) or a failed run (exit 1), by class name, so
+# that classifying one imports nothing (render must import mujoco late)
+BAD_INPUT = ("UsageError", "ConfigError")
+FAILED_RUN = ("CheckpointError", "RunLockedError", "NonFiniteError", "RenderError")
+
+
+class UsageError(ValueError):
+    """A bad flag or argument on the command line."""
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one-line ``UsageError``s (not usage text and exit)."""
+
+    def error(self, message):
+        raise UsageError(f"{self.prog}: {message} (`{self.prog} --help` lists the options)")
+
+
+def _tyro_message(text: str) -> str:
+    """The message of one of tyro's boxed errors, as one line (its help hints dropped)."""
+    parts = []
+    for raw in text.splitlines():
+        line = raw.strip().strip("│╭╮╰╯").strip()
+        if raw.strip().startswith("╭"):  # the title: "╭─ Invalid choice ───╮"
+            parts.append(line.strip("─ ") + ":")
+        elif line and set(line) <= set("─ "):
+            break  # the rule before tyro's help hints
+        elif line:
+            parts.append(line)
+    return " ".join(parts) or text.strip()
+
+
+def _tyro_cli(*args, **kwargs):
+    """``tyro.cli`` whose parse errors are one-line ``UsageError``s."""
+    import tyro
+
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(buf):
+            return tyro.cli(*args, **kwargs)
+    except SystemExit as e:
+        if e.code in (0, None):
+            sys.stderr.write(buf.getvalue())
+            raise
+        prog = kwargs.get("prog", "pair-jax train")
+        raise UsageError(f"{_tyro_message(buf.getvalue())} (`{prog} --help` lists the "
+                         "options)") from None
 
 
 def _default_scale() -> str:
@@ -30,11 +83,9 @@ def _default_scale() -> str:
 
 def parse_train_args(argv: list[str]):
     """``(TrainConfig, rest)`` from ``--env`` / ``--scale`` and the generated flags."""
-    import tyro
-
     from pair_jax import config
 
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = Parser(add_help=False, prog="pair-jax train")
     pre.add_argument("--env", default="push")
     pre.add_argument("--scale", default="auto", choices=_SCALES)
     known, rest = pre.parse_known_args(argv)
@@ -42,37 +93,26 @@ def parse_train_args(argv: list[str]):
     from pair_jax import parallel
 
     if any(a.startswith("--parallel.") for a in rest) and "--help" not in rest:
-        provisional = tyro.cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
+        provisional = _tyro_cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
         parallel.initialize(provisional.parallel)
     parallel.initialize()  # from $JAX_COORDINATOR_ADDRESS, if set
     scale = _default_scale() if known.scale == "auto" else known.scale
-    try:
-        default = config.preset(known.env, scale)
-    except config.ConfigError as e:
-        raise SystemExit(f"error: {e}") from None
+    default = config.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (
         f"Train on {known.env!r} from its paper preset at scale {scale!r} "
         f"(choose with --env {{{','.join(sorted(config._PRESETS))}}} and --scale {{{','.join(_SCALES)}}})."
     )
-    cfg = tyro.cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
-                   description=description)
+    cfg = _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
+                    description=description)
     return cfg
 
 
 def cmd_train(argv: list[str]) -> int:
-    from pair_jax import config, train
+    from pair_jax import train
 
     cfg = parse_train_args(argv)
-    try:
-        cfg.validate()
-    except config.ConfigError as e:
-        print(f"error: invalid config: {e}", file=sys.stderr)
-        return 2
-    try:
-        train.train(cfg)
-    except (train.CheckpointError, train.NonFiniteError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    cfg.validate()  # ConfigError: exit 2 (main), as for env options the env refuses
+    train.train(cfg)
     return 0
 
 
@@ -81,32 +121,30 @@ def cmd_evaluate(argv: list[str]) -> int:
 
     from pair_jax import config, train
 
-    p = argparse.ArgumentParser(prog="pair-jax evaluate",
-                                description="Success of a run's latest checkpoint on fresh tasks.")
+    p = Parser(prog="pair-jax evaluate",
+               description="Success of a run's latest checkpoint on fresh tasks.")
     p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0")
     p.add_argument("--episodes", type=int, default=256, help="episodes (freshly sampled tasks)")
     p.add_argument("--task", default=None, help="a named task of the env (e.g. 'hard')")
     p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation tasks")
     args = p.parse_args(argv)
+    if args.episodes < 1:
+        raise UsageError("pair-jax evaluate: --episodes must be >= 1")
     cfg_path = os.path.join(args.run_dir, "config.json")
     if not os.path.exists(cfg_path):
-        print(f"error: {args.run_dir} is not a run directory (no config.json)", file=sys.stderr)
-        return 2
-    with open(cfg_path) as f:
-        cfg = config.TrainConfig.from_dict(json.load(f))
+        raise UsageError(f"{args.run_dir} is not a run directory (no config.json)")
+    cfg = read_run_config(cfg_path)
     cfg = config.replace(cfg, **{"run.eval_episodes": args.episodes,
                                  "run.runs_dir": os.path.dirname(os.path.abspath(args.run_dir))})
     trainer = train.Trainer(cfg)
     ckpt = train.Checkpointer(os.path.join(args.run_dir, "checkpoints"), cfg.run.keep_checkpoints)
-    step = ckpt.latest_step()
-    if step is None:
-        print(f"error: no checkpoint in {args.run_dir}/checkpoints", file=sys.stderr)
-        return 1
     try:
+        step = ckpt.latest_step()
+        if step is None:
+            raise train.CheckpointError(f"no checkpoint in {args.run_dir}/checkpoints")
         ts, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
-    except train.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
+    finally:
+        ckpt.close()  # before the interpreter exits (orbax's threads)
     tasks = [args.task] if args.task else [None, *sorted(trainer.env.tasks)]
     seeds = train.seed_numbers(cfg)
     for k, seed in enumerate(seeds):
@@ -118,6 +156,21 @@ def cmd_evaluate(argv: list[str]) -> int:
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
                   f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
     return 0
+
+
+def read_run_config(path: str):
+    """The ``TrainConfig`` of a run's ``config.json``; a ``CheckpointError`` naming the file
+    if it is not one."""
+    from pair_jax import config
+    from pair_jax.checkpoint import CheckpointError
+
+    try:
+        with open(path) as f:
+            return config.TrainConfig.from_dict(json.load(f))
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{path} is not a readable run config ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}); restore it "
+                              "from a copy, or start a new run") from None
 
 
 def cmd_render(argv: list[str]) -> int:
@@ -177,8 +230,34 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def one_line(e: BaseException) -> tuple[int, str]:
+    """``(exit code, message)`` of an error that leaves ``main``."""
+    names = {c.__name__ for c in type(e).__mro__}
+    text = "; ".join(line.strip() for line in str(e).strip().splitlines() if line.strip())
+    if names & set(BAD_INPUT):
+        return 2, text
+    if names & set(FAILED_RUN):
+        return 1, text
+    first = (str(e).strip().splitlines() or [""])[0][:300]
+    return 1, (f"{type(e).__name__}: {first} (unexpected: rerun with --debug for the "
+               "traceback)")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    try:
+        return _dispatch(argv)
+    except Exception as e:
+        if debug:
+            raise
+        code, message = one_line(e)
+        print(f"error: {message}", file=sys.stderr)
+        return code
+
+
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] in ("-h", "--help"):
         print(usage())
         return 0

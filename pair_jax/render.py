@@ -336,13 +336,11 @@ def resolve(path: str) -> tuple[str, int | None]:
 
 def load_policy(path: str):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
-    import json
-
     from pair_jax import config, train
+    from pair_jax.cli import read_run_config
 
     run_dir, step = resolve(path)
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = config.TrainConfig.from_dict(json.load(f))
+    cfg = read_run_config(os.path.join(run_dir, "config.json"))
     cfg = config.replace(cfg, **{"run.runs_dir": os.path.dirname(run_dir)})
     trainer = train.Trainer(cfg)
     ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)

@@ -16,6 +16,7 @@ curriculum's state at its end (``curriculum/level``, ``curriculum/success_level_
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -39,6 +40,7 @@ from pair_jax.curriculum import CurriculumConfig, CurriculumState
 from pair_jax.evaluate import make_evaluate
 from pair_jax.networks import Networks, make_networks
 from pair_jax.rollout import Transition, episode_stats, rollout
+from pair_jax.runlock import RunLock, RunLockedError
 
 
 class NonFiniteError(FloatingPointError):
@@ -556,11 +558,14 @@ def train(cfg: TrainConfig, out=sys.stdout, trainer: Trainer | None = None) -> d
                              + "\n".join(diffs))
     run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
     os.makedirs(run_dir, exist_ok=True)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
-    try:
-        return _run(cfg, trainer, ckpt, run_dir, out)
-    finally:
-        ckpt.close()
+    # one writer per run directory (several-process runs: the first process holds it)
+    lock = RunLock(run_dir) if parallel.is_main_process() else contextlib.nullcontext()
+    with lock:
+        ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+        try:
+            return _run(cfg, trainer, ckpt, run_dir, out)
+        finally:
+            ckpt.close()
 
 
 class NullLog:
@@ -704,4 +709,4 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
     return {"state": ts, "metrics": last, "run_dir": run_dir}
 
 
-__all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "TrainState", "Trainer", "train"]
+__all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "RunLockedError", "TrainState", "Trainer", "train"]

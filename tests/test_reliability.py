@@ -1,0 +1,246 @@
+"""Reliability: damaged checkpoints refused, one writer per run, one-line CLI errors.
+
+One tiny Push run (tests/test_train.py's shapes, so the compiled programs come from
+the persistent cache) gives three checkpoints; the tests damage copies of its last
+one byte by byte, hold its run lock from another process, and walk a table of bad
+command lines through the CLI in one subprocess.
+"""
+
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from pair_jax import ckpt_integrity, cli, train
+from pair_jax.checkpoint import CheckpointError, CorruptCheckpointError
+from pair_jax.runlock import RunLock, RunLockedError
+from tests.test_train import tiny_push
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 3 * 2 * 64
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """``(cfg, run_dir, final state)`` of a 3-call run with checkpoints 1, 2, 3."""
+    root = tmp_path_factory.mktemp("reliable")
+    cfg = tiny_push(root, **{"run.total_env_steps": STEPS})
+    out = train.train(cfg, out=io.StringIO())
+    return cfg, os.path.join(str(root), "tiny"), out["state"]
+
+
+def restore_last(cfg, run_dir):
+    ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), 3)
+    try:
+        return ckpt.restore(3, train.Trainer(cfg).abstract_state(), cfg)[0]
+    finally:
+        ckpt.close()
+
+
+def files_of(step_dir):
+    kinds = {"array data": [], "metadata": [], "manifests": []}
+    for dirpath, _, names in os.walk(step_dir):
+        for name in names:
+            rel = os.path.relpath(os.path.join(dirpath, name), step_dir)
+            if "/d/" in rel or rel.startswith("state/d/"):
+                kinds["array data"].append(rel)
+            elif "manifest" in rel or rel in (ckpt_integrity.FILES,) or "commit_success" in rel:
+                kinds["manifests"].append(rel)
+            else:
+                kinds["metadata"].append(rel)
+    return kinds
+
+
+def flip(path, rng):
+    """XORs one random byte of ``path`` with a random non-zero value; returns an undo."""
+    with open(path, "rb") as f:
+        data = bytearray(f.read())
+    pos = int(rng.integers(len(data)))
+    old = data[pos]
+    data[pos] ^= int(rng.integers(1, 256))
+    with open(path, "wb") as f:
+        f.write(data)
+
+    def undo():
+        data[pos] = old
+        with open(path, "wb") as f:
+            f.write(data)
+
+    return undo
+
+
+def test_clean_checkpoint_restores_the_saved_state(run):
+    cfg, run_dir, state = run
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restore_last(cfg, run_dir).params,
+                           state.params)
+
+
+def test_random_byte_corruptions_are_refused(run, tmp_path):
+    """Every one of 60 one-byte corruptions (fixed seed) of array data, metadata and
+    manifests is refused, naming the file and the older checkpoints."""
+    cfg, run_dir, _ = run
+    copy = str(tmp_path / "tiny")
+    shutil.copytree(run_dir, copy)
+    step_dir = os.path.join(copy, "checkpoints", "3")
+    rng = np.random.default_rng(0)
+    kinds = files_of(step_dir)
+    assert all(kinds.values()), kinds
+    for kind, names in kinds.items():
+        for _ in range(20):
+            rel = names[int(rng.integers(len(names)))]
+            undo = flip(os.path.join(step_dir, rel), rng)
+            with pytest.raises(CorruptCheckpointError) as e:
+                restore_last(cfg, copy)
+            undo()
+            assert f"{rel}" in str(e.value) and "older checkpoints: 1, 2" in str(e.value), kind
+            assert f"remove {step_dir}" in str(e.value)
+    restore_last(cfg, copy)  # all undone: accepted again
+
+
+def test_array_digests_catch_what_the_file_record_would(run, tmp_path):
+    """Without ``files.sha256`` (a save killed before writing it) changed array data is
+    still refused by the array digests inside the step, or reads back unchanged (many
+    bytes of OCDBT's files are never read back: 14 of these 20 when written)."""
+    cfg, run_dir, state = run
+    rng = np.random.default_rng(1)
+    names = files_of(os.path.join(run_dir, "checkpoints", "3"))["array data"]
+    refused = 0
+    for i in range(20):  # a fresh copy each time: TensorStore caches what it read by path
+        copy = str(tmp_path / f"tiny{i}")
+        shutil.copytree(run_dir, copy)
+        step_dir = os.path.join(copy, "checkpoints", "3")
+        os.remove(os.path.join(step_dir, ckpt_integrity.FILES))
+        flip(os.path.join(step_dir, names[int(rng.integers(len(names)))]), rng)
+        try:
+            got = restore_last(cfg, copy)
+        except CheckpointError:
+            refused += 1
+        else:  # a byte nothing reads: the data must be the saved data
+            jax.tree_util.tree_map(np.testing.assert_array_equal, got, state)
+    assert refused > 0
+
+
+def test_evaluate_exits_nonzero_on_a_damaged_checkpoint(run, tmp_path, capsys):
+    _, run_dir, _ = run
+    copy = str(tmp_path / "tiny")
+    shutil.copytree(run_dir, copy)
+    data = files_of(os.path.join(copy, "checkpoints", "3"))["array data"][0]
+    flip(os.path.join(copy, "checkpoints", "3", data), np.random.default_rng(2))
+    assert cli.main(["evaluate", copy, "--episodes", "4"]) == 1
+    err = capsys.readouterr().err
+    assert "is damaged" in err and data in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------------ run lock
+HOLDER = textwrap.dedent("""
+    import sys, time
+    from pair_jax.runlock import RunLock
+    with RunLock(sys.argv[1]):
+        print("held", flush=True)
+        time.sleep(120)
+""")
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
+
+
+def test_second_writer_is_refused_and_a_dead_holder_taken_over(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path)], env=_env(),
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunLockedError, match=f"in use by pid {holder.pid} on host"):
+            with RunLock(str(tmp_path)):
+                pass
+    finally:
+        holder.kill()  # as kill -9: no clean release
+        holder.wait()
+    msg = io.StringIO()
+    with RunLock(str(tmp_path), out=msg):
+        assert json.loads((tmp_path / "run.lock").read_text())["pid"] == os.getpid()
+    assert f"taking over {tmp_path / 'run.lock'} from pid {holder.pid}" in msg.getvalue()
+    assert (tmp_path / "run.lock").read_text() == ""  # released cleanly
+    with RunLock(str(tmp_path), out=msg):  # and free again
+        pass
+
+
+def test_train_refuses_a_held_run_and_leaves_its_checkpoints(run, tmp_path):
+    cfg, run_dir, _ = run
+    before = sorted(os.listdir(os.path.join(run_dir, "checkpoints")))
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, run_dir], env=_env(),
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(RunLockedError, match=f"pid {holder.pid}"):
+            train.train(cfg, out=io.StringIO())
+    finally:
+        holder.kill()
+        holder.wait()
+    assert sorted(os.listdir(os.path.join(run_dir, "checkpoints"))) == before
+
+
+# ------------------------------------------------------------------ bad inputs
+DRIVER = textwrap.dedent("""
+    import contextlib, io, json, sys
+    from pair_jax import cli
+    results = []
+    for argv in json.loads(sys.argv[1]):
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            rc = cli.main(argv)
+        results.append([rc, err.getvalue()])
+    print("RESULTS " + json.dumps(results))
+""")
+
+
+def test_bad_inputs_give_one_line_and_the_exit_code(run, tmp_path):
+    cfg, run_dir, _ = run
+    runs = str(tmp_path)
+    damaged = str(tmp_path / "damaged")
+    shutil.copytree(run_dir, damaged)
+    flip(os.path.join(damaged, "checkpoints", "3", "meta", "metadata"), np.random.default_rng(3))
+    empty = str(tmp_path / "empty")
+    shutil.copytree(run_dir, empty)
+    shutil.rmtree(os.path.join(empty, "checkpoints"))
+    os.makedirs(os.path.join(empty, "checkpoints"))
+    bad_json = str(tmp_path / "badjson")
+    os.makedirs(bad_json)
+    with open(os.path.join(bad_json, "config.json"), "w") as f:
+        f.write("{not json")
+    rd = ["--run.runs-dir", runs]
+    table = [  # argv, exit code, words the one line must hold
+        (["train", "--env", "stacking", "--env-options", "n_cubes=0", *rd], 2, "n_cubes"),
+        (["train", "--env", "nope", *rd], 2, "'nope'"),
+        (["train", "--algo", "nope", *rd], 2, "--algo"),
+        (["train", "--ppo.num-envs", "abc", *rd], 2, "--ppo.num-envs"),
+        (["train", "--scale", "tpu", *rd], 2, "--scale"),
+        (["train", "--ppo.num-envs", "3", "--ppo.num-minibatches", "7", *rd], 2,
+         "ppo.num_minibatches"),
+        (["train", "--no-such-flag", *rd], 2, "--no-such-flag"),
+        (["evaluate", runs], 2, "no config.json"),
+        (["evaluate", run_dir, "--episodes", "0"], 2, "--episodes"),
+        (["evaluate", run_dir, "--episodes", "x"], 2, "--episodes"),
+        (["evaluate", damaged], 1, "meta/metadata"),
+        (["evaluate", empty], 1, "no checkpoint"),
+        (["evaluate", bad_json], 1, "config.json"),
+        (["nope"], 2, "unknown command 'nope'"),
+    ]
+    out = subprocess.run([sys.executable, "-c", DRIVER, json.dumps([r[0] for r in table])],
+                         env=_env(), capture_output=True, text=True, timeout=600)
+    line = [x for x in out.stdout.splitlines() if x.startswith("RESULTS ")]
+    assert line, out.stdout + out.stderr
+    for (argv, code, words), (rc, err) in zip(table, json.loads(line[0][8:]), strict=True):
+        lines = [x for x in err.splitlines() if x.strip()]
+        if argv == ["nope"]:  # the usage, then the one error line
+            lines = lines[-1:]
+        assert (rc, len(lines)) == (code, 1), (argv, rc, err)
+        assert lines[0].startswith("error: ") and words in lines[0], (argv, err)
+        assert "Traceback" not in err
