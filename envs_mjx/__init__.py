@@ -15,10 +15,14 @@ import io
 with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx  # noqa: F401
 
-from envs_mjx.antmaze import AntMaze
-from envs_mjx.base import GoalEnv, Snapshot, State
-from envs_mjx.push import Push
-from envs_mjx.stacking import Stacking
+from envs_mjx.cpu_linalg import use_hlo_cholesky_on_cpu
+
+use_hlo_cholesky_on_cpu()  # before anything is lowered: the CPU's Cholesky without LAPACK
+
+from envs_mjx.antmaze import AntMaze  # noqa: E402
+from envs_mjx.base import GoalEnv, Snapshot, State  # noqa: E402
+from envs_mjx.push import Push  # noqa: E402
+from envs_mjx.stacking import Stacking  # noqa: E402
 
 registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze, "stacking": Stacking}
 

@@ -1,0 +1,51 @@
+"""The 2-core CPU hang: a vmapped 6-cube stacking step at batch 16 must finish.
+
+With JAX's LAPACK Cholesky, this step never returned on a 2-core CPU (both XLA
+threads waiting in ``lapack_spotrf_ffi``); ``envs_mjx.cpu_linalg`` lowers the CPU's
+Cholesky without LAPACK. Run in a subprocess with a timeout, so that a regression
+fails instead of hanging the suite.
+"""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEP = textwrap.dedent("""
+    import os, jax
+    if os.environ.get("PAIR_JAX_CACHE"):
+        jax.config.update("jax_compilation_cache_dir", os.environ["PAIR_JAX_CACHE"])
+    import envs_mjx
+    env = envs_mjx.make("stacking", n_cubes=6)
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 16))
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(2):
+        state = step(state, jax.numpy.zeros((16, env.action_size)))
+    print("finite", bool(jax.numpy.isfinite(state.obs).all()), flush=True)
+""")
+
+
+def test_hlo_cholesky_lowering_is_registered_for_the_cpu_only():
+    from jax._src.interpreters import mlir
+    from jax._src.lax import linalg
+
+    import envs_mjx  # noqa: F401  (registers it)
+
+    rules = mlir._platform_specific_lowerings
+    assert rules["cpu"][linalg.cholesky_p].rule is linalg._cholesky_lowering
+    assert rules["cuda"][linalg.cholesky_p].rule is not linalg._cholesky_lowering
+
+
+@pytest.mark.slow
+def test_six_cube_stacking_step_at_batch_16_finishes_on_the_cpu():
+    env = {**os.environ, "PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu"}
+    try:
+        out = subprocess.run([sys.executable, "-c", STEP], env=env, capture_output=True,
+                             text=True, timeout=900)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a 6-cube stacking step at batch 16 did not finish in 900 s (the "
+                    "2-core CPU Cholesky hang?)")
+    assert "finite True" in out.stdout, out.stderr[-2000:]
