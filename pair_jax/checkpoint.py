@@ -132,8 +132,8 @@ class Checkpointer:
         else:
             hint = "no older checkpoint exists; start a new run (another run.name)"
         return CorruptCheckpointError(
-            f"checkpoint {where} is damaged ({shown} differ from the digests recorded when "
-            f"it was saved); {hint}")
+            f"checkpoint {where} is damaged: {shown} (checked against the digests recorded "
+            f"when it was saved); {hint}")
 
     def _restore_item(self, step: int, **items):
         return self._manager.restore(step, args=ocp.args.Composite(**items))

@@ -709,4 +709,5 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
     return {"state": ts, "metrics": last, "run_dir": run_dir}
 
 
-__all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "RunLockedError", "TrainState", "Trainer", "train"]
+__all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "RunLockedError", "TrainState",
+           "Trainer", "train"]

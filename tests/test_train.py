@@ -129,7 +129,7 @@ def test_corrupted_checkpoint_is_refused(resumed_pair):
                 with open(os.path.join(dirpath, name), "wb") as f:
                     f.write(b"garbage")
     cfg = tiny_push(broken, **{"run.total_env_steps": 10_000})
-    with pytest.raises(CheckpointError, match="is damaged .*file state/"):
+    with pytest.raises(CheckpointError, match="is damaged: .*file state/"):
         train.train(cfg, out=io.StringIO())
 
 
