@@ -244,3 +244,16 @@ def test_bad_inputs_give_one_line_and_the_exit_code(run, tmp_path):
         assert (rc, len(lines)) == (code, 1), (argv, rc, err)
         assert lines[0].startswith("error: ") and words in lines[0], (argv, err)
         assert "Traceback" not in err
+
+
+def test_unexpected_errors_are_one_line_unless_debug(monkeypatch, capsys):
+    def boom(argv):
+        raise RuntimeError("deep inside a library\n  with a second line")
+
+    monkeypatch.setitem(cli.COMMANDS, "train", boom)
+    assert cli.main(["train"]) == 1
+    err = capsys.readouterr().err
+    assert err == ("error: RuntimeError: deep inside a library (unexpected: rerun with "
+                   "--debug for the traceback)\n")
+    with pytest.raises(RuntimeError, match="deep inside"):
+        cli.main(["--debug", "train"])
