@@ -341,8 +341,8 @@ class AWACState(phase.PhaseState):
 class AWACTrainer(phase.PhaseTrainer):
     """The phase loop with AWAC online (replay buffer) and offline (dataset)."""
 
-    def __init__(self, cfg: TrainConfig):
-        super().__init__(cfg)
+    def __init__(self, cfg: TrainConfig, **kwargs):
+        super().__init__(cfg, **kwargs)
         a = cfg.pair.awac
         self.model = make_awac_networks(self.nets, cfg)
         self.awac_optimizers = {"actor": make_optimizer(a.actor_lr, a.max_grad_norm),
@@ -370,7 +370,7 @@ class AWACTrainer(phase.PhaseTrainer):
     def iteration(self, ps: AWACState) -> tuple[AWACState, dict]:
         """One online round: collect ``num_envs x pair.awac.unroll_length`` (episodes to
         the stores, steps to the replay buffer), then ``updates_per_iteration`` AWAC
-        steps on replay minibatches."""
+        steps on replay minibatches, then the curriculum's update (if there is one)."""
         cfg = self.cfg.pair.awac
         rng, k_roll, k_update = jax.random.split(ps.rng, 3)
         env_state, asm, demos, failures, tr = phase.collect(
@@ -396,7 +396,9 @@ class AWACTrainer(phase.PhaseTrainer):
             step, (params, ps.opt_state), jax.random.split(k_update, cfg.updates_per_iteration))
         metrics = {**episode_stats(tr), **jax.tree.map(jnp.mean, m),
                    "replay/size": replay.size, "finite_params": all_finite(params)}
+        cur_state, env_state = self.advance_curriculum(ps.curriculum, env_state, tr)
         ps = ps.replace(params=params, opt_state=opt_state, env_state=env_state, assembler=asm,
+                        curriculum=cur_state,
                         demos=demos, failures=failures, replay=replay, rng=rng,
                         env_steps=ps.env_steps + self.steps_per_iteration,
                         iteration=ps.iteration + 1)

@@ -497,8 +497,11 @@ class TrainConfig:
             f"{self.run.seed}-{self.run.seed + self.run.num_seeds - 1}"
         return f"{self.env}-{self.algo}-s{seeds}"
 
-    def validate(self) -> "TrainConfig":
-        """Raises ConfigError naming the first impossible field; returns self."""
+    def validate(self, check_memory: bool = True) -> "TrainConfig":
+        """Raises ConfigError naming the first impossible field; returns self.
+
+        ``check_memory``: also the memory estimate against the device's memory (or
+        ``run.memory_limit_gb``), ``pair_jax.memory.check``."""
         if self.env not in envs_mjx.registry:
             raise ConfigError(
                 f"env: unknown env {self.env!r}; known envs: {sorted(envs_mjx.registry)}"
@@ -551,7 +554,8 @@ class TrainConfig:
         from pair_jax import memory, parallel  # noqa: PLC0415  (they import this module)
 
         parallel.check(self)  # the data axis divides every batch
-        memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
+        if check_memory:
+            memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
         return self
 
     def to_dict(self) -> dict[str, Any]:

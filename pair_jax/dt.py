@@ -38,7 +38,8 @@ How the paper's sentences are implemented (choices where it is silent):
 
 Task reduction is not run with this policy (``phasic_dt`` relabels only, as PAIR
 on Push does). ``pair-jax render`` plays an MLP policy and does not support DT runs;
-``pair-jax evaluate`` does (``make_dt_evaluate``).
+``pair-jax evaluate`` and the trainer's evaluation do (``DTNetworks.actor``: the
+transformer with its episode history as ``pair_jax.evaluate.play``'s carry).
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ from flax import struct
 from pair_jax import phase
 from pair_jax.config import ConfigError, DTConfig, TrainConfig
 from pair_jax.episodes import EpisodeStore, record_env_step, route_finished
-from pair_jax.evaluate import start_states
+from pair_jax.curriculum import LEVEL_KEY
+from pair_jax.evaluate import Actor
 from pair_jax.networks import MLP, ActionDist
 from pair_jax.rollout import Transition
 
@@ -271,6 +273,35 @@ class DTNetworks:
         action = self.dist.mode(out) if deterministic else self.dist.sample(out, rng)
         return action, self.dist.to_env_action(action), self.dist.log_prob(out, action)
 
+    def actor(self, deterministic: bool = True) -> Actor:
+        """The transformer as ``pair_jax.evaluate.play`` steps it: its carry is each
+        episode's history (observations, actions and rewards of the steps taken, and
+        their count), from which every step's context is built."""
+        cfg = self
+
+        def init(params, state, steps: int):
+            e = state.obs.shape[0]
+            shape, dtype = cfg.dist.action_shape_dtype()
+            return (jnp.zeros((e, steps) + state.obs.shape[1:], jnp.float32),
+                    jnp.zeros((e, steps) + shape, dtype), jnp.zeros((e, steps), jnp.float32),
+                    jnp.zeros(e, jnp.int32))
+
+        def act(params, carry, state, rng):
+            h_obs, h_act, h_rew, t = carry
+            steps, slots = h_obs.shape[1], jnp.arange(h_obs.shape[0])
+            # state.reward is the reward of the step just taken (step t - 1)
+            h_rew = h_rew.at[slots, jnp.clip(t - 1, 0, steps - 1)].set(
+                jnp.where(t > 0, state.reward, 0.0))
+            ctx = batch_context(h_obs, h_act, h_rew, t, state.obs, cfg.cfg.context,
+                                cfg.cfg.target_return)
+            action, env_action, _ = cfg.act(params, ctx, rng, deterministic)
+            i = jnp.minimum(t, steps - 1)
+            carry = (h_obs.at[slots, i].set(state.obs), h_act.at[slots, i].set(action), h_rew,
+                     jnp.minimum(t + 1, steps))
+            return carry, env_action
+
+        return Actor(init=init, act=act)
+
     def update_obs_stats(self, params, ctx):
         """Running statistics updated with the current observations of ``ctx`` ``[...]``."""
         if not self.normalize:
@@ -322,49 +353,13 @@ def collect_dt(env, nets: DTNetworks, params, env_state, asm, demos, failures, r
         tr = Transition(obs=ctx, action=action, log_prob=log_prob, reward=next_state.reward,
                         success=info["success"], truncation=info["truncation"],
                         done=next_state.done, next_obs=next_ctx,
-                        achieved_goal=info["final_achieved_goal"])
+                        achieved_goal=info["final_achieved_goal"],
+                        level=env_state.info.get(LEVEL_KEY))
         return (next_state, asm, demos, failures), tr
 
     (env_state, asm, demos, failures), tr = jax.lax.scan(
         body, (env_state, asm, demos, failures), jax.random.split(rng, length))
     return env_state, asm, demos, failures, tr
-
-
-def make_dt_evaluate(env, nets: DTNetworks, num_episodes: int, deterministic: bool = True):
-    """``evaluate(params, rng, task=None)`` as ``pair_jax.evaluate.make_evaluate``, with
-    the transformer acting on each episode's context."""
-    cfg = nets.cfg
-    steps = env.episode_length
-    shape, dtype = nets.dist.action_shape_dtype()
-
-    def evaluate(params, rng, task: str | None = None):
-        k_reset, k_run = jax.random.split(rng)
-        state = start_states(env, k_reset, num_episodes, task)
-        e, slots = num_episodes, jnp.arange(num_episodes)
-        hist = (jnp.zeros((e, steps) + state.obs.shape[1:]), jnp.zeros((e, steps) + shape, dtype),
-                jnp.zeros((e, steps)))
-
-        def body(carry, key):
-            state, ended, solved, length, (h_obs, h_act, h_rew) = carry
-            ctx = batch_context(h_obs, h_act, h_rew, length, state.obs, cfg.context,
-                                cfg.target_return)
-            action, env_action, _ = nets.act(params, ctx, key, deterministic)
-            obs = state.obs
-            state = jax.vmap(env.step)(state, env_action)
-            i = jnp.minimum(length, steps - 1)
-            hist = (h_obs.at[slots, i].set(obs), h_act.at[slots, i].set(action),
-                    h_rew.at[slots, i].set(state.reward))
-            live = ~ended
-            solved = solved | (live & (state.info["success"] > 0.5))
-            length = length + live.astype(jnp.int32)
-            ended = ended | (state.done > 0.5)
-            return (state, ended, solved, length, hist), None
-
-        init = (state, jnp.zeros(e, bool), jnp.zeros(e, bool), jnp.zeros(e, jnp.int32), hist)
-        (_, _, solved, length, _), _ = jax.lax.scan(body, init, jax.random.split(k_run, steps))
-        return {"success": solved.mean(), "episode_length": length.mean()}
-
-    return evaluate
 
 
 # -------------------------------------------------------------- offline step
@@ -389,15 +384,17 @@ class DTTrainer(phase.PhaseTrainer):
     """``PhaseTrainer`` with a decision transformer as policy and critic (algo phasic_dt):
     PPO online on contexts, ``dt_offline`` offline."""
 
-    def __init__(self, cfg: TrainConfig):
-        super().__init__(cfg)
+    def __init__(self, cfg: TrainConfig, **kwargs):
+        super().__init__(cfg, **kwargs)
         if self.algo.reduction:
             raise ConfigError("pair.reduction.enabled: phasic DT does not run task reduction "
                               "(its policy needs an episode context)")
-        self.nets = make_dt_networks(cfg, self.env.action_size, self.env.action_bins,
-                                     self.env.episode_length)
-        self.evaluate = jax.jit(make_dt_evaluate(self.env, self.nets, cfg.run.eval_episodes),
-                                static_argnames="task")
+
+    def make_networks(self) -> DTNetworks:
+        """The decision transformer(s), built before anything (evaluation, the state's
+        shapes) is made from the networks."""
+        return make_dt_networks(self.cfg, self.env.action_size, self.env.action_bins,
+                                self.env.episode_length)
 
     def collect(self, ps: phase.PhaseState, rng: jax.Array):
         return collect_dt(self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler,
@@ -406,4 +403,4 @@ class DTTrainer(phase.PhaseTrainer):
 
 __all__ = ["Context", "DTNetworks", "DTTrainer", "DecisionTransformer", "batch_context",
            "collect_dt", "dataset_contexts", "dt_offline", "episode_context",
-           "make_dt_evaluate", "make_dt_networks"]
+           "make_dt_networks"]

@@ -2,10 +2,15 @@
 
 ``python -m pair_jax.evaluate runs/<name>`` loads a run's last checkpoint and
 prints its success rate; ``make_evaluate`` builds the jitted evaluation that the
-trainer calls between phases.
+trainer calls between phases. ``play`` is the one evaluation loop of every policy: it
+steps an ``Actor`` (carry in, carry out), so a decision transformer plays with its
+episode history as its carry and a feed-forward policy with none.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -25,49 +30,87 @@ def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | No
     return jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
 
 
-def play(env: GoalEnv, nets: Networks, params, state, rng, steps: int, deterministic: bool = True,
-         record=None):
+@dataclass(frozen=True)
+class Actor:
+    """A policy as ``play`` steps it: a carry per batch of episodes (None for a policy of
+    the current observation; a decision transformer's episode history).
+
+    ``init(params, state [E], steps) -> carry`` before the first step of episodes of at
+    most ``steps`` steps; ``act(params, carry, state [E], rng) -> (carry, env_action [E, A])``
+    at every step (``state.reward`` is the previous step's reward).
+    """
+
+    init: Callable[[Any, Any, int], Any]
+    act: Callable[[Any, Any, Any, jax.Array], tuple[Any, jax.Array]]
+
+
+def policy_actor(nets: Networks, deterministic: bool = True) -> Actor:
+    """The actor of networks that read the current observation (MLP, object tokens)."""
+    return Actor(init=lambda params, state, steps: None,
+                 act=lambda params, carry, state, rng: (
+                     carry, nets.act(params, state.obs, rng, deterministic)[1]))
+
+
+def actor_of(nets, deterministic: bool = True) -> Actor:
+    """``nets.actor(deterministic)`` where the networks define their own (phasic DT's),
+    else ``policy_actor``; an ``Actor`` is returned as is."""
+    if isinstance(nets, Actor):
+        return nets
+    if hasattr(nets, "actor"):
+        return nets.actor(deterministic)
+    return policy_actor(nets, deterministic)
+
+
+def play(env: GoalEnv, actor: Actor | Networks, params, state, rng, steps: int,
+         deterministic: bool = True, record=None):
     """Steps a batch of episodes ``steps`` times without auto-reset.
 
-    Returns ``(solved [E], length [E], recorded)``: whether each episode reached its
-    goal before it ended, its length, and ``record(state)`` of every step stacked on
-    a leading time axis (``None`` if ``record`` is None).
+    ``actor``: an ``Actor`` (carry in, carry out), or networks (``actor_of(nets,
+    deterministic)``). Returns ``(solved [E], length [E], recorded)``: whether each
+    episode reached its goal before it ended, its length, and ``record(state)`` of
+    every step stacked on a leading time axis (``None`` if ``record`` is None).
     """
+    actor = actor_of(actor, deterministic)
     num_episodes = state.obs.shape[0]
 
     def body(carry, key):
-        state, ended, solved, length = carry
-        _, env_action, _ = nets.act(params, state.obs, key, deterministic)
+        state, ended, solved, length, policy_carry = carry
+        policy_carry, env_action = actor.act(params, policy_carry, state, key)
         state = jax.vmap(env.step)(state, env_action)
         live = ~ended
         solved = solved | (live & (state.info["success"] > 0.5))
         length = length + live.astype(jnp.int32)
         ended = ended | (state.done > 0.5)
-        return (state, ended, solved, length), (None if record is None else record(state))
+        return ((state, ended, solved, length, policy_carry),
+                (None if record is None else record(state)))
 
     init = (
         state,
         jnp.zeros(num_episodes, bool),
         jnp.zeros(num_episodes, bool),
         jnp.zeros(num_episodes, jnp.int32),
+        actor.init(params, state, steps),
     )
-    (_, _, solved, length), recorded = jax.lax.scan(body, init, jax.random.split(rng, steps))
+    (_, _, solved, length, _), recorded = jax.lax.scan(body, init, jax.random.split(rng, steps))
     return solved, length, recorded
 
 
-def make_evaluate(env: GoalEnv, nets: Networks, num_episodes: int, deterministic: bool = True):
+def make_evaluate(env: GoalEnv, nets, num_episodes: int, deterministic: bool = True):
     """``evaluate(params, rng, task=None, task_params=None) -> {'success', 'episode_length'}``.
 
     Runs ``num_episodes`` episodes to their end (success or time limit) without
-    auto-reset; ``task`` names one of ``env.tasks`` (every episode then starts on
-    that task), ``None`` samples each episode's task afresh, from ``task_params``
-    (e.g. one curriculum level's one-hot probabilities) or the env's default.
+    auto-reset, the policy being ``actor_of(nets, deterministic)`` (every kind of
+    network, phasic DT's included); ``task`` names one of ``env.tasks`` (every episode
+    then starts on that task), ``None`` samples each episode's task afresh, from
+    ``task_params`` (e.g. one curriculum level's one-hot probabilities) or the env's
+    default.
     """
+    actor = actor_of(nets, deterministic)
 
     def evaluate(params, rng, task: str | None = None, task_params=None):
         k_reset, k_run = jax.random.split(rng)
         state = start_states(env, k_reset, num_episodes, task, task_params)
-        solved, length, _ = play(env, nets, params, state, k_run, env.episode_length, deterministic)
+        solved, length, _ = play(env, actor, params, state, k_run, env.episode_length)
         return {"success": solved.mean(), "episode_length": length.mean()}
 
     return evaluate

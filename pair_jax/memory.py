@@ -1,34 +1,50 @@
 """Device memory a config needs, estimated before anything is compiled.
 
-``estimate(cfg)`` adds up the large buffers of a run from the config's capacities and
-the env's sizes (observation, action, goal, episode length, one env state, one
-snapshot; taken from ``jax.eval_shape``, so nothing is computed): the env states, the
-rollout and PPO batch ``[num_envs, unroll]``, PAIR's episodes in progress, dataset and
-failure buffer ``[capacity, episode_length]``, the CEM population of task reduction,
-parameters with gradients and Adam moments, all times ``run.num_seeds``.
-With several devices the batch-sized parts are split over the data axis
+``estimate(cfg)`` takes its sizes from the run's own abstract state: ``jax.eval_shape``
+of the trainer's ``init`` (``pair_jax.train.Trainer``, so the env's options and every
+kind of network are what training allocates; nothing is computed), and adds the
+largest temporaries of an iteration: the rollout's ``Transition [T, B]`` (built from the
+state's shapes: tracing an env step would cost seconds), the flat PPO batch and its
+shuffled copy (``eval_shape`` of ``train.ppo_batch``), the minibatch activations, the CEM
+population of one reduction chunk and its two-segment rollouts, the evaluation envs
+(and their policy's carry), the gradients of both optimisers. Parts are keyed by the
+config fields that size them; everything is multiplied by ``run.num_seeds``. With
+several devices the batch-sized parts are split over the data axis
 (``pair_jax.parallel``). ``check(cfg)`` (called by ``TrainConfig.validate``) compares the
-per-device sum with the device's
-memory (``memory_stats()['bytes_limit']``, or ``run.memory_limit_gb``) and raises
-``ConfigError`` naming the fields of the largest parts when it does not fit. It is an
-estimate of the main buffers, not of every temporary, so a config that passes can
-still run out of memory; one that fails cannot fit.
+per-device sum with the device's memory (``memory_stats()['bytes_limit']``, or
+``run.memory_limit_gb``) and raises ``ConfigError`` naming the fields of the largest
+parts when it does not fit. Activations are estimated from the networks' widths, not
+measured, so a config that passes can still run out of memory; one that fails cannot
+fit.
 """
 
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-import envs_mjx
 from pair_jax.config import ConfigError, TrainConfig
 
 GiB = 2**30
 F32 = 4
+
+ENVS = "ppo.num_envs (env states)"
+ROLLOUT = "ppo.num_envs x ppo.unroll_length (rollout and PPO batch)"
+MINIBATCH = "ppo.num_envs x ppo.unroll_length / ppo.num_minibatches (minibatch activations)"
+EPISODES = "ppo.num_envs x env episode_length (episodes in progress)"
+DEMOS = "pair.stores.demo_capacity x env episode_length (demonstration dataset)"
+FAILURES = "pair.stores.failure_capacity x env episode_length (failure buffer)"
+REPLAY = "pair.awac.replay_capacity (replay buffer)"
+CEM = "pair.reduction.cem.population x pair.reduction.chunk (CEM population)"
+REDUCTION = "pair.reduction.chunk (reduction rollouts)"
+PARAMS = "network.policy_hidden / value_hidden (parameters, gradients, Adam)"
+EVAL = "run.eval_episodes (evaluation envs)"
+
+REPLICATED = (PARAMS, EVAL)
+"""parts that every device holds whole; the others are split on the data axis"""
 
 
 def _bytes(tree: Any) -> int:
@@ -36,93 +52,137 @@ def _bytes(tree: Any) -> int:
                for x in jax.tree_util.tree_leaves(tree))
 
 
-@lru_cache(maxsize=16)
-def env_sizes(name: str) -> dict[str, int]:
-    """Sizes of env ``name``: observation, goal, episode length, bytes of one
-    auto-resetting env state and of one start snapshot."""
-    from envs_mjx.wrappers import AutoReset
-
-    env = envs_mjx.make(name)
-    state = jax.eval_shape(AutoReset(env).reset, jax.random.PRNGKey(0))
-    raw = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
-    snapshot = jax.eval_shape(env.snapshot, raw)
-    return {"obs": env.observation_size, "goal": env.goal_size, "action": env.action_size,
-            "bins": env.action_bins, "episode_length": env.episode_length,
-            "state_bytes": _bytes(state), "snapshot_bytes": _bytes(snapshot)}
+def abstract_state(trainer) -> Any:
+    """``jax.eval_shape`` of ``trainer.init`` (one seed), shared with the trainer's
+    shardings (``Trainer.state_sharding``)."""
+    if trainer._abstract is None:
+        trainer._abstract = jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0))
+    return trainer._abstract
 
 
-def network_sizes(cfg: TrainConfig, sizes: dict[str, int]) -> tuple[int, int, int]:
-    """``(all parameters, policy parameters, bytes of one policy action)`` of the
-    config's networks."""
-    from pair_jax.networks import make_networks
+def rollout_shape(trainer, state) -> Any:
+    """The abstract ``Transition [T, B]`` of one online round of ``trainer`` from ``state``
+    (``T``: ``ppo.unroll_length``, phasic AWAC's ``pair.awac.unroll_length``), built from
+    the state's shapes without tracing an env step (which costs seconds of CPU time)."""
+    from pair_jax.curriculum import LEVEL_KEY  # noqa: PLC0415
+    from pair_jax.rollout import Transition  # noqa: PLC0415
 
-    nets = make_networks(cfg.network, sizes["action"], sizes["bins"])
-    params = jax.eval_shape(lambda k: nets.init(k, sizes["obs"]), jax.random.PRNGKey(0))
+    cfg = trainer.cfg
+    t = cfg.pair.awac.unroll_length if hasattr(trainer, "awac_optimizers") else \
+        cfg.ppo.unroll_length
+    env_state = state.env_state
+    b = env_state.obs.shape[0]
+    obs = env_state.obs
+    if cfg.algo == "phasic_dt":  # the transformer's input: each env's episode context
+        from pair_jax.dt import batch_context  # noqa: PLC0415
 
-    def count(tree):
-        return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree))
+        cur, dt = state.assembler.current, cfg.pair.dt
+        obs = jax.eval_shape(lambda c, o: batch_context(c.obs, c.action, c.reward, c.length, o,
+                                                        dt.context, dt.target_return),
+                             cur, env_state.obs)
+    shape, dtype = trainer.nets.dist.action_shape_dtype()
 
-    shape, dtype = nets.dist.action_shape_dtype()
-    return count(params), count(params["policy"]), math.prod(shape) * jnp.dtype(dtype).itemsize
+    def steps(x, lead=(t, b)):
+        return jax.tree.map(lambda a: jax.ShapeDtypeStruct(lead + a.shape[1:], a.dtype), x)
+
+    scalar = jax.ShapeDtypeStruct((t, b), jnp.float32)
+    level = env_state.info.get(LEVEL_KEY)
+    return Transition(
+        obs=steps(obs), action=jax.ShapeDtypeStruct((t, b) + shape, dtype), log_prob=scalar,
+        reward=scalar, success=scalar, truncation=scalar, done=scalar, next_obs=steps(obs),
+        achieved_goal=jax.ShapeDtypeStruct((t, b, trainer.env.goal_size), jnp.float32),
+        level=None if level is None else steps(level))
 
 
-REPLICATED = ("network.policy_hidden / value_hidden (parameters, gradients, Adam)",
-              "run.eval_episodes (evaluation envs)")
-"""parts that every device holds whole; the others are split on the data axis"""
+def ppo_batch_shape(trainer, state, tr) -> Any:
+    """The abstract flat PPO batch ``train.ppo_batch`` builds from ``tr``."""
+    from pair_jax.train import ppo_batch  # noqa: PLC0415
+
+    return jax.eval_shape(lambda p, t: ppo_batch(trainer.nets, p, t, trainer.cfg.ppo, 0.0)[0],
+                          state.params, tr)
 
 
-def estimate(cfg: TrainConfig, num_devices: int = 1) -> dict[str, int]:
+def activation_floats(trainer) -> tuple[int, int]:
+    """``(policy, critic)`` floats of activations that one sample's forward pass keeps for
+    its backward pass (from the networks' widths: hidden layers of an MLP, tokens x width
+    x blocks of the token networks and of the decision transformer)."""
+    cfg = trainer.cfg
+    if cfg.algo == "phasic_dt":
+        dt = cfg.pair.dt
+        per = (sum(dt.extractor_hidden) * dt.context
+               + 3 * dt.context * dt.embed * (2 + 8 * dt.layers))
+        return per, (0 if dt.shared else per)
+    net = cfg.network
+    if net.kind == "tokens":
+        obs = jax.ShapeDtypeStruct((trainer.env.observation_size,), jnp.float32)
+        objects = jax.eval_shape(trainer.env.object_tokens, obs)[1]
+        per = (1 + objects.shape[0]) * net.token_width * (2 + 8 * net.token_blocks)
+        return per, per
+    return sum(net.policy_hidden), sum(net.value_hidden)
+
+
+def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, int]:
     """Bytes per device of the run's large buffers, keyed by the config fields that
     size them, on a data axis of ``num_devices`` (``pair_jax.parallel``).
 
-    Every part is multiplied by ``run.num_seeds``.
+    ``trainer``: a ``Trainer`` of ``cfg`` already built (default: one is built here,
+    without compiling anything). Every part is multiplied by ``run.num_seeds``.
     """
-    s = env_sizes(cfg.env)
-    p, net = cfg.ppo, cfg.network
-    obs, goal, length = s["obs"], s["goal"], s["episode_length"]
-    n_params, n_policy, action = network_sizes(cfg, s)
-    value_width = sum(net.value_hidden)
-    steps = p.num_envs * p.unroll_length
+    if trainer is None:
+        from pair_jax.train import Trainer  # noqa: PLC0415  (train imports config)
+
+        trainer = Trainer(cfg, check_memory=False)
+    s = abstract_state(trainer)
+    p = cfg.ppo
+    length = trainer.env.episode_length
+    algo = getattr(trainer, "algo", None)
+    pi_width, v_width = activation_floats(trainer)
     parts: dict[str, int] = {}
     # the stepped and the freshly reset state of every env (AutoReset computes both)
-    parts["ppo.num_envs (env states)"] = 2 * p.num_envs * s["state_bytes"]
+    env_state = _bytes(s.env_state)
+    per_env = env_state // p.num_envs
+    parts[ENVS] = 2 * env_state
     # Transition [T, B] + the flat PPO batch and its shuffled copy + the critic's
     # activations over obs and next_obs
-    transition = 2 * obs * F32 + action + goal * F32 + 5 * F32
-    ppo_batch = 2 * (obs * F32 + action + 6 * F32)
-    parts["ppo.num_envs x ppo.unroll_length (rollout and PPO batch)"] = steps * (
-        transition + ppo_batch + 2 * value_width * F32)
-    mb = steps // p.num_minibatches
-    parts["ppo.num_envs x ppo.unroll_length / ppo.num_minibatches (minibatch activations)"] = (
-        3 * mb * (sum(net.policy_hidden) + value_width) * F32)
-    opt = 4 * n_params * F32  # parameters, gradients, two Adam moments
-    if cfg.algo != "ppo":
-        from pair_jax import algorithms
-
-        algo = algorithms.resolve(cfg)
-        opt += 3 * n_policy * F32  # the offline phase's gradients and Adam moments
-        step = obs * F32 + action + goal * F32 + F32 + 1  # obs, action, achieved, reward, mask
-        episode = length * step + s["snapshot_bytes"] + 2 * goal * F32 + 16
-        parts["ppo.num_envs x env episode_length (episodes in progress)"] = (
-            p.num_envs * episode)
-        caps = cfg.pair.stores
+    tr = rollout_shape(trainer, s)
+    steps = math.prod(tr.reward.shape)
+    rollout = _bytes(tr)
+    if algo is None or algo.online_rl:
+        rollout += 2 * _bytes(ppo_batch_shape(trainer, s, tr)) + 2 * steps * v_width * F32
+        mb = steps // p.num_minibatches
+        parts[MINIBATCH] = 3 * mb * (pi_width + v_width) * F32
+    parts[ROLLOUT] = rollout
+    grads = _bytes(s.params)  # the PPO update's gradients
+    if algo is not None:
+        episode = _bytes(s.assembler) // p.num_envs
+        parts[EPISODES] = _bytes(s.assembler)
         # the dataset, plus the BC weights and values of each of its steps
-        parts["pair.stores.demo_capacity x env episode_length (demonstration dataset)"] = (
-            caps.demo_capacity * (episode + 2 * length * F32))
-        relabel_copy = 2 if algo.relabel else 1
-        parts["pair.stores.failure_capacity x env episode_length (failure buffer)"] = (
-            relabel_copy * caps.failure_capacity * episode)
+        parts[DEMOS] = _bytes(s.demos) + 2 * cfg.pair.stores.demo_capacity * length * F32
+        parts[FAILURES] = (2 if algo.relabel else 1) * _bytes(s.failures)
+        if hasattr(s, "replay"):
+            parts[REPLAY] = _bytes(s.replay)
+        grads += _bytes(s.params["policy"])  # the offline phase's gradients
         if algo.reduction:
             r = cfg.pair.reduction
-            chunk = r.chunk or caps.failure_capacity
+            chunk = r.chunk or cfg.pair.stores.failure_capacity
+            obs = trainer.env.observation_size
             # two imagined observations and two critic passes per candidate
-            parts["pair.reduction.cem.population x pair.reduction.chunk (CEM population)"] = (
-                chunk * r.cem.population * (2 * obs + 2 * value_width) * F32)
+            parts[CEM] = chunk * r.cem.population * (2 * obs + 2 * v_width) * F32
             # the two-segment execution: envs and the stitched episodes of a chunk
-            parts["pair.reduction.chunk (reduction rollouts)"] = chunk * (
-                2 * s["state_bytes"] + episode)
-    parts["network.policy_hidden / value_hidden (parameters, gradients, Adam)"] = opt
-    parts["run.eval_episodes (evaluation envs)"] = 2 * cfg.run.eval_episodes * s["state_bytes"]
+            parts[REDUCTION] = chunk * (2 * per_env + episode)
+    parts[PARAMS] = _bytes(s.params) + _bytes(s.opt_state) + grads + _bytes(
+        getattr(s, "bc_opt_state", ()))
+    e = cfg.run.eval_episodes
+    evaluation = 2 * e * per_env
+    if e:
+        from pair_jax.evaluate import actor_of  # noqa: PLC0415
+
+        eval_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct((e,) + x.shape[1:], x.dtype),
+                                  s.env_state)
+        actor = actor_of(trainer.nets)
+        evaluation += _bytes(jax.eval_shape(lambda prm, st: actor.init(prm, st, length),
+                                            s.params, eval_state))
+    parts[EVAL] = evaluation
     return {k: v * cfg.run.num_seeds // (1 if k in REPLICATED else num_devices)
             for k, v in parts.items()}
 
@@ -146,7 +206,7 @@ def _gib(n: float) -> str:
 
 def check(cfg: TrainConfig) -> None:
     """Raises ConfigError when ``estimate(cfg)`` exceeds the memory limit (see the module
-    docstring); does nothing where no limit is known."""
+    docstring); does nothing where no limit is known (and then builds no trainer)."""
     from pair_jax import parallel
 
     devices = parallel.devices(cfg)

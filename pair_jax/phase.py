@@ -507,8 +507,8 @@ class PhaseTrainer(Trainer):
     sharded_fields = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
                       "failures.valid")
 
-    def __init__(self, cfg: TrainConfig):
-        super().__init__(cfg)
+    def __init__(self, cfg: TrainConfig, **kwargs):
+        super().__init__(cfg, **kwargs)
         self.algo = algorithms.resolve(cfg)
         self.alpha = algorithms.intrinsic_alpha(cfg)
         self.online_iterations = algorithms.online_iterations(cfg)

@@ -134,23 +134,23 @@ class Trainer:
     callers need not know which algorithm a config runs.
     """
 
-    def __new__(cls, cfg: TrainConfig):
+    def __new__(cls, cfg: TrainConfig, **kwargs):
         if cls is Trainer and cfg.algo != "ppo":
             from pair_jax.phase import trainer_class  # noqa: PLC0415  (phase imports train)
 
             cls = trainer_class(cfg)
         return super().__new__(cls)
 
-    def __init__(self, cfg: TrainConfig):
-        self.cfg = cfg.validate()
+    def __init__(self, cfg: TrainConfig, check_memory: bool = True):
+        """``check_memory=False``: validate without the memory estimate (which builds a
+        trainer of its own, ``pair_jax.memory``)."""
+        self.cfg = cfg.validate(check_memory=check_memory)
         try:
             self.env = envs_mjx.make(cfg.env, **env_overrides(cfg))
         except (TypeError, ValueError) as e:
             raise ConfigError(f"env_options: {e}") from None
         self.auto_env = AutoReset(self.env)
-        tokenize = self._check_tokens() if cfg.network.kind == "tokens" else None
-        self.nets = make_networks(cfg.network, self.env.action_size, self.env.action_bins,
-                                  tokenize)
+        self.nets = self.make_networks()
         self.curriculum = self._check_curriculum() if cfg.curriculum.enabled else None
         self.optimizer = ppo.make_optimizer(cfg.ppo)
         self.steps_per_iteration = batch_size(cfg)
@@ -184,6 +184,14 @@ class Trainer:
                 partial(evaluate, task=task, task_params=task_params))(params, rng),
             static_argnames="task",
         )
+
+    def make_networks(self) -> Any:
+        """The run's networks (``network.kind``); a subclass with networks of its own
+        (phasic DT) overrides this, so that everything built from ``self.nets`` here
+        (evaluation, the state's shapes) is built from the right ones."""
+        tokenize = self._check_tokens() if self.cfg.network.kind == "tokens" else None
+        return make_networks(self.cfg.network, self.env.action_size, self.env.action_bins,
+                             tokenize)
 
     def _check_tokens(self):
         """The env's ``object_tokens``; ConfigError if it has none."""
