@@ -102,23 +102,47 @@ def ppo_batch_shape(trainer, state, tr) -> Any:
                           state.params, tr)
 
 
-def activation_floats(trainer) -> tuple[int, int]:
-    """``(policy, critic)`` floats of activations that one sample's forward pass keeps for
-    its backward pass (from the networks' widths: hidden layers of an MLP, tokens x width
-    x blocks of the token networks and of the decision transformer)."""
-    cfg = trainer.cfg
-    if cfg.algo == "phasic_dt":
-        dt = cfg.pair.dt
-        per = (sum(dt.extractor_hidden) * dt.context
-               + 3 * dt.context * dt.embed * (2 + 8 * dt.layers))
-        return per, (0 if dt.shared else per)
-    net = cfg.network
-    if net.kind == "tokens":
-        obs = jax.ShapeDtypeStruct((trainer.env.observation_size,), jnp.float32)
-        objects = jax.eval_shape(trainer.env.object_tokens, obs)[1]
-        per = (1 + objects.shape[0]) * net.token_width * (2 + 8 * net.token_blocks)
-        return per, per
-    return sum(net.policy_hidden), sum(net.value_hidden)
+_PROBE = 97
+"""the batch of the traced forward passes (a prime, so that no other axis matches it)"""
+
+
+def _batched_outputs(jaxpr, out: list[int]) -> None:
+    """Bytes of every value in ``jaxpr`` (and its sub-programs) whose leading axis is
+    the probe batch."""
+    for eqn in jaxpr.eqns:
+        for v in eqn.outvars:
+            shape = getattr(v.aval, "shape", ())
+            if shape and shape[0] == _PROBE:
+                out.append(math.prod(shape) * jnp.dtype(v.aval.dtype).itemsize)
+        for p in eqn.params.values():
+            for sub in (p if isinstance(p, (tuple, list)) else (p,)):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    _batched_outputs(inner, out)
+
+
+def activation_bytes(trainer, params, obs) -> tuple[int, int]:
+    """``(kept, peak)`` bytes per sample of the networks' forward pass, read off its
+    traced program (``jax.make_jaxpr``, nothing computed) on a probe batch of ``obs``
+    (one step's policy input, any leading shape stripped): ``kept`` sums every
+    intermediate of the policy and the critic (what a gradient step keeps for its
+    backward pass; an upper bound, as XLA fuses elementwise steps), ``peak`` is twice
+    the critic's largest intermediate (a forward pass without gradient)."""
+    probe = jax.tree.map(lambda a: jax.ShapeDtypeStruct((_PROBE,) + a.shape, a.dtype), obs)
+    nets = trainer.nets
+
+    def sizes(fn):
+        out: list[int] = []
+        _batched_outputs(jax.make_jaxpr(fn)(params, probe).jaxpr, out)
+        return out or [0]
+
+    policy = sizes(lambda p, o: nets.policy_out(p, o))
+    value = sizes(lambda p, o: nets.values(p, o))
+    return -(-(sum(policy) + sum(value)) // _PROBE), -(-2 * max(value) // _PROBE)
+
+
+_LAST: dict[tuple[TrainConfig, int], dict[str, int]] = {}
+"""the estimate of the last config estimated without a trainer given"""
 
 
 def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, int]:
@@ -129,14 +153,17 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
     without compiling anything). Every part is multiplied by ``run.num_seeds``.
     """
     if trainer is None:
-        from pair_jax.train import Trainer  # noqa: PLC0415  (train imports config)
+        key = (cfg, num_devices)
+        if key not in _LAST:  # validate() runs again in Trainer(cfg): build one trainer
+            from pair_jax.train import Trainer  # noqa: PLC0415  (train imports config)
 
-        trainer = Trainer(cfg, check_memory=False)
+            _LAST.clear()
+            _LAST[key] = estimate(cfg, num_devices, Trainer(cfg, check_memory=False))
+        return dict(_LAST[key])
     s = abstract_state(trainer)
     p = cfg.ppo
     length = trainer.env.episode_length
     algo = getattr(trainer, "algo", None)
-    pi_width, v_width = activation_floats(trainer)
     parts: dict[str, int] = {}
     # the stepped and the freshly reset state of every env (AutoReset computes both)
     env_state = _bytes(s.env_state)
@@ -146,11 +173,13 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
     # activations over obs and next_obs
     tr = rollout_shape(trainer, s)
     steps = math.prod(tr.reward.shape)
+    one_obs = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape[2:], a.dtype), tr.obs)
+    kept, peak = activation_bytes(trainer, s.params, one_obs)
     rollout = _bytes(tr)
     if algo is None or algo.online_rl:
-        rollout += 2 * _bytes(ppo_batch_shape(trainer, s, tr)) + 2 * steps * v_width * F32
-        mb = steps // p.num_minibatches
-        parts[MINIBATCH] = 3 * mb * (pi_width + v_width) * F32
+        # + the flat batch and its shuffled copy + the critic's pass over obs and next_obs
+        rollout += 2 * _bytes(ppo_batch_shape(trainer, s, tr)) + steps * peak
+        parts[MINIBATCH] = steps // p.num_minibatches * kept
     parts[ROLLOUT] = rollout
     grads = _bytes(s.params)  # the PPO update's gradients
     if algo is not None:
@@ -166,8 +195,8 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
             r = cfg.pair.reduction
             chunk = r.chunk or cfg.pair.stores.failure_capacity
             obs = trainer.env.observation_size
-            # two imagined observations and two critic passes per candidate
-            parts[CEM] = chunk * r.cem.population * (2 * obs + 2 * v_width) * F32
+            # two imagined observations per candidate and a critic pass over them
+            parts[CEM] = chunk * r.cem.population * (2 * obs * F32 + peak)
             # the two-segment execution: envs and the stitched episodes of a chunk
             parts[REDUCTION] = chunk * (2 * per_env + episode)
     parts[PARAMS] = _bytes(s.params) + _bytes(s.opt_state) + grads + _bytes(

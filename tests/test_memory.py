@@ -12,12 +12,8 @@ from tests.probe_env import LineReach
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
 
-ENVS = "ppo.num_envs (env states)"
-ROLLOUT = "ppo.num_envs x ppo.unroll_length (rollout and PPO batch)"
-DEMOS = "pair.stores.demo_capacity x env episode_length (demonstration dataset)"
-FAILURES = "pair.stores.failure_capacity x env episode_length (failure buffer)"
-CEM = "pair.reduction.cem.population x pair.reduction.chunk (CEM population)"
-PARAMS = "network.policy_hidden / value_hidden (parameters, gradients, Adam)"
+ENVS, ROLLOUT, DEMOS = memory.ENVS, memory.ROLLOUT, memory.DEMOS
+FAILURES, CEM, PARAMS = memory.FAILURES, memory.CEM, memory.PARAMS
 
 
 def _bytes(tree):
@@ -43,23 +39,48 @@ def tiny_pair(**changes):
 
 def test_parts_match_the_state_of_a_run():
     cfg = tiny_pair()
-    state = jax.eval_shape(train.Trainer(cfg).init, jax.random.PRNGKey(0))
+    trainer = train.Trainer(cfg)
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     parts = memory.estimate(cfg)
     # line_reach: obs 2, goal 1, one int32 action bin, 30-step episodes, value MLP (16,)
     assert parts[ROLLOUT] == 128 * ((2 * 2 * 4 + 4 + 4 + 20) + 2 * (8 + 4 + 24) + 2 * 16 * 4)
     assert parts[ENVS] == 2 * _bytes(state.env_state)
     assert parts[CEM] == 8 * 32 * (2 * 2 + 2 * 16) * 4
     # the stores' parts are the stores (+ the dataset's BC weights and values, and the
-    # failure buffer's relabeled copy), within the few bytes of their counters
-    np.testing.assert_allclose(parts[DEMOS], _bytes(state.demos) + 2 * 48 * 30 * 4, rtol=0.02)
-    np.testing.assert_allclose(parts[FAILURES], 2 * _bytes(state.failures), rtol=0.02)
+    # failure buffer's relabeled copy)
+    assert parts[DEMOS] == _bytes(state.demos) + 2 * 48 * 30 * 4
+    assert parts[FAILURES] == 2 * _bytes(state.failures)
     n_params = sum(x.size for x in jax.tree_util.tree_leaves(state.params))
     n_policy = sum(x.size for x in jax.tree_util.tree_leaves(state.params["policy"]))
-    assert parts[PARAMS] == (4 * n_params + 3 * n_policy) * 4
+    # parameters, gradients, two Adam moments of both optimisers (the observation
+    # statistics have no moments; the optimisers have step counters)
+    np.testing.assert_allclose(parts[PARAMS], (4 * n_params + 3 * n_policy) * 4, rtol=0.03)
     four = memory.estimate(config.replace(cfg, **{"run.num_seeds": 4}))
     assert four == {k: 4 * v for k, v in parts.items()}
     ppo_parts = memory.estimate(config.replace(cfg, algo="ppo"))
     assert DEMOS not in ppo_parts and CEM not in ppo_parts
+
+
+@pytest.mark.parametrize("algo", ["ppo", "phasic_dt"])
+def test_rollout_part_is_the_traced_rollout(algo):
+    """The Transition the estimate builds from the state's shapes is the one a traced
+    rollout returns (DT: its episode contexts), and its PPO batch the traced one."""
+    from pair_jax.rollout import rollout
+
+    cfg = tiny_pair(algo=algo, **({"pair.dt.embed": 8, "pair.dt.extractor_hidden": (8,),
+                                   "pair.dt.layers": 1} if algo == "phasic_dt" else {}))
+    trainer = train.Trainer(cfg)
+    state = memory.abstract_state(trainer)
+    key = jax.random.PRNGKey(0)
+    if algo == "ppo":
+        traced = jax.eval_shape(lambda s, k: rollout(trainer.auto_env, trainer.nets, s.params,
+                                                     s.env_state, k, 16)[1], state, key)
+    else:
+        traced = jax.eval_shape(lambda s, k: trainer.collect(s, k)[-1], state, key)
+    built = memory.rollout_shape(trainer, state)
+    assert jax.tree.structure(built) == jax.tree.structure(traced)
+    for a, b in zip(jax.tree.leaves(built), jax.tree.leaves(traced), strict=True):
+        assert (a.shape, a.dtype) == (b.shape, b.dtype)
 
 
 def test_absurd_config_is_refused_naming_the_fields(monkeypatch):
@@ -94,3 +115,63 @@ def test_configured_cap_and_unknown_device():
         config.replace(cfg, **{"run.memory_limit_gb": 1e-6}).validate()
     with pytest.raises(config.ConfigError, match="run.memory_limit_gb: must be >= 0"):
         config.replace(cfg, **{"run.memory_limit_gb": -1.0}).validate()
+
+
+def reference_bytes(cfg) -> int:
+    """What the estimate must come near: eval_shape of the trainer's init plus the
+    temporaries named here, each shaped by eval_shape where a function gives it."""
+    from pair_jax import phase, ppo
+
+    trainer = train.Trainer(cfg, check_memory=False)
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    tr = memory.rollout_shape(trainer, state)  # = the traced rollout (test above)
+    batch = jax.eval_shape(lambda p, t: train.ppo_batch(trainer.nets, p, t, cfg.ppo)[0],
+                           state.params, tr)
+    grads = jax.eval_shape(lambda prm, b: jax.grad(lambda t: ppo.ppo_loss(
+        {**prm, **t}, trainer.nets, b, cfg.ppo)[0])(ppo.trainable(prm)), state.params, batch)
+    total = (_bytes(state) + _bytes(state.env_state)  # + AutoReset's freshly reset states
+             + _bytes(tr) + 2 * _bytes(batch) + _bytes(grads))
+    one_obs = jax.ShapeDtypeStruct(tr.obs.shape[2:], tr.obs.dtype)
+    kept, peak = memory.activation_bytes(trainer, state.params, one_obs)
+    steps = cfg.ppo.num_envs * cfg.ppo.unroll_length
+    total += steps // cfg.ppo.num_minibatches * kept + steps * peak  # the activations
+    if cfg.algo != "ppo":
+        weights = jax.eval_shape(lambda p, d: phase.dataset_weights(
+            trainer.nets, p, d, cfg.pair.bc, 0.99, 0.95, True), state.params, state.demos)
+        values = jax.eval_shape(lambda p, o: phase.dataset_values(trainer.nets, p, o),
+                                state.params, state.demos.data.obs)
+        total += _bytes(weights) + _bytes(values) + _bytes(state.failures)  # relabeled copy
+        total += _bytes(state.params["policy"])  # the offline phase's gradients
+        if trainer.algo.reduction:
+            r = cfg.pair.reduction
+            # the imagined observations of one chunk's CEM population, critic passes on them
+            total += r.chunk * r.cem.population * (
+                2 * trainer.env.observation_size * 4 + peak)
+    return total
+
+
+@pytest.mark.parametrize("env,algo", [("push", "pair"), ("push", "ppo"), ("antmaze", "pair"),
+                                      ("stacking", "pair")])
+def test_gpu_presets_fit_and_the_estimate_is_near_the_state(monkeypatch, env, algo):
+    fake_device(monkeypatch, 80)
+    cfg = config.replace(config.preset(env, "gpu"), algo=algo).validate()
+    estimated = sum(memory.estimate(cfg).values())
+    reference = reference_bytes(cfg)
+    print(f"{env} {algo}: estimate {estimated / memory.GiB:.2f} GiB, reference "
+          f"{reference / memory.GiB:.2f} GiB")
+    assert 0.75 * reference <= estimated <= 1.25 * reference, (estimated, reference)
+    assert estimated < 80 * memory.GiB
+
+
+def test_env_options_size_the_estimate():
+    """A 3-cube arm scene is estimated as its own state, not the default scene's."""
+    base = config.preset("stacking", "gpu")
+    small = config.replace(base, env_options=("n_cubes=3", "variant=arm"),
+                           **{"curriculum.n_levels": 3})
+    parts, small_parts = memory.estimate(base), memory.estimate(small)
+    trainer = train.Trainer(small)
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    assert trainer.env.n_cubes == 3 and trainer.env.config.variant == "arm"
+    assert small_parts[ENVS] == 2 * _bytes(state.env_state) != parts[ENVS]
+    length = trainer.env.episode_length
+    assert small_parts[DEMOS] == _bytes(state.demos) + 2 * 16384 * length * 4 != parts[DEMOS]
