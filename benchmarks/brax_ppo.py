@@ -104,7 +104,7 @@ def run_ours(env_name, num_envs, unroll, iterations, minibatches, epochs, hidden
     return num_envs * unroll / times[len(times) // 2]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="antmaze")
     p.add_argument("--num-envs", type=int, default=4096)
@@ -114,7 +114,7 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
-    args = p.parse_args()
+    args = p.parse_args(argv)
 
     import jax
 

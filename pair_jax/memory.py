@@ -38,6 +38,7 @@ EPISODES = "ppo.num_envs x env episode_length (episodes in progress)"
 DEMOS = "pair.stores.demo_capacity x env episode_length (demonstration dataset)"
 FAILURES = "pair.stores.failure_capacity x env episode_length (failure buffer)"
 REPLAY = "pair.awac.replay_capacity (replay buffer)"
+AWAC_BATCH = "pair.awac.batch_size (AWAC minibatch activations)"
 CEM = "pair.reduction.cem.population x pair.reduction.chunk (CEM population)"
 REDUCTION = "pair.reduction.chunk (reduction rollouts)"
 PARAMS = "network.policy_hidden / value_hidden (parameters, gradients, Adam)"
@@ -68,8 +69,7 @@ def rollout_shape(trainer, state) -> Any:
     from pair_jax.rollout import Transition  # noqa: PLC0415
 
     cfg = trainer.cfg
-    t = cfg.pair.awac.unroll_length if hasattr(trainer, "awac_optimizers") else \
-        cfg.ppo.unroll_length
+    t = cfg.pair.awac.unroll_length if is_awac(trainer) else cfg.ppo.unroll_length
     env_state = state.env_state
     b = env_state.obs.shape[0]
     obs = env_state.obs
@@ -102,6 +102,11 @@ def ppo_batch_shape(trainer, state, tr) -> Any:
                           state.params, tr)
 
 
+def is_awac(trainer) -> bool:
+    """Whether ``trainer`` is phasic AWAC's (``pair_jax.awac.AWACTrainer``)."""
+    return hasattr(trainer, "awac_optimizers")
+
+
 _PROBE = 97
 """the batch of the traced forward passes (a prime, so that no other axis matches it)"""
 
@@ -128,6 +133,7 @@ def activation_bytes(trainer, params, obs) -> tuple[int, int]:
     intermediate of the policy and the critic (what a gradient step keeps for its
     backward pass; an upper bound, as XLA fuses elementwise steps), ``peak`` is twice
     the critic's largest intermediate (a forward pass without gradient)."""
+
     probe = jax.tree.map(lambda a: jax.ShapeDtypeStruct((_PROBE,) + a.shape, a.dtype), obs)
     nets = trainer.nets
 
@@ -137,7 +143,8 @@ def activation_bytes(trainer, params, obs) -> tuple[int, int]:
         return out or [0]
 
     policy = sizes(lambda p, o: nets.policy_out(p, o))
-    value = sizes(lambda p, o: nets.values(p, o))
+    # phasic AWAC's critics are Q networks of the same widths as its actor
+    value = policy if is_awac(trainer) else sizes(lambda p, o: nets.values(p, o))
     return -(-(sum(policy) + sum(value)) // _PROBE), -(-2 * max(value) // _PROBE)
 
 
@@ -188,8 +195,10 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
         # the dataset, plus the BC weights and values of each of its steps
         parts[DEMOS] = _bytes(s.demos) + 2 * cfg.pair.stores.demo_capacity * length * F32
         parts[FAILURES] = (2 if algo.relabel else 1) * _bytes(s.failures)
-        if hasattr(s, "replay"):
+        if is_awac(trainer):
             parts[REPLAY] = _bytes(s.replay)
+            # actor and twin critics on a minibatch of replay or dataset transitions
+            parts[AWAC_BATCH] = 2 * cfg.pair.awac.batch_size * kept
         grads += _bytes(s.params["policy"])  # the offline phase's gradients
         if algo.reduction:
             r = cfg.pair.reduction
