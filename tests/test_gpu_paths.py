@@ -16,12 +16,14 @@ from __future__ import annotations
 import io
 import typing
 
+import jax
 import numpy as np
 import pytest
 
 import envs_mjx
 from pair_jax import config, memory, train
 from tests.level_env import LevelLine
+from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
 
 envs_mjx.registry.setdefault("level_line", LevelLine)
@@ -165,3 +167,50 @@ def test_stacking_gpu_preset_one_call_with_evaluation(tmp_path):
     m = out["metrics"]
     assert out["state"].params["policy"] is not None and "eval_success_level_6" in m
     assert m["curriculum/level"] >= 1 and np.isfinite(m["loss/bc"])
+
+
+def test_dt_trainer_builds_everything_from_its_own_networks(tmp_path):
+    """The several-seed evaluation (built by Trainer.__init__) plays the decision
+    transformer, and the one-seed evaluation takes task_params (shapes only: no compile).
+    DTTrainer used to replace its networks after the base class had built these from
+    the MLPs, and its own evaluation took no task_params."""
+    from pair_jax import dt
+
+    trainer = train.Trainer(tiny(tmp_path, "phasic_dt"))
+    assert isinstance(trainer.nets, dt.DTNetworks)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    params = jax.eval_shape(jax.vmap(trainer.init.__wrapped__), keys).params
+    assert jax.eval_shape(trainer.evaluate_seeds, params, keys)["success"].shape == (2,)
+    one = jax.eval_shape(trainer.init.__wrapped__, keys[0]).params
+    task_params = trainer.env.default_task_params()
+    out = jax.eval_shape(lambda p, k: trainer.evaluate(p, k, task_params=task_params), one,
+                         keys[0])
+    assert out["success"].shape == ()
+
+
+def test_dt_actor_carries_the_episode_history():
+    """DT's actor as ``evaluate.play`` steps it: after t steps its carry holds the t
+    observations it acted on, its actions and the rewards of the steps before the last
+    (each reward arrives with the next state), and its step count."""
+    from pair_jax import dt
+
+    env = LineReach()
+    cfg = config.replace(config.TrainConfig(), **{"pair.dt.embed": 8, "pair.dt.layers": 1,
+                                                 "pair.dt.extractor_hidden": (8,)})
+    nets = dt.make_dt_networks(cfg, env.action_size, env.action_bins, env.episode_length)
+    params = nets.init(jax.random.PRNGKey(0), env.observation_size)
+    state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 2))
+    actor = nets.actor(deterministic=False)
+    carry = actor.init(params, state, env.episode_length)
+    seen, rewards = [], []
+    for t in range(3):
+        seen.append(np.asarray(state.obs))
+        carry, action = actor.act(params, carry, state, jax.random.PRNGKey(10 + t))
+        state = jax.vmap(env.step)(state, action)
+        rewards.append(np.asarray(state.reward))
+    h_obs, h_act, h_rew, count = map(np.asarray, carry)
+    np.testing.assert_array_equal(count, [3, 3])
+    np.testing.assert_array_equal(h_obs[:, :3], np.stack(seen, 1))
+    assert not h_obs[:, 3:].any() and not h_act[:, 3:].any()
+    np.testing.assert_array_equal(h_rew[:, :2], np.stack(rewards[:2], 1))
+    assert not h_rew[:, 2:].any()
