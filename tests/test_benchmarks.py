@@ -70,7 +70,7 @@ def test_throughput_script_in_process(tmp_path):
     assert record["rows"][0]["batch"] == 16 and record["rows"][0]["e2e_steps_per_s"] > 0
 
 
-@pytest.mark.parametrize("algo", ["ppo", "pair"])
+@pytest.mark.parametrize("algo", ["ppo", pytest.param("pair", marks=pytest.mark.slow)])
 def test_scaling_script_in_process(tmp_path, algo):
     import scaling
 

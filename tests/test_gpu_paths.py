@@ -140,11 +140,18 @@ def test_phasic_awac_and_dt_advance_the_curriculum(tmp_path, algo):
     """Every episode of level_line succeeds at once: two online rounds of 16 episodes
     each advance the level twice (phasic AWAC used to stay at level 1; phasic DT's
     rollout carried no levels), and evaluation on the hardest level passes
-    task_params to the policy's evaluation."""
-    out = train.train(level_cfg(tmp_path, algo), out=io.StringIO())
+    task_params to the policy's evaluation (phasic DT: evaluation off here, as its two
+    evaluation programs cost minutes of compiling; its evaluation with task_params is
+    traced below and run in the slow train() matrix)."""
+    cfg = level_cfg(tmp_path, algo)
+    if algo == "phasic_dt":
+        cfg = config.replace(cfg, **{"run.eval_every": 0})
+    out = train.train(cfg, out=io.StringIO())
     assert int(out["state"].curriculum.level) == 3
     m = out["metrics"]
-    assert m["curriculum/level"] == 3 and m["eval_success_level_3"] == 1.0
+    assert m["curriculum/level"] == 3
+    if algo == "phasic_awac":
+        assert m["eval_success_level_3"] == 1.0
 
 
 # ------------------------------------------------------- the expensive envs
