@@ -161,7 +161,9 @@ def test_antmaze_gpu_preset_one_call_with_evaluation(tmp_path):
                                   "run.progress": False, "run.eval_every": 1,
                                   "run.total_env_steps": 1})
     m = train.train(cfg, out=io.StringIO())["metrics"]
-    assert {"eval_success", "eval_success_hard"} <= set(m) and m["reduction_steps"] > 0
+    # 8 envs x 128 steps end no 500-step episode: the call is one phase without data
+    assert {"eval_success", "eval_success_hard", "reduction_steps"} <= set(m)
+    assert int(m["phase"]) == 1 and np.isfinite(m["loss/total"])
 
 
 @pytest.mark.slow
@@ -210,10 +212,11 @@ def test_dt_actor_carries_the_episode_history():
     actor = nets.actor(deterministic=False)
     carry = actor.init(params, state, env.episode_length)
     seen, rewards = [], []
+    act, step = jax.jit(actor.act), jax.jit(jax.vmap(env.step))
     for t in range(3):
         seen.append(np.asarray(state.obs))
-        carry, action = actor.act(params, carry, state, jax.random.PRNGKey(10 + t))
-        state = jax.vmap(env.step)(state, action)
+        carry, action = act(params, carry, state, jax.random.PRNGKey(10 + t))
+        state = step(state, action)
         rewards.append(np.asarray(state.reward))
     h_obs, h_act, h_rew, count = map(np.asarray, carry)
     np.testing.assert_array_equal(count, [3, 3])
