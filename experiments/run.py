@@ -19,7 +19,12 @@ A run stops at ``total_env_steps`` or once its seeds' mean evaluation success ha
 least ``stop_success`` for ``stop_after`` evaluations in a row. No stage starts that
 would pass ``--time-budget`` seconds (judged from the last stage of the same run, or, for
 a run's first stage, from the time already spent); the next command continues where
-this one stopped (same machine: the run directories are the state).
+this one stopped (same machine: the run directories are the state). On a fresh machine,
+``--resume-from DIR`` continues every run from ``DIR/<run>.pair``: after every stage the
+runner leaves each run's portable file (pair_jax.portable: parameters, optimisers,
+counters, RNG, config and its metrics CSV so far; no env states or stores) in
+``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each on a fresh
+machine, each given the previous command's ``ckpt/`` folder.
 
 After every stage the runner rewrites, under ``--out`` (``experiments/results``):
 - ``<experiment>.csv``: one row per evaluation and seed: experiment, run, algo, seed,
@@ -334,12 +339,20 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
     """Trains one run in stages until it is done or the deadline; returns ``('done' or
     'stopped', seconds of its first stage)``. ``first_stage_s``: what the first stage
     (compilation included) is expected to take, e.g. the last run's."""
-    from pair_jax import config, train
+    from pair_jax import config, portable, train
 
     cfg = run_config(name, exp, run, args, extra)
     cfg.validate()
     total = cfg.run.total_env_steps
     run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
+    source = os.path.join(args.resume_from, run.label + portable.SUFFIX) if args.resume_from \
+        else ""
+    if source and os.path.exists(source):  # a run directory's checkpoint wins over the file
+        header, _ = portable.load(source)
+        portable.check_config(source, header, cfg)
+        os.makedirs(run_dir, exist_ok=True)
+        portable.restore_logs(header, run_dir)  # the rows the stages below go on from
+        cfg = config.replace(cfg, **{"run.resume_from": os.path.abspath(source)})
     stage = args.stage_env_steps or (exp.stage_env_steps if args.scale == "gpu"
                                      else max(total // 2, 1))
     trainer, last_stage, first = None, first_stage_s, None
@@ -355,13 +368,34 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
             trainer = train.Trainer(cfg)
         t0 = time.time()
         # train() returns once every seed has spent `target` samples
-        ts = train.train(config.replace(cfg, **{"run.total_env_steps": target}),
-                         trainer=trainer)["state"]
+        result = train.train(config.replace(cfg, **{"run.total_env_steps": target}),
+                             trainer=trainer)
+        ts = result["state"]
         last_stage = time.time() - t0
         if trainer.curriculum is not None:
             evaluate_levels(trainer, ts, run_dir)
+        export_stage(cfg, run, ts, result["calls"], run_dir, args.out)
         first = first or last_stage
         write_report(name, exp, args)
+
+
+CKPT = "ckpt"
+"""the folder under --out of the runs' portable files (one ``<run>.pair`` each)"""
+
+
+def export_stage(cfg, run: Run, ts, calls: int, run_dir: str, out: str) -> str:
+    """Writes the run's portable file (with its metrics.csv / levels.csv so far) to
+    ``<out>/ckpt/<run>.pair``, what ``--resume-from <out>/ckpt`` continues from."""
+    import jax
+    import numpy as np
+
+    from pair_jax import portable
+
+    steps = [int(x) for x in np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))]
+    path = os.path.join(out, CKPT, run.label + portable.SUFFIX)
+    portable.export(path, ts, cfg, {"calls": calls, "env_steps": min(steps),
+                                    "seed_env_steps": steps}, run_dir)
+    return path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -382,6 +416,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs-dir", default=os.path.join(ROOT, "runs", "experiments"))
     p.add_argument("--out", default=os.path.join(ROOT, "experiments", "results"))
     p.add_argument("--report-only", action="store_true", help="only rewrite CSV, PNG, JSON")
+    p.add_argument("--resume-from", default="",
+                   help="a folder of portable files <run>.pair (an earlier command's "
+                        "<out>/ckpt) to continue the runs from on this machine; a run "
+                        "directory's own checkpoint wins")
     return p
 
 

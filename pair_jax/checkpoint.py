@@ -32,6 +32,8 @@ RESUMABLE_FIELDS = {
     "run.progress",
     "run.runs_dir",
     "run.memory_limit_gb",
+    "run.export_every",
+    "run.resume_from",
     # a checkpoint written on N devices / processes resumes on M
     "parallel.num_devices",
     "parallel.distributed",

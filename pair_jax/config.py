@@ -433,6 +433,12 @@ class RunConfig:
     """checkpoint every this many calls (and always at the end)"""
     keep_checkpoints: int = 3
     """orbax max_to_keep"""
+    export_every: int = 0
+    """write the portable checkpoint runs/<name>/<name>.pair (one small file, see
+    pair_jax.portable) every this many calls and at the end; 0 = off"""
+    resume_from: str = ""
+    """a portable checkpoint (.pair file) to continue from, on any machine: fresh env
+    tasks, counters and metrics.csv continue; a checkpoint in the run directory wins"""
     eval_episodes: int = 64
     """episodes (fresh tasks) for each evaluation"""
     eval_every: int = 10
@@ -507,6 +513,8 @@ class TrainConfig:
         _positive(self, "ppo.num_envs", "ppo.unroll_length", "ppo.num_minibatches",
                   "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
                   "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
+        if r.export_every < 0:
+            raise ConfigError(f"run.export_every: must be >= 0 (0 = off), got {r.export_every}")
         batch = p.num_envs * p.unroll_length
         if batch % p.num_minibatches:
             raise ConfigError(

@@ -338,8 +338,14 @@ def load_policy(path: str):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
     import json
 
-    from pair_jax import config, train
+    from pair_jax import config, portable, train
 
+    if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
+        try:
+            trainer, params, meta = portable.load_policy(path)
+        except portable.PortableError as e:
+            raise RenderError(str(e)) from None
+        return trainer, trainer.seed_state(params, 0), meta
     run_dir, step = resolve(path)
     with open(os.path.join(run_dir, "config.json")) as f:
         cfg = config.TrainConfig.from_dict(json.load(f))
@@ -350,7 +356,7 @@ def load_policy(path: str):
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise RenderError(f"no checkpoint in {run_dir}/checkpoints")
-        state, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
+        state, meta = portable.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()
     # a several-seed run (run.num_seeds) shows its first seed

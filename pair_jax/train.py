@@ -32,7 +32,7 @@ from flax import struct
 
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
-from pair_jax import curriculum, intrinsic, parallel, ppo
+from pair_jax import curriculum, intrinsic, parallel, portable, ppo
 from pair_jax.checkpoint import CheckpointError, Checkpointer, config_differences
 from pair_jax.config import ConfigError, TrainConfig, batch_size, env_overrides
 from pair_jax.curriculum import CurriculumConfig, CurriculumState
@@ -352,6 +352,11 @@ class Trainer:
         abstract = jax.eval_shape(init.__wrapped__, self.seed_keys())
         return parallel.with_shardings(abstract, self.state_sharding(seeds))
 
+    def place_portable(self, path: str, header: dict, leaves: dict) -> Any:
+        """The run's state from a portable file's leaves (``pair_jax.portable``): fresh
+        env tasks and empty stores, the rest from the file."""
+        return portable.resume_state(self, path, header, leaves)
+
 
 def strong_types(state):
     """``state`` without weak types (brax's obs_stats has one), so that a state restored
@@ -578,12 +583,22 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
     if not main:
         out = io.StringIO()
     step = ckpt.latest_step()
-    if step is None:
+    source = cfg.run.resume_from if step is None else ""  # a local checkpoint wins
+    if source:  # refused (PortableError) before anything is written
+        header, leaves = portable.load(source)
+        portable.check_config(source, header, cfg)
+        ts = trainer.place_portable(source, header, leaves)
+        calls = int(header["counters"]["calls"])
+        if main:
+            portable.restore_logs(header, run_dir)
+        print(f"[{cfg.run_name()}] resuming from {source} at {int(np.min(ts.env_steps)):,} "
+              "env steps (fresh env tasks)", file=out)
+    elif step is None:
         ts = trainer.init_run()
         calls = 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
-        ts, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
+        ts, meta = portable.restore_full(ckpt, step, trainer, cfg)
         calls = int(meta["calls"])
         print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(np.min(ts.env_steps)):,} "
               "env steps", file=out)
@@ -591,7 +606,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             f.write(cfg.to_json())
     seeds = seed_numbers(cfg)
-    resume = None if step is None else dict(zip(seeds, _per_seed(ts.env_steps), strict=True))
+    resume = None if step is None and not source else dict(zip(seeds, _per_seed(ts.env_steps), strict=True))
     if not main:
         log, tbs = NullLog(), [NullLog() for _ in seeds]
     else:
@@ -599,7 +614,8 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
                          resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
         tbs = _tensorboard_logs(run_dir, seeds, resume, out)
     try:
-        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs)
+        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs,
+                     os.path.basename(source))
     finally:
         for tb in tbs:
             tb.close()
@@ -641,7 +657,8 @@ def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
-          calls: int, log: MetricsLog, tbs: list[TensorBoardLog]) -> dict:
+          calls: int, log: MetricsLog, tbs: list[TensorBoardLog], resumed_from: str = ""
+          ) -> dict:
     seeds = seed_numbers(cfg)
     many = len(seeds) > 1
     total = cfg.run.total_env_steps
@@ -686,6 +703,8 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
                         if key not in ("episodes", "successes") and not key.startswith("finite")})
             if evaluate:
                 row.update({key: float(v[k]) for key, v in evals.items()})
+            if resumed_from:  # rows after a resume from a portable file say so
+                row["resumed_from"] = resumed_from
             log.append(row)
             tbs[k].append({key: v for key, v in row.items() if key != "seed"})
             rows.append(row)
@@ -700,8 +719,12 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             counters = {"calls": calls, "env_steps": min(env_steps)}
             if many:
                 counters["seed_env_steps"] = env_steps
-            ckpt.save(calls, ts, cfg, counters)
-    return {"state": ts, "metrics": last, "run_dir": run_dir}
+            ckpt.save(calls, portable.strip(trainer, ts), cfg, counters)
+        if cfg.run.export_every and (calls % cfg.run.export_every == 0 or final) and \
+                parallel.is_main_process():
+            counters = {"calls": calls, "env_steps": min(env_steps), "seed_env_steps": env_steps}
+            portable.export(portable.run_file(cfg), ts, cfg, counters, run_dir)
+    return {"state": ts, "metrics": last, "run_dir": run_dir, "calls": calls}
 
 
 __all__ = ["CheckpointError", "Checkpointer", "NonFiniteError", "TrainState", "Trainer", "train"]

@@ -323,16 +323,30 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
     resumed = train.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": 1000}),
                           out=log)["state"]
     assert "resuming" in log.getvalue()
-    leaves_full = jax.tree_util.tree_leaves_with_path(full)
-    leaves_resumed = jax.tree_util.tree_leaves(resumed)
-    for (path, a), b in zip(leaves_full, leaves_resumed, strict=True):
-        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+    # the checkpoints leave out the stores that the next phase clears (pair_jax.portable)
+    assert_same_run_state(full, resumed, train.Trainer(tiny_line(tmp_path / "a")))
     assert int(resumed.reduction_steps) > 0 and int(resumed.demos.valid.sum()) > 0
     rows = (tmp_path / "b" / "tiny" / "metrics.csv").read_text().strip().splitlines()
     header = rows[0].split(",")
     assert {"phase", "data/relabeled", "reduction/env_steps", "loss/bc"} <= set(header)
     phases = [int(float(r.split(",")[header.index("phase")])) for r in rows[1:]]
     assert phases == list(range(1, int(full.phase) + 1))
+
+
+def assert_same_run_state(a, b, trainer) -> None:
+    """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots."""
+    from pair_jax import portable  # noqa: PLC0415
+
+    dead = portable.dead_fields(trainer)
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
+                            strict=True):
+        name = ".".join(str(getattr(k, "name", getattr(k, "key", k))) for k in path)
+        store = name.split(".")[0]
+        if any(name.startswith(f + ".") for f in dead if f.endswith(".data")):
+            valid = np.asarray(getattr(a, store).valid)
+            np.testing.assert_array_equal(valid, np.asarray(getattr(b, store).valid))
+            x, y = np.asarray(x)[valid], np.asarray(y)[valid]
+        np.testing.assert_array_equal(x, y, err_msg=name)
 
 
 # --------------------------------------------------------------- the baselines

@@ -1,0 +1,321 @@
+"""What a checkpoint needs to hold, and the portable checkpoint: one small file.
+
+Full checkpoints (``pair_jax.checkpoint``) resume a run bit for bit on the same kind of
+machine. Between two compiled calls some of the state is dead: every phase starts by
+clearing the failure buffer, and the demonstration dataset too unless the algorithm
+keeps it (``Algorithm.keep_dataset``). ``dead_fields`` names those leaves; ``strip``
+replaces them by empty arrays (which ``Checkpointer`` does not write) and ``fill``
+re-creates them as zeros, an empty store, on restore. The stores' ``added`` counters
+and ``next_index`` are kept.
+
+A portable checkpoint (``export`` / ``load``) is one file holding what a run learned:
+parameters, optimiser states, observation statistics, the curriculum, counters
+(env steps, iteration, phase, calls), RNG and the config, plus the run's metrics CSV
+so far. It holds no env physics, no episodes in progress, no stores and no replay
+buffer: a run resumed from it (``run.resume_from``) starts fresh tasks in every env,
+on any machine and any device count. Layout::
+
+    b"PAIRJAX-PORTABLE\\n" | 8-byte little-endian header length | header JSON | payload
+
+The payload is an ``.npz`` of the kept leaves keyed by their tree path; the header
+holds the format version, config, counters, logs, the payload's length and a sha256
+of header and payload, so a truncated or foreign file is refused with
+``PortableError``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import struct as _struct
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pair_jax.checkpoint import CheckpointError, config_differences
+from pair_jax.config import TrainConfig
+from pair_jax.parallel import _dotted
+
+MAGIC = b"PAIRJAX-PORTABLE\n"
+FORMAT_VERSION = 1
+SUFFIX = ".pair"
+
+#: tree paths (dotted prefixes) a portable file leaves out: per-env and per-episode data
+NOT_PORTABLE = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
+                "failures.valid", "replay")
+
+#: logs of the run directory carried in the file (restored where the run has none)
+LOGS = ("metrics.csv", "levels.csv")
+
+#: config fields a portable resume may change besides the full checkpoint's
+PORTABLE_RESUMABLE = {"run.name", "run.resume_from", "run.export_every"}
+
+
+class PortableError(CheckpointError):
+    """A portable checkpoint that cannot be read or used for the requested run."""
+
+
+# ------------------------------------------------------------ dead state
+def _under(name: str, prefixes) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def dead_fields(trainer) -> tuple[str, ...]:
+    """Dotted fields of ``trainer``'s state that the next compiled call does not read:
+    the failure buffer always, the dataset unless the algorithm keeps it (none for PPO)."""
+    algo = getattr(trainer, "algo", None)
+    if algo is None:
+        return ()
+    dead = ("failures.data", "failures.valid")
+    if not algo.keep_dataset:
+        dead += ("demos.data", "demos.valid")
+    return dead
+
+
+def strip(trainer, state: Any) -> Any:
+    """``state`` (arrays or ``ShapeDtypeStruct``s) with its dead fields as empty arrays."""
+    dead = dead_fields(trainer)
+
+    def one(path, x):
+        if not _under(_dotted(path), dead):
+            return x
+        if isinstance(x, jax.ShapeDtypeStruct):
+            return jax.ShapeDtypeStruct((0,), x.dtype)
+        return np.zeros((0,), x.dtype)
+
+    return jax.tree_util.tree_map_with_path(one, state)
+
+
+def fill(trainer, state: Any, abstract: Any) -> Any:
+    """Inverse of ``strip`` on restore: the dead fields as zeros (an empty store) shaped
+    and placed like ``abstract`` (``Trainer.abstract_state``)."""
+    dead = dead_fields(trainer)
+
+    def one(path, x, a):
+        if not _under(_dotted(path), dead):
+            return x
+        return _place(np.zeros(a.shape, a.dtype), a)
+
+    return jax.tree_util.tree_map_with_path(one, state, abstract)
+
+
+def _place(value: np.ndarray, like: Any) -> jax.Array:
+    sharding = getattr(like, "sharding", None)
+    if sharding is None:
+        return jnp.asarray(value)
+    return jax.device_put(value, sharding)
+
+
+def restore_full(ckpt, step: int, trainer, cfg: TrainConfig):
+    """``Checkpointer.restore`` of a checkpoint written with ``strip``: ``(state, meta)``."""
+    abstract = trainer.abstract_state()
+    try:
+        state, meta = ckpt.restore(step, strip(trainer, abstract), cfg)
+    except CheckpointError as e:
+        if not dead_fields(trainer) or "could not be read" not in str(e):
+            raise
+        return ckpt.restore(step, abstract, cfg)  # written with the stores (older pair-jax)
+    return fill(trainer, state, abstract), meta
+
+
+# ------------------------------------------------------------ portable files
+def _host(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(x.addressable_data(0))  # replicated over processes
+    return np.asarray(jax.device_get(x))
+
+
+def portable_leaves(state: Any) -> dict[str, np.ndarray]:
+    """The leaves a portable file holds, on the host, keyed by their tree path."""
+    out = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
+        if not _under(_dotted(path), NOT_PORTABLE):
+            out[jax.tree_util.keystr(path)] = _host(x)
+    return out
+
+
+def run_file(cfg: TrainConfig) -> str:
+    """Where ``run.export_every`` writes a run's portable file: ``runs/<name>/<name>.pair``."""
+    return os.path.join(cfg.run.runs_dir, cfg.run_name(), cfg.run_name() + SUFFIX)
+
+
+def _digest(header: dict, payload: bytes) -> str:
+    h = hashlib.sha256(json.dumps(header, sort_keys=True).encode())
+    h.update(payload)
+    return h.hexdigest()
+
+
+def dumps(state: Any, cfg: TrainConfig, counters: dict[str, Any],
+          logs: dict[str, str] | None = None) -> bytes:
+    """The bytes of a portable file of ``state``."""
+    buf = io.BytesIO()
+    leaves = portable_leaves(state)
+    names = list(leaves)
+    np.savez(buf, **{f"a{i}": leaves[k] for i, k in enumerate(names)})
+    payload = buf.getvalue()
+    header = {"format_version": FORMAT_VERSION, "config": cfg.to_dict(),
+              "counters": counters, "keys": names, "logs": logs or {},
+              "payload_bytes": len(payload)}
+    header["sha256"] = _digest(header, payload)
+    head = json.dumps(header).encode()
+    return MAGIC + _struct.pack("<Q", len(head)) + head + payload
+
+
+def read_logs(run_dir: str) -> dict[str, str]:
+    """The run directory's ``LOGS`` that exist, as text."""
+    out = {}
+    for name in LOGS:
+        path = os.path.join(run_dir, name)
+        if os.path.exists(path):
+            with open(path) as f:
+                out[name] = f.read()
+    return out
+
+
+def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
+           run_dir: str | None = None) -> int:
+    """Writes the portable file of ``state`` to ``path`` (atomically: a temporary file
+    renamed); ``run_dir``: whose logs it carries. Returns its size in bytes."""
+    data = dumps(state, cfg, counters, read_logs(run_dir) if run_dir else None)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "wb") as f:
+        f.write(data)
+    os.replace(tmp, path)
+    return len(data)
+
+
+def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
+    """``(header, leaves)`` of a portable file; raises ``PortableError`` if it is not
+    one, is truncated or corrupted, or has another format version."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise PortableError(f"portable checkpoint {path}: {e.strerror}") from None
+    if not data.startswith(MAGIC):
+        raise PortableError(f"{path} is not a pair-jax portable checkpoint (no header)")
+    n = len(MAGIC)
+    if len(data) < n + 8:
+        raise PortableError(f"portable checkpoint {path} is truncated")
+    (size,) = _struct.unpack("<Q", data[n:n + 8])
+    try:
+        header = json.loads(data[n + 8:n + 8 + size])
+    except ValueError:
+        raise PortableError(f"portable checkpoint {path} is truncated or corrupted "
+                            "(unreadable header)") from None
+    if header.get("format_version") != FORMAT_VERSION:
+        raise PortableError(f"portable checkpoint {path} has format version "
+                            f"{header.get('format_version')!r}; this pair-jax reads "
+                            f"version {FORMAT_VERSION}")
+    payload = data[n + 8 + size:]
+    if len(payload) != header.get("payload_bytes"):
+        raise PortableError(f"portable checkpoint {path} is truncated: {len(payload)} of "
+                            f"{header.get('payload_bytes')} payload bytes")
+    want = header.pop("sha256", None)
+    if _digest(header, payload) != want:
+        raise PortableError(f"portable checkpoint {path} is corrupted (sha256 differs)")
+    with np.load(io.BytesIO(payload)) as z:
+        leaves = {k: z[f"a{i}"] for i, k in enumerate(header["keys"])}
+    return header, leaves
+
+
+def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
+    """Raises ``PortableError`` listing the fields where ``cfg`` differs from the file's
+    config beyond what a resume may change."""
+    diffs = [d for d in config_differences(header["config"], cfg)
+             if d.split(":")[0].strip() not in PORTABLE_RESUMABLE]
+    if diffs:
+        raise PortableError(
+            f"portable checkpoint {path} was written by a run with a different config:\n"
+            + "\n".join(diffs).replace("checkpoint has", "file has")
+            + "\nUse the file's settings to resume from it; nothing was written.")
+
+
+def fresh_state_fn(trainer):
+    """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
+    the run's state so that ``train_call`` compiles once."""
+    from pair_jax import parallel  # noqa: PLC0415
+    from pair_jax.train import strong_types  # noqa: PLC0415  (train imports this module)
+
+    base = getattr(trainer, "initial_state", None) or trainer.init.__wrapped__
+    fn = lambda k: strong_types(base(k))  # noqa: E731
+    seeds = trainer.num_seeds > 1
+    if seeds:
+        fn = jax.vmap(fn)
+    return parallel.MeshJit(trainer.mesh, fn,
+                            lambda: {"out_shardings": trainer.state_sharding(seeds)})
+
+
+def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]) -> Any:
+    """The run's state from a portable file: fresh envs (tasks drawn from the file's RNG),
+    empty stores, and every leaf the file holds."""
+    rng = np.asarray(leaves.get(".rng"))
+    keys = jax.random.fold_in(jnp.asarray(rng), 0x5EED) if rng.ndim == 1 else \
+        jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(jnp.asarray(rng))
+    fresh = fresh_state_fn(trainer)(keys)
+    have = jax.tree_util.tree_flatten_with_path(fresh)
+    missing = [k for k in leaves if k not in {jax.tree_util.keystr(p) for p, _ in have[0]}]
+    if missing:
+        raise PortableError(f"portable checkpoint {path} holds arrays this run lacks: "
+                            f"{missing[:5]}")
+    out = []
+    for p, x in have[0]:
+        k = jax.tree_util.keystr(p)
+        if k in leaves:
+            v = leaves[k]
+            if v.shape != x.shape or v.dtype != x.dtype:
+                raise PortableError(
+                    f"portable checkpoint {path}: {k} has shape {v.shape} {v.dtype}, this run "
+                    f"needs {x.shape} {x.dtype}")
+            x = _place(v, x)
+        out.append(x)
+    return jax.tree_util.tree_unflatten(have[1], out)
+
+
+def is_portable(path: str) -> bool:
+    """Whether ``path`` is a file (not a run directory): read as a portable checkpoint."""
+    return os.path.isfile(path)
+
+
+def load_policy(path: str, **changes):
+    """``(trainer, params, meta)`` of a portable file, ``params`` of every seed (a leading
+    seed axis for several); ``changes``: config fields to replace (``run.eval_episodes``)."""
+    from pair_jax import config, train  # noqa: PLC0415  (train imports this module)
+
+    header, leaves = load(path)
+    cfg = config.replace(TrainConfig.from_dict(header["config"]),
+                         **{"run.runs_dir": os.path.dirname(os.path.abspath(path)), **changes})
+    trainer = train.Trainer(cfg)
+    abstract = trainer.abstract_state().params
+    flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    values = []
+    for p, a in flat:
+        k = ".params" + jax.tree_util.keystr(p)
+        if k not in leaves or leaves[k].shape != a.shape:
+            raise PortableError(f"portable checkpoint {path} lacks {k} of shape {a.shape}")
+        values.append(_place(leaves[k], a))
+    counters = header["counters"]
+    meta = {**counters, "step": counters.get("calls"), "run_dir": os.path.dirname(
+        os.path.abspath(path))}
+    return trainer, jax.tree_util.tree_unflatten(treedef, values), meta
+
+
+def restore_logs(header: dict, run_dir: str) -> list[str]:
+    """Writes the file's logs into ``run_dir`` where it has none; returns their names."""
+    written = []
+    for name, text in header.get("logs", {}).items():
+        path = os.path.join(run_dir, name)
+        if name in LOGS and not os.path.exists(path):
+            with open(path, "w") as f:
+                f.write(text)
+            written.append(name)
+    return written
+
+
+__all__ = ["PortableError", "dead_fields", "dumps", "export", "fill", "load", "restore_full",
+           "resume_state", "strip"]

@@ -1,0 +1,220 @@
+"""Checkpoints that hold only what a resume reads, and portable checkpoints.
+
+Full checkpoints leave out the stores a phase boundary clears, and a run resumed from
+one equals an uninterrupted run for every algorithm (the stores compared on their valid
+slots: the empty slots of a cleared store hold whatever an earlier phase left there, or
+zeros after a resume). Portable files: their size at GPU-scale shapes, refusals of
+mismatched, truncated, corrupted and foreign files with nothing written, and (slow) a
+run continued from one in a new process that learns the probe and whose counters and
+CSV continue without gaps or duplicates.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import types
+
+import jax
+import numpy as np
+import pytest
+
+import envs_mjx
+from pair_jax import algorithms, cli, config, portable, train
+from tests.probe_env import LineReach
+from tests.test_phase import assert_same_run_state, tiny_line
+
+envs_mjx.registry.setdefault("line_reach", LineReach)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _nbytes(tree) -> int:
+    return sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+               for x in jax.tree_util.tree_leaves(tree))
+
+
+# ------------------------------------------------------------ what is dead
+@pytest.mark.parametrize("algo,dead", [
+    ("ppo", ()),
+    ("pair", ("failures.data", "failures.valid", "demos.data", "demos.valid")),
+    ("gcsl_buffer", ("failures.data", "failures.valid")),  # keeps its dataset
+    ("sil", ("failures.data", "failures.valid")),
+])
+def test_dead_fields_follow_keep_dataset(algo, dead):
+    cfg = config.replace(config.preset("push"), algo=algo)
+    algo_ = None if algo == "ppo" else algorithms.resolve(cfg)
+    assert portable.dead_fields(types.SimpleNamespace(algo=algo_)) == dead
+
+
+def test_full_checkpoint_leaves_out_the_stores(tmp_path):
+    cfg = tiny_line(tmp_path, **{"run.total_env_steps": 1})
+    trainer = train.Trainer(cfg)
+    abstract = trainer.abstract_state()
+    stripped = portable.strip(trainer, abstract)
+    assert _nbytes(stripped) == _nbytes(abstract) - _nbytes(abstract.demos.data) \
+        - _nbytes(abstract.demos.valid) - _nbytes(abstract.failures.data) \
+        - _nbytes(abstract.failures.valid)
+    assert _nbytes(stripped.demos.added) == _nbytes(abstract.demos.added)  # counters kept
+
+
+# ------------------------------------------------- exact resume, every algorithm
+FAST = ("gcsl_buffer", "phasic_awac")
+ALGOS = [a if a in FAST else pytest.param(a, marks=pytest.mark.slow)
+         for a in algorithms.ALGORITHMS if a not in ("pair", "ppo")]  # those: test_phase/train
+
+
+@pytest.mark.parametrize("algo", ALGOS)
+def test_resume_equals_uninterrupted_run_every_algo(tmp_path, algo):
+    total = 1000
+    cfg = tiny_line(tmp_path / "a", algo=algo, **{"run.total_env_steps": total})
+    trainer = train.Trainer(cfg)  # one compile for the three runs
+    full = train.train(cfg, out=io.StringIO(), trainer=trainer)["state"]
+    rows = (tmp_path / "a" / "tiny" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) >= 4, rows  # at least 3 calls
+    after_two = int(float(rows[2].split(",")[0]))
+    part_cfg = config.replace(cfg, **{"run.runs_dir": str(tmp_path / "b")})
+    train.train(config.replace(part_cfg, **{"run.total_env_steps": after_two}),
+                out=io.StringIO(), trainer=trainer)
+    log = io.StringIO()
+    resumed = train.train(part_cfg, out=log, trainer=trainer)["state"]
+    assert "resuming" in log.getvalue()
+    assert_same_run_state(full, resumed, trainer)
+
+
+# ------------------------------------------------------------ sizes (no GPU)
+@pytest.fixture(scope="module")
+def gpu_shapes():
+    out = {}
+    for env in ("antmaze", "stacking"):
+        trainer = train.Trainer(config.replace(config.preset(env, "gpu"), algo="pair"))
+        out[env] = (trainer, jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0)))
+    return out
+
+
+@pytest.mark.parametrize("env", ["antmaze", "stacking"])
+def test_gpu_preset_sizes(gpu_shapes, env):
+    trainer, abstract = gpu_shapes[env]
+    portable_bytes = sum(_nbytes(x) for path, x in jax.tree_util.tree_leaves_with_path(abstract)
+                         if not any(portable._under(portable._dotted(path), [p])
+                                    for p in portable.NOT_PORTABLE))
+    assert portable_bytes < 16e6, portable_bytes
+    full, stripped = _nbytes(abstract), _nbytes(portable.strip(trainer, abstract))
+    stores = _nbytes(abstract.demos) + _nbytes(abstract.failures)
+    assert stripped < full - stores + 1e5  # the stores are gone (their counters stay)
+    print(f"{env}: full checkpoint {full / 1e6:.1f} MB before, {stripped / 1e6:.1f} MB now; "
+          f"portable {portable_bytes / 1e6:.2f} MB")
+
+
+# ------------------------------------------------------------ refusals
+@pytest.fixture(scope="module")
+def ppo_file(tmp_path_factory):
+    root = tmp_path_factory.mktemp("portable")
+    cfg = probe_cfg(root / "runs")
+    trainer = train.Trainer(cfg)
+    state = trainer.init_run()
+    path = str(root / "x.pair")
+    portable.export(path, state, cfg, {"calls": 0, "env_steps": 0, "seed_env_steps": [0]})
+    return cfg, path, root
+
+
+def probe_cfg(runs_dir, **changes):
+    cfg = config.TrainConfig(
+        env="line_reach",
+        ppo=config.PPOConfig(num_envs=32, unroll_length=32, num_minibatches=4, num_epochs=4,
+                             learning_rate=3e-3, intrinsic_alpha=0.5),
+        network=config.NetworkConfig(policy_hidden=(32, 32), value_hidden=(32, 32)),
+        run=config.RunConfig(name="probe", runs_dir=str(runs_dir), total_env_steps=40 * 1024,
+                             iterations_per_call=8, eval_every=100, eval_episodes=256,
+                             progress=False, checkpoint_every=1, keep_checkpoints=10),
+    )
+    return config.replace(cfg, **changes)
+
+
+def _refused(cfg, path, match, root):
+    run = root / "target" / "probe"
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "metrics.csv").write_text("env_steps,iteration\n8,1\n")
+    cfg = config.replace(cfg, **{"run.runs_dir": str(root / "target"), "run.resume_from": path})
+    with pytest.raises(portable.PortableError, match=match):
+        train.train(cfg, out=io.StringIO())
+    assert (run / "metrics.csv").read_text() == "env_steps,iteration\n8,1\n"  # untouched
+    assert not (run / "config.json").exists()
+    assert not (run / "checkpoints").exists() or not os.listdir(run / "checkpoints")
+
+
+def test_mismatched_file_is_refused_listing_fields(ppo_file):
+    cfg, path, root = ppo_file
+    other = config.replace(cfg, **{"network.policy_hidden": (16,), "ppo.num_envs": 64})
+    _refused(other, path, r"(?s)different config.*network.policy_hidden: file has \(32, 32\)"
+             r".*ppo.num_envs: file has 32, this run asks for 64", root)
+
+
+@pytest.mark.parametrize("damage,match", [
+    (lambda b: b[:-100], "truncated"),
+    (lambda b: b[:len(portable.MAGIC) + 20], "truncated"),
+    (lambda b: b[:-10] + bytes(10), "corrupted"),
+    (lambda b: b"PK\x03\x04" + b[4:], "not a pair-jax portable checkpoint"),
+])
+def test_damaged_or_foreign_file_is_refused(ppo_file, tmp_path, damage, match):
+    cfg, path, root = ppo_file
+    bad = tmp_path / "bad.pair"
+    bad.write_bytes(damage(open(path, "rb").read()))
+    with pytest.raises(portable.PortableError, match=match):
+        portable.load(str(bad))
+    _refused(cfg, str(bad), match, root)
+
+
+# ------------------------------------------------------ continue elsewhere (slow)
+DRIVER = """
+import io, json, sys
+import envs_mjx
+from tests.probe_env import LineReach
+envs_mjx.registry.setdefault("line_reach", LineReach)
+from pair_jax import config, train
+cfg = config.TrainConfig.from_dict(json.loads(sys.argv[1]))
+trainer = train.Trainer(cfg)
+train.train(cfg, out=sys.stdout, trainer=trainer)
+print("train_call programs", trainer.train_call._cache_size())
+"""
+
+
+@pytest.mark.slow
+def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
+    per_call = 8 * 32 * 32
+    first = probe_cfg(tmp_path / "one", **{"run.total_env_steps": 2 * per_call,
+                                           "run.export_every": 1})
+    train.train(first, out=io.StringIO())
+    path = portable.run_file(first)
+    assert os.path.getsize(path) < 1e6
+    moved = str(tmp_path / "moved.pair")
+    os.replace(path, moved)  # "another machine": only the file goes along
+    second = probe_cfg(tmp_path / "two", **{"run.resume_from": moved})
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(second.to_dict())],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming from" in res.stdout and "train_call programs 1" in res.stdout
+    run = tmp_path / "two" / "probe"
+    with open(run / "metrics.csv") as f:
+        import csv
+
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [per_call * k for k in range(1, 6)]
+    assert [int(r["iteration"]) for r in rows] == [8 * k for k in range(1, 6)]
+    assert [r["resumed_from"] for r in rows] == ["", "", "moved.pair", "moved.pair",
+                                                 "moved.pair"]
+    assert sorted(os.listdir(run / "checkpoints"), key=int) == ["3", "4", "5"]  # calls go on
+    # learns as the uninterrupted run of test_train.test_ppo_learns_line_reach must
+    trainer = train.Trainer(second)
+    ckpt = train.Checkpointer(str(run / "checkpoints"), 10)
+    ts, meta = portable.restore_full(ckpt, 5, trainer, second)
+    ckpt.close()
+    after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])
+    far = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1), task="far")["success"])
+    assert after > 0.9 and far == 1.0, (after, far)
+    # evaluate accepts the file as well as a run directory
+    assert cli.main(["evaluate", moved, "--episodes", "16"]) == 0
+    assert f"at {2 * per_call:,} env steps" in capsys.readouterr().out
