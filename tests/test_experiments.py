@@ -152,6 +152,19 @@ def test_tiny_cpu_run_end_to_end_and_resume(tmp_path):
     assert walls == sorted(walls)
     summary = json.load(open(tmp_path / "out" / "push-fig5.json"))
     assert summary["runs"]["ppo"]["env_steps"] == 1536 and summary["backend"] == "cpu"
+    # a fresh machine: only out/ckpt/ppo.pair (with its CSV so far) goes along
+    assert os.listdir(tmp_path / "out" / "ckpt") == ["ppo.pair"]
+    os.replace(tmp_path / "out" / "ckpt", tmp_path / "carried")
+    fresh = [a if a != str(tmp_path / "runs") else str(tmp_path / "runs2") for a in common]
+    assert runner.main(fresh[:cut] + ["--total-env-steps", "2048", "--stage-env-steps", "512",
+                                      "--resume-from", str(tmp_path / "carried")]
+                       + fresh[cut:]) == 0
+    with open(tmp_path / "out" / "push-fig5.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024, 1536, 2048]
+    with open(tmp_path / "runs2" / "push-fig5" / "ppo" / "metrics.csv", newline="") as f:
+        metrics = list(csv.DictReader(f))
+    assert [r["resumed_from"] for r in metrics] == ["", "", "", "ppo.pair"]
 
 
 def test_per_level_evaluation_joins_the_metrics_rows(tmp_path):

@@ -25,6 +25,7 @@ import pytest
 import envs_mjx
 from pair_jax import algorithms, cli, config, portable, train
 from tests.probe_env import LineReach
+from tests.test_offline import TINY_AWAC, TINY_DT
 from tests.test_phase import assert_same_run_state, tiny_line
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
@@ -69,7 +70,8 @@ ALGOS = [a if a in FAST else pytest.param(a, marks=pytest.mark.slow)
 @pytest.mark.parametrize("algo", ALGOS)
 def test_resume_equals_uninterrupted_run_every_algo(tmp_path, algo):
     total = 1000
-    cfg = tiny_line(tmp_path / "a", algo=algo, **{"run.total_env_steps": total})
+    tiny = TINY_AWAC if algo == "phasic_awac" else TINY_DT if algo == "phasic_dt" else {}
+    cfg = tiny_line(tmp_path / "a", algo=algo, **{"run.total_env_steps": total, **tiny})
     trainer = train.Trainer(cfg)  # one compile for the three runs
     full = train.train(cfg, out=io.StringIO(), trainer=trainer)["state"]
     rows = (tmp_path / "a" / "tiny" / "metrics.csv").read_text().strip().splitlines()
@@ -215,6 +217,10 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1), task="far")["success"])
     assert after > 0.9 and far == 1.0, (after, far)
+    # `pair-jax export` of the run directory: the counters go on
+    assert cli.main(["export", str(run), "-o", str(tmp_path / "again.pair")]) == 0
+    header, _ = portable.load(str(tmp_path / "again.pair"))
+    assert header["counters"]["calls"] == 5 and header["counters"]["env_steps"] == 5 * per_call
     # evaluate accepts the file as well as a run directory
     assert cli.main(["evaluate", moved, "--episodes", "16"]) == 0
     assert f"at {2 * per_call:,} env steps" in capsys.readouterr().out
