@@ -9,7 +9,7 @@ Its first line (``scale_line``, before anything compiles) says which preset scal
 and, for a CPU smoke preset, what the paper-scale one needs; its last lines
 (``finish_lines``) what the run reached and what to run next.
 
-``evaluate`` and ``render`` take a run directory; ``bench`` is
+``evaluate`` and ``render`` take a run directory or a portable file (``export``); ``bench`` is
 ``benchmarks/throughput.py``; ``plot`` is ``pair_jax.plotting``. Each subcommand
 imports what it needs only when it runs (``render`` must choose MuJoCo's OpenGL
 backend before ``mujoco`` is imported).
@@ -188,44 +188,100 @@ def cmd_train(argv: list[str]) -> int:
 
 
 def cmd_evaluate(argv: list[str]) -> int:
-    import jax
-
-    from pair_jax import config, train
+    from pair_jax import config, portable, train
 
     p = Parser(prog="pair-jax evaluate",
                description="Success of a run's latest checkpoint on fresh tasks.")
-    p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0")
+    p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0, or a portable "
+                   "file (pair-jax export)")
     p.add_argument("--episodes", type=int, default=256, help="episodes (freshly sampled tasks)")
     p.add_argument("--task", default=None, help="a named task of the env (e.g. 'hard')")
     p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation tasks")
     args = p.parse_args(argv)
     if args.episodes < 1:
         raise UsageError("pair-jax evaluate: --episodes must be >= 1")
-    cfg_path = os.path.join(args.run_dir, "config.json")
-    if not os.path.exists(cfg_path):
-        raise UsageError(f"{args.run_dir} is not a run directory (no config.json)")
-    cfg = read_run_config(cfg_path)
-    cfg = config.replace(cfg, **{"run.eval_episodes": args.episodes,
-                                 "run.runs_dir": os.path.dirname(os.path.abspath(args.run_dir))})
+    if os.path.isfile(args.run_dir):  # a portable checkpoint (pair-jax export)
+        # PortableError (a CheckpointError): exit 1 (main)
+        trainer, params, meta = portable.load_policy(args.run_dir,
+                                                     **{"run.eval_episodes": args.episodes})
+        _evaluate_params(args, trainer, params, meta)
+        return 0
+    cfg = config.replace(_run_dir_config(args.run_dir), **{"run.eval_episodes": args.episodes})
     trainer = train.Trainer(cfg)
-    ckpt = train.Checkpointer(os.path.join(args.run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+    ts, meta = _restore_latest(args.run_dir, trainer, cfg)
+    _evaluate_params(args, trainer, ts.params, meta)
+    return 0
+
+
+def _run_dir_config(run_dir: str):
+    """The config of a run directory, its ``runs_dir`` set to where the directory is."""
+    from pair_jax import config
+
+    cfg_path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(cfg_path):
+        raise UsageError(f"{run_dir} is not a run directory (no config.json)")
+    return config.replace(read_run_config(cfg_path),
+                          **{"run.runs_dir": os.path.dirname(os.path.abspath(run_dir))})
+
+
+def _restore_latest(run_dir: str, trainer, cfg):
+    """``(state, meta)`` of a run directory's latest checkpoint (CheckpointError if none)."""
+    from pair_jax import portable, train
+
+    ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
     try:
         step = ckpt.latest_step()
         if step is None:
-            raise train.CheckpointError(f"no checkpoint in {args.run_dir}/checkpoints")
-        ts, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
+            raise train.CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
+        return portable.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()  # before the interpreter exits (orbax's threads)
+
+
+def _evaluate_params(args, trainer, all_params, meta) -> None:
+    """Prints the success of every seed's ``all_params`` on sampled and named tasks."""
+    import jax
+
+    from pair_jax import train
+
+    cfg = trainer.cfg
     tasks = [args.task] if args.task else [None, *sorted(trainer.env.tasks)]
     seeds = train.seed_numbers(cfg)
     for k, seed in enumerate(seeds):
-        params = trainer.seed_state(ts, k).params
+        params = trainer.seed_state(all_params, k)
         of_seed = f" (seed {seed})" if len(seeds) > 1 else ""
         for task in tasks:
             res = jax.device_get(trainer.evaluate(params, jax.random.PRNGKey(args.seed), task=task))
             print(f"{cfg.env}{of_seed} {task or 'sampled tasks'}: success "
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
                   f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
+
+
+def cmd_export(argv: list[str]) -> int:
+    import jax
+    import numpy as np
+
+    from pair_jax import portable, train
+
+    p = Parser(
+        prog="pair-jax export",
+        description="One small file of a run's latest checkpoint (parameters, optimisers, "
+                    "counters, RNG, config, metrics CSV; no env states or stores), to continue "
+                    "it elsewhere with `pair-jax train ... --run.resume-from FILE` or to "
+                    "evaluate / render it.")
+    p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0")
+    p.add_argument("-o", "--output", default=None,
+                   help="the file to write (default: <run_dir>/<name>.pair)")
+    args = p.parse_args(argv)
+    cfg = _run_dir_config(args.run_dir)
+    trainer = train.Trainer(cfg)
+    ts, meta = _restore_latest(args.run_dir, trainer, cfg)
+    out = args.output or portable.run_file(cfg)
+    counters = {k: meta[k] for k in ("calls", "env_steps", "seed_env_steps") if k in meta}
+    counters.setdefault("seed_env_steps", [int(x) for x in np.atleast_1d(
+        np.asarray(jax.device_get(ts.env_steps)))])
+    size = portable.export(out, ts, cfg, counters, args.run_dir)
+    print(f"wrote {out} ({size / 1e6:.2f} MB) at {meta['env_steps']:,} env steps")
     return 0
 
 
@@ -280,12 +336,14 @@ def cmd_plot(argv: list[str]) -> int:
     return plotting.main(argv)
 
 
-COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "render": cmd_render,
+COMMANDS = {"train": cmd_train, "evaluate": cmd_evaluate, "export": cmd_export,
+            "render": cmd_render,
             "bench": cmd_bench, "plot": cmd_plot}
 
 SUMMARIES = {
     "train": "train (or resume) a run from an env's paper preset; every config field is a flag",
     "evaluate": "success of a run's latest checkpoint on fresh tasks and named tasks",
+    "export": "one small portable file of a run (to continue it elsewhere, evaluate, render)",
     "render": "video (mp4, else gif) of a run's policy on sampled or named tasks",
     "bench": "physics-only and end-to-end PPO throughput (benchmarks/throughput.py)",
     "plot": "success (or any metrics.csv column) vs env steps of runs, to a PNG",

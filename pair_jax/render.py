@@ -336,9 +336,15 @@ def resolve(path: str) -> tuple[str, int | None]:
 
 def load_policy(path: str):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
-    from pair_jax import config, train
+    from pair_jax import config, portable, train
     from pair_jax.cli import read_run_config
 
+    if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
+        try:
+            trainer, params, meta = portable.load_policy(path)
+        except portable.PortableError as e:
+            raise RenderError(str(e)) from None
+        return trainer, trainer.seed_state(params, 0), meta
     run_dir, step = resolve(path)
     cfg = read_run_config(os.path.join(run_dir, "config.json"))
     cfg = config.replace(cfg, **{"run.runs_dir": os.path.dirname(run_dir)})
@@ -348,7 +354,7 @@ def load_policy(path: str):
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise RenderError(f"no checkpoint in {run_dir}/checkpoints")
-        state, meta = ckpt.restore(step, trainer.abstract_state(), cfg)
+        state, meta = portable.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()
     # a several-seed run (run.num_seeds) shows its first seed
