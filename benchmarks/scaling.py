@@ -158,8 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         print("RESULT " + json.dumps(_point(args, args.devices[0])))
         return 0
+    from throughput import _versions, parent_process, run_worker, write_record
+
+    if not args.in_process:
+        parent_process()  # it counts the devices: no GPU memory taken from the workers
     import jax
-    from throughput import _versions, run_worker, write_record
 
     visible = jax.device_count()
     rows, failed = [], 0

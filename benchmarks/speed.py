@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 
@@ -279,21 +278,10 @@ def run_worker(spec: dict, label: str, xla_flags: str = "", timeout: float | Non
                ) -> dict | None:
     """``run_spec(spec)`` in a fresh process with ``xla_flags`` added to ``XLA_FLAGS``;
     its ``RESULT`` row, or None (its stderr printed) when it failed or timed out."""
-    env = dict(os.environ)
-    if xla_flags:
-        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags}".strip()
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", json.dumps(spec)]
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env,
-                              timeout=timeout)
-    except subprocess.TimeoutExpired:
-        print(f"{label}: timed out after {timeout:.0f} s", file=sys.stderr, flush=True)
-        return None
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        print(f"{label} failed:\n{proc.stderr[-3000:]}", file=sys.stderr, flush=True)
-        return None
-    return json.loads(lines[-1][len("RESULT "):])
+    from benchmarks import throughput
+
+    return throughput.run_worker(__file__, ["--worker", json.dumps(spec)], label, xla_flags,
+                                 timeout)
 
 
 def _bench_of(args, num_envs: int) -> dict:

@@ -54,11 +54,43 @@ def _peak_bytes() -> int | None:
     return stats.get("peak_bytes_in_use")
 
 
-def run_worker(script: str, argv: list[str], label: str) -> dict | None:
-    """Runs ``script argv`` (a ``--worker`` call) in a fresh process, so that its peak
-    GPU memory is its own; returns its ``RESULT`` row, or None (its stderr printed)."""
-    proc = subprocess.run([sys.executable, os.path.abspath(script), *argv],
-                          capture_output=True, text=True, check=False)
+_PREALLOCATE = "XLA_PYTHON_CLIENT_PREALLOCATE"
+_WORKER_PREALLOCATE = os.environ.get(_PREALLOCATE)  # what the workers get: the caller's
+
+
+def parent_process() -> None:
+    """Makes this process (one that starts measuring workers) take no GPU memory ahead:
+    its config checks (the memory estimate asks the device for its limit) and device
+    name would otherwise start the GPU backend, which preallocates most of the card and
+    leaves a worker none (cuSolver then fails to create its handle). Call before JAX
+    starts a backend; workers get the caller's own setting back (``worker_env``)."""
+    os.environ[_PREALLOCATE] = "false"
+
+
+def worker_env(xla_flags: str = "") -> dict[str, str]:
+    """The environment of a measuring worker: the caller's, with ``xla_flags`` added
+    to ``XLA_FLAGS`` and without ``parent_process``'s no-preallocation setting."""
+    env = dict(os.environ)
+    env.pop(_PREALLOCATE, None)
+    if _WORKER_PREALLOCATE is not None:
+        env[_PREALLOCATE] = _WORKER_PREALLOCATE
+    if xla_flags:
+        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags}".strip()
+    return env
+
+
+def run_worker(script: str, argv: list[str], label: str, xla_flags: str = "",
+               timeout: float | None = None) -> dict | None:
+    """Runs ``script argv`` (a ``--worker`` call) in a fresh process (``worker_env``), so
+    that its peak GPU memory is its own; returns its ``RESULT`` row, or None (its stderr
+    printed) when it failed or ran past ``timeout`` seconds."""
+    try:
+        proc = subprocess.run([sys.executable, os.path.abspath(script), *argv],
+                              capture_output=True, text=True, check=False,
+                              env=worker_env(xla_flags), timeout=timeout)
+    except subprocess.TimeoutExpired:
+        print(f"{label}: timed out after {timeout:.0f} s", file=sys.stderr, flush=True)
+        return None
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode or not lines:
         print(f"{label} failed:\n{proc.stderr[-3000:]}", file=sys.stderr, flush=True)
@@ -235,6 +267,8 @@ def _bench(args, n: int) -> dict:
 def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     """The benchmark command; returns the exit status (1 if any point failed)."""
     args = build_parser(prog).parse_args(argv)
+    if not args.worker:
+        parent_process()
     if not args.worker:  # a wrong option fails here, not in every worker
         from pair_jax import config
 

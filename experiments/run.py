@@ -88,6 +88,8 @@ class Experiment:
     """samples per run at cpu scale (a smoke run)"""
     note: str = ""
     """what the paper reports, for the summary"""
+    flags: tuple[str, ...] = ()
+    """``pair-jax train`` flags of every run (before the run's own)"""
 
 
 _FIG6 = (
@@ -104,9 +106,13 @@ EXPERIMENTS: dict[str, Experiment] = {
         "push", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo"), Run("gcsl", "gcsl"),
                  Run("gcsl_buffer", "gcsl_buffer")),
         total_env_steps=20_000_000, stage_env_steps=2_000_000,
+        # a call is 163,840 samples: every 2nd (the preset's 10th left every method at
+        # >= 0.9 at its first evaluation on the H100)
+        flags=("--run.eval-every", "2"),
         note="Fig. 5: PAIR above SIL above PPO; GCSL fast at first, lower at the end"),
     "push-fig6": Experiment(
         "push", _FIG6, total_env_steps=20_000_000, stage_env_steps=2_000_000,
+        flags=("--run.eval-every", "2"),
         note="Fig. 6: phasic AWAC from scratch far below warm-started; phasic DT warm-started "
              "near PAIR with higher variance"),
     "antmaze-fig7": Experiment(
@@ -147,7 +153,7 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
     total = args.total_env_steps or (exp.total_env_steps if args.scale == "gpu"
                                      else exp.cpu_total_env_steps)
     return cli.parse_train_args([
-        "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *run.flags,
+        "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *exp.flags, *run.flags,
         "--run.name", run.label, "--run.runs-dir", os.path.join(args.runs_dir, name),
         "--run.num-seeds", str(args.seeds or exp.seeds), "--run.seed", str(args.seed),
         "--run.total-env-steps", str(total), *extra,

@@ -354,3 +354,27 @@ def test_gpu_script_commands_parse(tmp_path):
             assert set(args.levers) <= set(speed.LEVERS)
         seen.add(script)
     assert len(commands) == 7 and seen == set(parsers)
+
+
+def test_measuring_parent_takes_no_gpu_memory_from_its_workers(monkeypatch, tmp_path):
+    """On a GPU the parent of the measuring workers checks configs (the memory estimate
+    asks the device) and names the device: with the card preallocated by it, a worker
+    failed to create its cuSolver handle (H100, 2026-12-15). The parent preallocates
+    nothing; a worker gets the caller's own setting back."""
+    from benchmarks import throughput
+
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
+    monkeypatch.setattr(throughput, "_WORKER_PREALLOCATE", None)
+    throughput.parent_process()
+    import os
+
+    assert os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
+    env = throughput.worker_env("--xla_foo=1")
+    assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in env
+    assert env["XLA_FLAGS"].endswith("--xla_foo=1")
+    monkeypatch.setattr(throughput, "_WORKER_PREALLOCATE", "true")  # the user's own choice
+    assert throughput.worker_env()["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
+    probe = tmp_path / "probe.py"
+    probe.write_text("import json, os\n"
+                     "print('RESULT ' + json.dumps(os.environ.get('XLA_PYTHON_CLIENT_PREALLOCATE')))\n")
+    assert throughput.run_worker(str(probe), [], "env probe") == "true"
