@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import statistics
 import sys
 import time
 
@@ -127,21 +126,11 @@ def execute_all(trainer, ps, subgoals, rng):
 
 
 def _timed(fn, args: tuple, repeats: int):
-    """(compile s, median steady s, output) of ``jax.jit(fn)(*args)``; ``repeats`` 0: the
-    first call after the (AOT) compilation is the one timed, no warm-up."""
-    import jax
+    """speed's ``_timed_part``: (compile s, median steady s, output); ``repeats`` 0 times
+    the first call after the compilation."""
+    from benchmarks.speed import _timed_part
 
-    t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    if repeats > 0:
-        out = jax.block_until_ready(compiled(*args))  # warm-up, excluded
-    times = []
-    for _ in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(times), out
+    return _timed_part(fn, args, repeats)
 
 
 def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,

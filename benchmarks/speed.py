@@ -72,11 +72,14 @@ def _compile(jitted, *args):
 
 
 def _timed_part(fn, args: tuple, repeats: int):
-    """(compile s, median steady s, output) of the jitted ``fn(*args)`` on fixed args."""
+    """(compile s, median steady s, output) of the jitted ``fn(*args)`` on fixed args;
+    ``repeats`` 0: the first call after the (AOT) compilation is the one timed, no
+    warm-up."""
     import jax
 
     compiled, compile_s = _compile(jax.jit(fn), *args)
-    out = jax.block_until_ready(compiled(*args))  # warm-up, excluded
+    if repeats > 0:
+        out = jax.block_until_ready(compiled(*args))  # warm-up, excluded
     times = []
     for _ in range(max(repeats, 1)):
         t0 = time.perf_counter()

@@ -23,12 +23,19 @@ def use_hlo_cholesky_on_cpu() -> bool:
     if os.environ.get("ENVS_MJX_LAPACK_CHOLESKY", "") not in ("", "0"):
         return False
     try:
-        from jax._src.interpreters import mlir
-        from jax._src.lax import linalg
-
-        mlir.register_lowering(linalg.cholesky_p, linalg._cholesky_lowering, platform="cpu")
+        cholesky_lowering_on_cpu(hlo=True)
     except (ImportError, AttributeError) as e:  # JAX moved its internals
         warnings.warn(f"envs_mjx: could not route the CPU's Cholesky around LAPACK ({e}); "
                       "batched stacking steps may hang on a 2-core CPU", stacklevel=2)
         return False
     return True
+
+
+def cholesky_lowering_on_cpu(hlo: bool) -> None:
+    """Lowers the CPU's ``cholesky`` through the HLO op (``hlo``) or LAPACK (JAX's own):
+    for tests that compare the two, or hold physics bounds to the LAPACK reference."""
+    from jax._src.interpreters import mlir
+    from jax._src.lax import linalg
+
+    rule = linalg._cholesky_lowering if hlo else linalg._cholesky_cpu_lowering
+    mlir.register_lowering(linalg.cholesky_p, rule, platform="cpu")

@@ -30,6 +30,7 @@ from envs_mjx.antmaze import (
     xy_to_cell,
 )
 from envs_mjx.base import Snapshot
+from tests.goal_contract import assert_success_is_reward
 
 B = 8  # every jitted physics call in this file runs at this batch size
 OBS_SIZE = 15 + 14 + 2
@@ -515,12 +516,4 @@ def test_long_random_episodes_stay_finite_and_in_the_maze(env, fns):
 
 
 def test_success_and_time_limit_are_the_reward_and_episode_length(env, rollout):
-    """Task reduction judges by ``env.success`` and stops at ``env.task_time_limit``;
-    here they are the goal reward and ``episode_length``, so reduction is as before."""
-    for s in rollout[1:]:
-        achieved = s.info["achieved_goal"]
-        for goal in (s.info["goal"], achieved, achieved + 0.04, achieved + 1.0):
-            np.testing.assert_array_equal(jax.vmap(env.success)(s, goal),
-                                          env.reward(achieved, goal))
-        np.testing.assert_array_equal(jax.vmap(env.success)(s, s.info["goal"]), s.info["success"])
-        assert int(env.task_time_limit(s)) == env.episode_length
+    assert_success_is_reward(env, rollout)

@@ -49,3 +49,36 @@ def test_six_cube_stacking_step_at_batch_16_finishes_on_the_cpu():
         pytest.fail("a 6-cube stacking step at batch 16 did not finish in 900 s (the "
                     "2-core CPU Cholesky hang?)")
     assert "finite True" in out.stdout, out.stderr[-2000:]
+
+
+def test_hlo_and_lapack_cholesky_agree_to_float32_rounding():
+    """The CPU-safe lowering changes no result beyond float32 rounding: the factors and
+    solves of a batch of SPD systems (condition up to ~1e5, like a contact Hessian)."""
+    import jax
+    import jax.numpy as jnp
+    import jax.scipy.linalg as jsl
+    import numpy as np
+
+    from envs_mjx import cpu_linalg
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(16, 24, 24)).astype(np.float32)
+    m = a @ a.transpose(0, 2, 1) + 1e-2 * np.eye(24, dtype=np.float32)
+    b = rng.normal(size=(16, 24)).astype(np.float32)
+
+    def solve(m, b):  # what MJX does with the mass matrix and Newton's Hessian
+        return jnp.linalg.cholesky(m), jsl.cho_solve(jsl.cho_factor(m), b)
+
+    out = {}
+    try:
+        for hlo in (False, True):
+            cpu_linalg.cholesky_lowering_on_cpu(hlo)
+            out[hlo] = jax.device_get(jax.jit(jax.vmap(solve))(m, b))  # traced afresh
+    finally:
+        cpu_linalg.use_hlo_cholesky_on_cpu()
+    (l_ref, x_ref), (l_hlo, x_hlo) = out[False], out[True]
+    assert np.abs(np.triu(l_hlo, 1)).max() == 0.0
+    np.testing.assert_allclose(l_hlo, l_ref, rtol=0, atol=1e-5 * np.abs(l_ref).max())
+    # the solve amplifies rounding by the condition number
+    np.testing.assert_allclose(x_hlo, x_ref, rtol=0, atol=1e-3 * np.abs(x_ref).max())
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", m, x_hlo), b, atol=1e-2)

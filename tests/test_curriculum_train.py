@@ -13,6 +13,7 @@ import envs_mjx
 from pair_jax import cli, config, curriculum, train
 from pair_jax.checkpoint import config_differences
 from tests.level_env import LevelLine
+from tests.test_phase import assert_same_run_state
 
 envs_mjx.registry.setdefault("level_line", LevelLine)
 
@@ -100,10 +101,8 @@ def test_pair_resume_with_curriculum_equals_uninterrupted_run(tmp_path):
     log = io.StringIO()
     resumed = train.train(cfg(tmp_path / "b", 9 * 64), out=log)["state"]
     assert "resuming" in log.getvalue()
-    leaves_full = jax.tree_util.tree_leaves_with_path(full)
-    leaves_resumed = jax.tree_util.tree_leaves(resumed)
-    for (path, a), b in zip(leaves_full, leaves_resumed, strict=True):
-        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+    # the stores a checkpoint leaves out are compared on their valid slots
+    assert_same_run_state(full, resumed, train.Trainer(cfg(tmp_path / "a", 9 * 64)))
     assert int(resumed.curriculum.recent.count) > 0
     header = (tmp_path / "b" / "lv" / "metrics.csv").read_text().splitlines()[0].split(",")
     assert {"curriculum/level", "curriculum/success_level_3", "online/iterations"} <= set(header)

@@ -34,8 +34,17 @@ def _args(**kw):
     return ns
 
 
-@pytest.mark.parametrize("scale", ["cpu", "gpu"])
-@pytest.mark.parametrize("name", sorted(runner.EXPERIMENTS))
+def _cases():
+    """(name, scale) of every experiment; the GPU scale of the MJX-heavy envs is slow (its
+    memory estimate traces the env step of each run; tests/test_gpu_paths.py validates
+    each preset at its GPU scale in the fast suite)."""
+    for name, exp in sorted(runner.EXPERIMENTS.items()):
+        yield pytest.param(name, "cpu", id=f"{name}-cpu")
+        marks = () if exp.env == "push" else (pytest.mark.slow,)
+        yield pytest.param(name, "gpu", id=f"{name}-gpu", marks=marks)
+
+
+@pytest.mark.parametrize(("name", "scale"), list(_cases()))
 def test_every_run_is_a_valid_config(name, scale, tmp_path):
     exp = runner.EXPERIMENTS[name]
     args = _args(scale=scale, runs_dir=str(tmp_path))

@@ -7,6 +7,7 @@ import pytest
 
 import envs_mjx
 from envs_mjx.wrappers import AutoReset
+from tests.goal_contract import assert_success_is_reward
 
 B = 32  # batch of envs for every compiled function
 
@@ -198,12 +199,4 @@ def test_auto_reset_starts_fresh_tasks(env):
 
 
 def test_success_and_time_limit_are_the_reward_and_episode_length(env, random_states):
-    """Task reduction judges by ``env.success`` and stops at ``env.task_time_limit``;
-    here they are the goal reward and ``episode_length``, so reduction is as before."""
-    for s in random_states[1:]:
-        achieved = s.info["achieved_goal"]
-        for goal in (s.info["goal"], achieved, achieved + 0.04, achieved + 1.0):
-            np.testing.assert_array_equal(jax.vmap(env.success)(s, goal),
-                                          env.reward(achieved, goal))
-        np.testing.assert_array_equal(jax.vmap(env.success)(s, s.info["goal"]), s.info["success"])
-        assert int(env.task_time_limit(s)) == env.episode_length
+    assert_success_is_reward(env, random_states)

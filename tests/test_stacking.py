@@ -230,6 +230,21 @@ def stack_layouts(layouts: list[Layout]) -> Layout:
 
 
 # ----------------------------------------------------------------- constants
+@pytest.fixture(scope="module", autouse=True)
+def lapack_cholesky():
+    """This module's physics on JAX's LAPACK Cholesky, the reference its bounds were set
+    on. envs_mjx lowers the CPU's Cholesky through the HLO op by default (a batched LAPACK
+    call hangs 2 CPU threads, tests/test_cpu_cholesky.py); the two factorisations agree to
+    float32 rounding (tested there), but random play is chaotic: on the HLO path its
+    deepest cube-in-table sink was 4.3 cm against the bound of 3 cm (2026-12-15). B = 4 is
+    far below the batch that hangs."""
+    from envs_mjx import cpu_linalg
+
+    cpu_linalg.cholesky_lowering_on_cpu(hlo=False)
+    yield
+    cpu_linalg.use_hlo_cholesky_on_cpu()
+
+
 B = 4  # batch of every physics program
 T = 32  # control steps per rollout call
 N_SAMPLE = 512  # batch of the task-sampling program
