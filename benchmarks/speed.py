@@ -219,7 +219,6 @@ def e2e(cfg, repeats: int, donate: bool = False) -> dict:
 
 def seeds_point(cfg, repeats: int) -> dict:
     """Total env steps/s of one call of ``run.num_seeds`` seeds at once."""
-    import jax
     import jax.numpy as jnp
 
     from pair_jax.train import Trainer

@@ -301,6 +301,7 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
     """The experiment's JSON summary: per run, its last evaluation and its speed."""
     import jax
 
+    from benchmarks.throughput import _versions
     from pair_jax import __version__
 
     runs = {}
@@ -323,21 +324,8 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
     return {"experiment": name, "env": exp.env, "paper": exp.note,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
             "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-            "versions": {"pair_jax": __version__, "jax": jax.__version__,
-                         **_package_versions()},
+            "versions": {"pair_jax": __version__, **_versions()},
             "runs": runs}
-
-
-def _package_versions() -> dict:
-    from importlib import metadata
-
-    out = {}
-    for pkg in ("mujoco", "mujoco-mjx", "brax", "flax", "optax"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = None
-    return out
 
 
 def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
