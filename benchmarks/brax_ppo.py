@@ -97,9 +97,9 @@ def run_brax(env, num_envs, unroll, iterations, minibatches, epochs, hidden,
 
 def ours_config(env_name, num_envs, unroll, minibatches, epochs, hidden, scale="gpu"):
     """Our PPO at brax's settings (one iteration per call)."""
-    from pair_jax import config
+    from pair_jax import config, presets
 
-    return config.replace(config.preset(env_name, scale), **{
+    return config.replace(presets.preset(env_name, scale), **{
         "algo": "ppo", "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
         "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
         "run.iterations_per_call": 1, "run.progress": False,
@@ -112,9 +112,9 @@ def run_ours(cfg, iterations) -> tuple[dict, object]:
     brax then trains on)."""
     import jax
 
-    from pair_jax.train import Trainer
+    from pair_jax.run.build import make_trainer
 
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts = trainer.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     compiled = trainer.train_call.lower(ts).compile()

@@ -41,9 +41,9 @@ def phase_config(env: str, scale: str, algo: str = "pair", reduction: bool | Non
                  changes: dict | None = None):
     """The ``scale`` preset of ``env`` run as ``algo``; ``reduction`` forces task reduction
     on or off (None: the preset's); ``changes``: further dotted config fields."""
-    from pair_jax import config
+    from pair_jax import config, presets
 
-    cfg = config.replace(config.preset(env, scale), algo=algo, **{"run.progress": False})
+    cfg = config.replace(presets.preset(env, scale), algo=algo, **{"run.progress": False})
     extra = dict(changes or {})
     if reduction is not None:
         extra["pair.reduction.enabled"] = reduction
@@ -58,15 +58,16 @@ def _chunks(failures, chunk: int):
 
 def search_all(trainer, ps, rng):
     """The CEM sub-goal of every failure slot ``[F, G]`` and its score ``[F]`` (zeros where
-    no reducible task), chunked and keyed as ``phase.reduce_failures``."""
+    no reducible task), chunked and keyed as ``blocks.augment.reduce_failures``."""
     import jax
     import jax.numpy as jnp
 
-    from pair_jax import phase, reduction
+    from pair_jax.blocks import augment
+    from pair_jax.blocks import reduction
 
     cfg, env = trainer.cfg.pair.reduction, trainer.env
     failures = ps.failures
-    tasks = phase.reducible(failures, cfg.min_level)
+    tasks = augment.reducible(failures, cfg.min_level)
     value_fn = trainer.value_fn(ps.params)
     n, chunked = _chunks(failures, cfg.chunk)
 
@@ -92,17 +93,18 @@ def search_all(trainer, ps, rng):
 
 def execute_all(trainer, ps, subgoals, rng):
     """The two-segment execution of every reducible failure toward ``subgoals [F, G]``:
-    ``ReductionResult [F]``, chunked and keyed as ``phase.reduce_failures`` (so with
+    ``ReductionResult [F]``, chunked and keyed as ``blocks.augment.reduce_failures`` (so with
     ``search_all``'s sub-goals and the same ``rng`` it gives the same results)."""
     import jax
     import jax.numpy as jnp
 
-    from pair_jax import phase, reduction
+    from pair_jax.blocks import augment
+    from pair_jax.blocks import reduction
 
     cfg, env = trainer.cfg.pair.reduction, trainer.env
     failures = ps.failures
     horizon = cfg.horizon or env.episode_length
-    tasks = phase.reducible(failures, cfg.min_level)
+    tasks = augment.reducible(failures, cfg.min_level)
     act_fn = trainer.act_fn(ps.params)
     n, chunked = _chunks(failures, cfg.chunk)
 
@@ -143,11 +145,12 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
     import jax
     import jax.numpy as jnp
 
-    from pair_jax import config, relabel
-    from pair_jax.episodes import store_add, store_clear
-    from pair_jax.train import Trainer
+    from pair_jax import config
+    from pair_jax.blocks import relabel
+    from pair_jax.blocks.episodes import store_add, store_clear
+    from pair_jax.run.build import make_trainer
 
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     algo = trainer.algo
     ps0 = trainer.init(jax.random.PRNGKey(0))
     ps0 = ps0.replace(demos=store_clear(ps0.demos), failures=store_clear(ps0.failures))
@@ -193,13 +196,13 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
         timed_epochs = bc_epochs or full_epochs
         bc_trainer = trainer
         if timed_epochs != full_epochs:
-            bc_trainer = Trainer(config.replace(cfg, **{"pair.bc.epochs": timed_epochs}))
+            bc_trainer = make_trainer(config.replace(cfg, **{"pair.bc.epochs": timed_epochs}))
         c, s, bc_metrics = _timed(lambda p, d, k: bc_trainer.offline_step(p, d, k)[1],
                                   (ps, demos, key), repeats)
         parts["bc"] = {"seconds": s * full_epochs / max(timed_epochs, 1), "compile_s": c,
                        "epochs": full_epochs, "epochs_timed": timed_epochs,
                        "steps": int(bc_metrics["bc/steps"]) * full_epochs // max(timed_epochs, 1)}
-    from pair_jax.episodes import store_valid_steps
+    from pair_jax.blocks.episodes import store_valid_steps
 
     transitions = int(jnp.sum(store_valid_steps(demos)))
     total = sum(p["seconds"] for p in parts.values())

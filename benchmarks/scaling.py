@@ -6,10 +6,10 @@ Usage (on a machine with several GPUs):
   python benchmarks/scaling.py --env stacking --devices 1 2 4 8   # once a stacking preset exists
 
 Each device count runs in its own process (``--worker``) with the run's data axis on
-the first D devices (``parallel.num_devices``, ``pair_jax.parallel``); the env batch is
+the first D devices (``parallel.num_devices``, ``pair_jax.run.parallel``); the env batch is
 ``--envs-per-device x D`` (weak scaling: the per-device work stays fixed, the number of
 PPO minibatches too, so each minibatch grows with D). A point times the compiled
-training call of ``pair_jax.train.Trainer`` (PPO iterations, or whole PAIR phases for
+training call of ``pair_jax.make_trainer`` (PPO iterations, or whole PAIR phases for
 ``--algo pair``) after one warm-up call, and reports env steps/s, steps/s per device,
 compile time, peak memory of device 0, and the scaling efficiency
 ``steps/s(D) / (D x steps/s(1))``. Prints a table and writes JSON under
@@ -34,9 +34,9 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 def point_config(env: str, algo: str, scale: str, devices: int, envs_per_device: int,
                  unroll: int | None, iterations: int | None, minibatches: int | None):
     """The measured config: the preset of ``env`` with the batch of ``devices`` devices."""
-    from pair_jax import config
+    from pair_jax import config, presets
 
-    cfg = config.replace(config.preset(env, scale), algo=algo)
+    cfg = config.replace(presets.preset(env, scale), algo=algo)
     num_envs = envs_per_device * devices
     changes = {"ppo.num_envs": num_envs, "parallel.num_devices": devices,
                "run.progress": False, "run.eval_every": 0}
@@ -52,7 +52,7 @@ def point_config(env: str, algo: str, scale: str, devices: int, envs_per_device:
         # reduction chunks that grow with the batch as the env batch does
         p = cfg.pair
         batch = num_envs * cfg.ppo.unroll_length
-        base = config.preset(env, scale)
+        base = presets.preset(env, scale)
         iters = max(1, base.pair.online_steps // (base.ppo.num_envs * base.ppo.unroll_length))
         scale_up = max(1, num_envs // base.ppo.num_envs)
         chunk = p.reduction.chunk * scale_up if p.reduction.chunk else 0
@@ -71,11 +71,11 @@ def bench_point(env: str, algo: str, scale: str, devices: int, envs_per_device: 
     import jax
     import numpy as np
 
-    from pair_jax.train import Trainer
+    from pair_jax.run.build import make_trainer
 
     cfg = point_config(env, algo, scale, devices, envs_per_device, unroll, iterations,
                        minibatches)
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts = trainer.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     compiled = trainer.train_call.lower(ts).compile()

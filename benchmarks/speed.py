@@ -6,7 +6,7 @@ The modes of ``benchmarks/throughput.py`` (``--breakdown``, ``--levers``, ``--se
 ``XLA_FLAGS`` are its own.
 
 - **breakdown**: rollout (policy + physics), physics alone (random actions), GAE (both
-  value heads' targets, ``train.ppo_batch``), the update loop (``ppo.update``: epochs x
+  value heads' targets, ``blocks.ppo.ppo_batch``), the update loop (``ppo.update``: epochs x
   minibatches of Adam steps) and the whole iteration (``Trainer.iteration``), each its
   own jitted program on the same state; compile timed apart (AOT ``lower().compile()``),
   then the median of ``repeats`` steady calls (``block_until_ready``).
@@ -113,11 +113,12 @@ def breakdown(cfg, repeats: int, physics: bool = True, profile_dir: str | None =
     """Seconds per PPO iteration of each part, each its own program on one state."""
     import jax
 
-    from pair_jax import ppo
-    from pair_jax.rollout import rollout
-    from pair_jax.train import Trainer, ppo_batch
+    from pair_jax.blocks import ppo
+    from pair_jax.blocks.rollout import rollout
+    from pair_jax.run.build import make_trainer
+    from pair_jax.blocks.ppo import ppo_batch
 
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     p, nets, env = cfg.ppo, trainer.nets, trainer.auto_env
     ts = trainer.init(jax.random.PRNGKey(0))
     parts: dict[str, dict] = {}
@@ -204,13 +205,13 @@ def e2e(cfg, repeats: int, donate: bool = False) -> dict:
     ``donate``: the state's buffers are donated to the call."""
     import jax
 
-    from pair_jax import parallel
-    from pair_jax.train import Trainer
+    from pair_jax.blocks import sharding
+    from pair_jax.run.build import make_trainer
 
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts = trainer.init(jax.random.PRNGKey(0))
     jitted = jax.jit(trainer.train_call.__wrapped__, donate_argnums=(0,) if donate else ())
-    with parallel.using(trainer.mesh):
+    with sharding.using(trainer.mesh):
         compiled, compile_s = _compile(jitted, ts)
     seconds, _ = _median_steady(compiled, ts, repeats)
     steps = trainer.steps_per_iteration * cfg.run.iterations_per_call
@@ -221,9 +222,9 @@ def seeds_point(cfg, repeats: int) -> dict:
     """Total env steps/s of one call of ``run.num_seeds`` seeds at once."""
     import jax.numpy as jnp
 
-    from pair_jax.train import Trainer
+    from pair_jax.run.build import make_trainer
 
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts = trainer.init_run()
     k = cfg.run.num_seeds
     if k == 1:

@@ -13,7 +13,7 @@ Each (env, num_envs) point runs in its own process so that its peak GPU memory
 (``device.memory_stats()['peak_bytes_in_use']``) is its own. Physics-only steps
 the auto-resetting env with uniformly random actions inside one ``lax.scan``;
 end-to-end runs the full PPO iteration (rollout, GAE, epochs x minibatches) of
-``pair_jax.train.Trainer`` (always ``--algo ppo``, with the preset's network: the
+``pair_jax.make_trainer`` (always ``--algo ppo``, with the preset's network: the
 token transformer and the curriculum update for stacking). ``--env-option KEY=VALUE``
 (repeatable) overrides the env's config as ``TrainConfig.env_options`` does; a
 curriculum's number of levels follows the env's. Prints a table and writes JSON under
@@ -133,9 +133,10 @@ def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, min
     import jax
 
     import envs_mjx
-    from pair_jax import config
+    from pair_jax import config, presets
+    from pair_jax.env_options import env_overrides
 
-    cfg = config.preset(env_name, scale)
+    cfg = presets.preset(env_name, scale)
     changes = {
         "algo": "ppo", "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
         "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
@@ -146,7 +147,7 @@ def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, min
         changes.update({"network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden)})
     cfg = config.replace(cfg, **changes)
     if cfg.curriculum.enabled:  # one level per entry of the env's task_params
-        env = envs_mjx.make(env_name, **config.env_overrides(cfg))
+        env = envs_mjx.make(env_name, **env_overrides(cfg))
         levels = jax.eval_shape(env.default_task_params).shape[0]
         cfg = config.replace(cfg, **{"curriculum.n_levels": levels})
     return cfg.validate()
@@ -159,11 +160,11 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
     import jax
     import jax.numpy as jnp
 
-    from pair_jax.train import Trainer
+    from pair_jax.run.build import make_trainer
 
     cfg = bench_config(env_name, num_envs, unroll, iterations, minibatches, epochs, scale,
                        hidden, env_options)
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     env = trainer.auto_env
     act = env.action_size
 

@@ -21,7 +21,7 @@ would pass ``--time-budget`` seconds (judged from the last stage of the same run
 a run's first stage, from the time already spent); the next command continues where
 this one stopped (same machine: the run directories are the state). On a fresh machine,
 ``--resume-from DIR`` continues every run from ``DIR/<run>.pair``: after every stage the
-runner leaves each run's portable file (pair_jax.portable: parameters, optimisers,
+runner leaves each run's portable file (pair_jax.run.portable: parameters, optimisers,
 counters, RNG, config and its metrics CSV so far; no env states or stores) in
 ``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each on a fresh
 machine, each given the previous command's ``ckpt/`` folder.
@@ -333,7 +333,10 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
     """Trains one run in stages until it is done or the deadline; returns ``('done' or
     'stopped', seconds of its first stage)``. ``first_stage_s``: what the first stage
     (compilation included) is expected to take, e.g. the last run's."""
-    from pair_jax import config, portable, train
+    from pair_jax import config
+    from pair_jax.run.build import make_trainer
+    from pair_jax.run import loop
+    from pair_jax.run import portable
 
     cfg = run_config(name, exp, run, args, extra)
     cfg.validate()
@@ -359,10 +362,10 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
             return "stopped", first or first_stage_s
         target = min(total, max((r["env_steps"] for r in rows), default=0) + stage)
         if trainer is None:
-            trainer = train.Trainer(cfg)
+            trainer = make_trainer(cfg)
         t0 = time.time()
         # train() returns once every seed has spent `target` samples
-        result = train.train(config.replace(cfg, **{"run.total_env_steps": target}),
+        result = loop.train(config.replace(cfg, **{"run.total_env_steps": target}),
                              trainer=trainer)
         ts = result["state"]
         last_stage = time.time() - t0
@@ -383,7 +386,7 @@ def export_stage(cfg, run: Run, ts, calls: int, run_dir: str, out: str) -> str:
     import jax
     import numpy as np
 
-    from pair_jax import portable
+    from pair_jax.run import portable
 
     steps = [int(x) for x in np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))]
     path = os.path.join(out, CKPT, run.label + portable.SUFFIX)
@@ -444,7 +447,9 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_compilation_cache_dir",
                       os.environ.get("PAIR_JAX_CACHE", os.path.join(ROOT, ".jax_cache")))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-    from pair_jax import config, train
+    from pair_jax import config
+    from pair_jax.run import loop
+    from pair_jax.run import checkpoint
 
     deadline = time.time() + args.time_budget
     status, first_stage_s = {}, 0.0
@@ -457,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
             except config.ConfigError as e:
                 print(f"error: {run.label}: invalid config: {e}", file=sys.stderr)
                 return 2
-            except (train.CheckpointError, train.NonFiniteError) as e:
+            except (checkpoint.CheckpointError, loop.NonFiniteError) as e:
                 print(f"error: {run.label}: {e}", file=sys.stderr)
                 return 1
             print(f"[{args.experiment}] {run.label}: {status[run.label]}", flush=True)

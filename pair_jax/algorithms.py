@@ -7,7 +7,8 @@ config's own (``pair.relabel.enabled``, ``pair.reduction.enabled``,
 ``pair.keep_dataset``), so a preset can turn a block off for every algorithm (the
 Push preset turns task reduction off, as the paper's Push PAIR does) and the
 ablations turn it off whatever the preset says. ``ppo`` runs the plain PPO trainer
-(``pair_jax.train.Trainer``); every other algorithm runs ``pair_jax.phase``.
+(``pair_jax.trainers.ppo``); every other algorithm runs the phase trainer
+(``pair_jax.trainers.phase``).
 
 ========================  ==  ====  =======  ======  =======  =====  ======  ====
 algorithm                 RL  rint  relabel  reduce  offline  w-BC   joint   keep
@@ -26,19 +27,21 @@ phasic_dt                 x   x     x                DT
 ========================  ==  ====  =======  ======  =======  =====  ======  ====
 
 (RL: PPO updates in the online phase (A: AWAC updates from a replay buffer
-instead, ``pair_jax.awac``); rint: value-difference intrinsic reward; offline: an
+instead, ``pair_jax.trainers.awac``); rint: value-difference intrinsic reward; offline: an
 offline phase after each online phase, by default advantage-weighted BC (A:
 offline AWAC updates on the dataset; DT: return-conditioned supervised learning
-of a decision transformer, ``pair_jax.dt``, whose policy also acts and is trained
+of a decision transformer, ``pair_jax.trainers.dt``, whose policy also acts and is trained
 by PPO online); w-BC: advantage weights in it, else plain BC; joint: SIL's SL
 loss on the dataset added to PPO's with ``pair.sl_coef``, augmenting after every
 PPO iteration; keep: the dataset is a ring buffer kept across phases instead of
 being rebuilt each phase.)
 
-The offline phase is a pluggable step: ``Algorithm.offline`` names a function of
-``pair_jax.phase.OFFLINE_STEPS`` with one signature, ``step(trainer, state,
-dataset, rng) -> (state, metrics)``; ``Algorithm.online`` names the online learner
-(``ppo`` or ``awac``). ``pair.warm_start`` (any phasic algorithm) first fills the
+The parts are named here and resolved in one table, ``pair_jax.trainers.parts``:
+``Algorithm.trainer`` the trainer (``ppo`` or ``phase``), ``Algorithm.networks`` the
+networks with their collection (``default`` or ``dt``), ``Algorithm.online`` the
+online learner (``ppo`` or ``awac``) and ``Algorithm.offline`` the offline step, one
+signature ``step(trainer, state, dataset, rng) -> (state, metrics)`` (``awbc``,
+``awac``, ``dt``). ``pair.warm_start`` (any phasic algorithm) first fills the
 dataset with a random policy's successes and relabeled failures and runs one
 offline phase on it (paper Sec. 6.1, B.2.1).
 
@@ -74,11 +77,16 @@ class Algorithm:
     """SIL's SL loss joined to PPO's with pair.sl_coef; augment after every PPO iteration"""
     keep_dataset: bool = False
     """the dataset is kept across phases (else rebuilt from the latest phase's data)"""
+    trainer: str = "phase"
+    """the trainer: 'phase' (pair_jax.trainers.phase) or 'ppo' (pair_jax.trainers.ppo)"""
+    networks: str = "default"
+    """the networks: 'default' (network.kind's actor and critic) or 'dt' (a decision
+    transformer acting on episode contexts)"""
     online: str = "ppo"
-    """the online learner: 'ppo' (pair_jax.phase) or 'awac' (pair_jax.awac, replay buffer)"""
+    """the online learner: 'ppo' (PPOOnline) or 'awac' (AWACOnline, replay buffer)"""
     offline: str = "awbc"
-    """the offline step (pair_jax.phase.OFFLINE_STEPS): 'awbc' (weighted BC, pair_jax.bc),
-    'awac' (offline AWAC updates), 'dt' (decision-transformer supervised learning)"""
+    """the offline step: 'awbc' (weighted BC, pair_jax.blocks.bc), 'awac' (offline AWAC
+    updates), 'dt' (decision-transformer supervised learning)"""
 
     @property
     def phasic(self) -> bool:
@@ -97,7 +105,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         dataclasses.replace(_PAIR, name="pair_no_rint", intrinsic=False),
         dataclasses.replace(_PAIR, name="pair_no_reduction", reduction=False),
         dataclasses.replace(_PAIR, name="pair_no_relabel", relabel=False),
-        Algorithm("ppo"),
+        Algorithm("ppo", trainer="ppo"),
         _SIL,
         dataclasses.replace(_SIL, name="sir", reduction=True),
         _GCSL,
@@ -106,7 +114,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         Algorithm("phasic_awac", online_rl=False, intrinsic=False, relabel=True,
                   offline_bc=True, weighted_bc=False, online="awac", offline="awac"),
         Algorithm("phasic_dt", relabel=True, offline_bc=True, weighted_bc=False,
-                  offline="dt"),
+                  networks="dt", offline="dt"),
     ]
 }
 """Every algorithm by name (the choices of ``TrainConfig.algo``)."""
@@ -129,17 +137,12 @@ def intrinsic_alpha(cfg: Any) -> float:
     return cfg.ppo.intrinsic_alpha if ALGORITHMS[cfg.algo].intrinsic else 0.0
 
 
-def _batch_size(cfg: Any) -> int:
+def round_size(cfg: Any) -> int:
     """Transitions per online round: PPO's batch (``config.batch_size``, which imports
     this module), or AWAC's ``num_envs x pair.awac.unroll_length``."""
     unroll = cfg.pair.awac.unroll_length if ALGORITHMS[cfg.algo].online == "awac" \
         else cfg.ppo.unroll_length
     return cfg.ppo.num_envs * unroll
-
-
-def collection_size(cfg: Any) -> int:
-    """Transitions per online round (PPO's batch, or AWAC's collection)."""
-    return _batch_size(cfg)
 
 
 def online_steps(cfg: Any) -> int:
@@ -151,7 +154,7 @@ def online_steps(cfg: Any) -> int:
 def online_iterations(cfg: Any) -> int:
     """PPO iterations (or collection rounds) per phase: N_online / batch, or 1 for the
     non-phasic algorithms (sil, sir augment after every iteration)."""
-    return online_steps(cfg) // _batch_size(cfg) if resolve(cfg).phasic else 1
+    return online_steps(cfg) // round_size(cfg) if resolve(cfg).phasic else 1
 
 
 WARM_START_TRANSITIONS = {"awac": 15_000, "dt": 55_000}
@@ -175,24 +178,24 @@ def phases_per_call(cfg: Any) -> int:
 def validate(cfg: Any, error: type[Exception]) -> None:
     """Raises ``error`` naming the field when ``cfg.algo`` cannot run under ``cfg``."""
     a, p = resolve(cfg), cfg.pair
-    if a.phasic and a.online == "awac" and p.awac.online_steps % _batch_size(cfg):
+    if a.phasic and a.online == "awac" and p.awac.online_steps % round_size(cfg):
         raise error(
             f"pair.awac.online_steps: N_online = {p.awac.online_steps} is not a multiple of "
             f"the collection num_envs x pair.awac.unroll_length = {cfg.ppo.num_envs} x "
-            f"{p.awac.unroll_length} = {_batch_size(cfg)}"
+            f"{p.awac.unroll_length} = {round_size(cfg)}"
         )
-    if a.phasic and a.online != "awac" and p.online_steps % _batch_size(cfg):
+    if a.phasic and a.online != "awac" and p.online_steps % round_size(cfg):
         raise error(
             f"pair.online_steps: N_online = {p.online_steps} is not a multiple of the PPO "
             f"batch num_envs x unroll_length = {cfg.ppo.num_envs} x {cfg.ppo.unroll_length} "
-            f"= {_batch_size(cfg)}"
+            f"= {round_size(cfg)}"
         )
     if p.warm_start.enabled and not a.phasic:
         raise error(f"pair.warm_start.enabled: algo {cfg.algo!r} has no offline phase to "
                     "warm-start")
-    if a.online == "awac" and _batch_size(cfg) > p.awac.replay_capacity:
+    if a.online == "awac" and round_size(cfg) > p.awac.replay_capacity:
         raise error(f"pair.awac.replay_capacity: {p.awac.replay_capacity} is smaller than one "
-                    f"collection round ({_batch_size(cfg)} transitions)")
+                    f"collection round ({round_size(cfg)} transitions)")
     if cfg.algo == "sir" and not a.reduction:
         raise error(
             "pair.reduction.enabled: algo 'sir' imitates reduction data, but task reduction "

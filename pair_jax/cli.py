@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import os
 import sys
 
@@ -92,16 +91,16 @@ def _shape(cfg) -> str:
 def scale_line(cfg, scale: str, gpu_found: bool) -> str:
     """The first line of ``train``: which preset scale runs (and why), and for a CPU
     smoke preset what the paper-scale one needs. ``cfg`` is the run's config."""
-    from pair_jax import config
+    from pair_jax import presets
 
     where = "a GPU found" if gpu_found else "no GPU found"
     head = f"[{cfg.env}] {cfg.algo} | {where}"
     if scale == "gpu":
         return f"{head}: the paper-scale GPU preset ({_shape(cfg)})"
-    if cfg.env not in config.CPU_SMOKE_PRESETS:
+    if cfg.env not in presets.CPU_SMOKE_PRESETS:
         return (f"{head}: the CPU preset ({_shape(cfg)}); --scale gpu is the paper's "
                 "batch (needs a GPU)")
-    gpu = config.preset(cfg.env, "gpu")
+    gpu = presets.preset(cfg.env, "gpu")
     return (f"{head}: a small CPU smoke preset ({_shape(cfg)}): it checks the pipeline end to "
             f"end, it does not solve {cfg.env}. The paper-scale preset (--scale gpu: "
             f"{_shape(gpu)}) needs a CUDA GPU (.venv/bin/pip install -e '.[cuda]')")
@@ -146,21 +145,21 @@ def _pre_args(argv: list[str]):
 
 def parse_train_args(argv: list[str]):
     """``(TrainConfig, rest)`` from ``--env`` / ``--scale`` and the generated flags."""
-    from pair_jax import config
+    from pair_jax import config, presets
+    from pair_jax.run import parallel
 
     known, rest = _pre_args(argv)
     # JAX's multi-process runtime starts before anything touches a backend (--scale auto)
-    from pair_jax import parallel
 
     if any(a.startswith("--parallel.") for a in rest) and "--help" not in rest:
         provisional = _tyro_cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
         parallel.initialize(provisional.parallel)
     parallel.initialize()  # from $JAX_COORDINATOR_ADDRESS, if set
     scale = _default_scale() if known.scale == "auto" else known.scale
-    default = config.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
+    default = presets.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (
         f"Train on {known.env!r} from its paper preset at scale {scale!r} "
-        f"(choose with --env {{{','.join(sorted(config._PRESETS))}}} and --scale {{{','.join(_SCALES)}}})."
+        f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale {{{','.join(_SCALES)}}})."
     )
     cfg = _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
                     description=description)
@@ -170,7 +169,7 @@ def parse_train_args(argv: list[str]):
 def cmd_train(argv: list[str]) -> int:
     import time
 
-    from pair_jax import parallel, train
+    from pair_jax.run import loop, parallel
 
     t0 = time.time()
     cfg = parse_train_args(argv)
@@ -181,14 +180,16 @@ def cmd_train(argv: list[str]) -> int:
         requested = _pre_args(argv)[0].scale
         print(scale_line(cfg, ("gpu" if gpu else "cpu") if requested == "auto" else requested,
                          gpu), flush=True)
-    result = train.train(cfg)  # CheckpointError, NonFiniteError, a held lock: exit 1 (main)
+    result = loop.train(cfg)  # CheckpointError, NonFiniteError, a held lock: exit 1 (main)
     if main:
         print("\n".join(finish_lines(cfg, result, time.time() - t0)), flush=True)
     return 0
 
 
 def cmd_evaluate(argv: list[str]) -> int:
-    from pair_jax import config, portable, train
+    from pair_jax import config
+    from pair_jax.run import portable
+    from pair_jax.run.build import make_trainer
 
     p = Parser(prog="pair-jax evaluate",
                description="Success of a run's latest checkpoint on fresh tasks.")
@@ -207,7 +208,7 @@ def cmd_evaluate(argv: list[str]) -> int:
         _evaluate_params(args, trainer, params, meta)
         return 0
     cfg = config.replace(_run_dir_config(args.run_dir), **{"run.eval_episodes": args.episodes})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts, meta = _restore_latest(args.run_dir, trainer, cfg)
     _evaluate_params(args, trainer, ts.params, meta)
     return 0
@@ -216,6 +217,7 @@ def cmd_evaluate(argv: list[str]) -> int:
 def _run_dir_config(run_dir: str):
     """The config of a run directory, its ``runs_dir`` set to where the directory is."""
     from pair_jax import config
+    from pair_jax.run.checkpoint import read_run_config
 
     cfg_path = os.path.join(run_dir, "config.json")
     if not os.path.exists(cfg_path):
@@ -226,13 +228,14 @@ def _run_dir_config(run_dir: str):
 
 def _restore_latest(run_dir: str, trainer, cfg):
     """``(state, meta)`` of a run directory's latest checkpoint (CheckpointError if none)."""
-    from pair_jax import portable, train
+    from pair_jax.run import portable
+    from pair_jax.run.checkpoint import CheckpointError, Checkpointer
 
-    ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
     try:
         step = ckpt.latest_step()
         if step is None:
-            raise train.CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
+            raise CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
         return portable.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()  # before the interpreter exits (orbax's threads)
@@ -242,11 +245,11 @@ def _evaluate_params(args, trainer, all_params, meta) -> None:
     """Prints the success of every seed's ``all_params`` on sampled and named tasks."""
     import jax
 
-    from pair_jax import train
+    from pair_jax.run.loop import seed_numbers
 
     cfg = trainer.cfg
     tasks = [args.task] if args.task else [None, *sorted(trainer.env.tasks)]
-    seeds = train.seed_numbers(cfg)
+    seeds = seed_numbers(cfg)
     for k, seed in enumerate(seeds):
         params = trainer.seed_state(all_params, k)
         of_seed = f" (seed {seed})" if len(seeds) > 1 else ""
@@ -261,7 +264,8 @@ def cmd_export(argv: list[str]) -> int:
     import jax
     import numpy as np
 
-    from pair_jax import portable, train
+    from pair_jax.run import portable
+    from pair_jax.run.build import make_trainer
 
     p = Parser(
         prog="pair-jax export",
@@ -274,7 +278,7 @@ def cmd_export(argv: list[str]) -> int:
                    help="the file to write (default: <run_dir>/<name>.pair)")
     args = p.parse_args(argv)
     cfg = _run_dir_config(args.run_dir)
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts, meta = _restore_latest(args.run_dir, trainer, cfg)
     out = args.output or portable.run_file(cfg)
     counters = {k: meta[k] for k in ("calls", "env_steps", "seed_env_steps") if k in meta}
@@ -283,21 +287,6 @@ def cmd_export(argv: list[str]) -> int:
     size = portable.export(out, ts, cfg, counters, args.run_dir)
     print(f"wrote {out} ({size / 1e6:.2f} MB) at {meta['env_steps']:,} env steps")
     return 0
-
-
-def read_run_config(path: str):
-    """The ``TrainConfig`` of a run's ``config.json``; a ``CheckpointError`` naming the file
-    if it is not one."""
-    from pair_jax import config
-    from pair_jax.checkpoint import CheckpointError
-
-    try:
-        with open(path) as f:
-            return config.TrainConfig.from_dict(json.load(f))
-    except (ValueError, TypeError, KeyError) as e:
-        raise CheckpointError(f"{path} is not a readable run config ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else ''}); restore it "
-                              "from a copy, or start a new run") from None
 
 
 def cmd_render(argv: list[str]) -> int:

@@ -1,9 +1,11 @@
-"""Every knob of a run, as frozen dataclasses with one-line docs, plus paper presets.
+"""Every knob of a run, as frozen dataclasses with one-line docs, and their static checks.
+
+Over 500 lines on purpose: every field of the CLI with its ``--help`` text in one file.
 
 ``TrainConfig`` holds the env, the algorithm (``pair_jax.algorithms``), PPO, networks,
 run settings and ``pair``: the PAIR building blocks (N_online, the episode stores,
 relabeling, task reduction with its CEM, the offline BC phase and the SL loss that
-SIL / SIR join to PPO's). The presets carry the paper's Table 2 for every algorithm.
+SIL / SIR join to PPO's). The paper's presets are ``pair_jax.presets``.
 
 Shapes and loop lengths are static fields; nothing derived is written back into a
 config (see the ``*_per_*`` helper functions). ``TrainConfig.validate()`` rejects
@@ -14,21 +16,67 @@ each field's docstring is its ``--help`` text.
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import json
-import types
-import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import envs_mjx
 from pair_jax import algorithms
-from pair_jax.curriculum import CurriculumConfig
+from pair_jax.env_options import env_overrides
+from pair_jax.errors import ConfigError
 
 
-class ConfigError(ValueError):
-    """An impossible or inconsistent configuration; the message names the field."""
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """Curriculum over the number of cubes to stack (defaults: the paper's rule)."""
+
+    enabled: bool = False
+    """train with the curriculum: env resets draw their level from its probabilities
+    (the stacking preset turns it on)"""
+    n_levels: int = 6
+    """number of levels (the stacking env's n_cubes)"""
+    variant: Literal["paper", "code"] = "paper"
+    """advancement rule: the paper's (mean success) or the authors' code (mean and per-level)"""
+    current_prob: float = 0.7
+    """probability of the current level; the other levels share the rest uniformly"""
+    advance_threshold: float = 0.6
+    """mean success that advances the level (paper: reaches it; code: exceeds it)"""
+    offline_threshold: float = 0.5
+    """on advancing, raise switch_offline if success at the new level is below this"""
+    window: int = 1000
+    """episodes (all levels) in the mean-success window"""
+    level_window: int = 500
+    """episodes per level in the per-level windows"""
+    level_threshold_cap: float = 0.8
+    """code variant: cap of the per-level threshold min(cap, 1 - 1 / (n_levels + 1 - n))"""
+    min_episodes: int = 1000
+    """episodes the all-level window must hold before the level may advance"""
+    min_level_episodes: int = 1
+    """code variant: episodes at the current level needed before it may advance"""
+    clear_on_advance: bool = True
+    """empty the all-level window when the level advances (the code keeps its deque)"""
+    start_level: int = 1
+    """level to start from"""
+
+    def validate(self) -> None:
+        """Raises ``ValueError`` naming the first impossible field."""
+        if self.n_levels < 1:
+            raise ValueError("CurriculumConfig.n_levels must be >= 1")
+        if self.variant not in ("paper", "code"):
+            raise ValueError(
+                f"CurriculumConfig.variant must be 'paper' or 'code', got {self.variant!r}"
+            )
+        if not 0.0 < self.current_prob <= 1.0:
+            raise ValueError("CurriculumConfig.current_prob must be in (0, 1]")
+        if self.window < 1 or self.level_window < 1:
+            raise ValueError("CurriculumConfig.window and level_window must be >= 1")
+        if not 1 <= self.min_episodes <= self.window:
+            raise ValueError("CurriculumConfig.min_episodes must be in 1..window")
+        if not 1 <= self.min_level_episodes <= self.level_window:
+            raise ValueError("CurriculumConfig.min_level_episodes must be in 1..level_window")
+        if not 1 <= self.start_level <= self.n_levels:
+            raise ValueError("CurriculumConfig.start_level must be in 1..n_levels")
 
 
 @dataclass(frozen=True)
@@ -47,7 +95,7 @@ class NetworkConfig:
     """initial log standard deviation of a Gaussian policy (continuous envs)"""
     kind: Literal["mlp", "tokens"] = "mlp"
     """'mlp' on the flat observation, or 'tokens': the object-token transformer
-    (pair_jax.token_net) on the env's object_tokens (stacking)"""
+    (pair_jax.nets.token_net) on the env's object_tokens (stacking)"""
     token_width: int = 64
     """tokens: embedding and attention width"""
     token_blocks: int = 2
@@ -450,7 +498,7 @@ class RunConfig:
     """orbax max_to_keep"""
     export_every: int = 0
     """write the portable checkpoint runs/<name>/<name>.pair (one small file, see
-    pair_jax.portable) every this many calls and at the end; 0 = off"""
+    pair_jax.run.portable) every this many calls and at the end; 0 = off"""
     resume_from: str = ""
     """a portable checkpoint (.pair file) to continue from, on any machine: fresh env
     tasks, counters and metrics.csv continue; a checkpoint in the run directory wins"""
@@ -518,11 +566,12 @@ class TrainConfig:
             f"{self.run.seed}-{self.run.seed + self.run.num_seeds - 1}"
         return f"{self.env}-{self.algo}-s{seeds}"
 
-    def validate(self, check_memory: bool = True) -> "TrainConfig":
+    def validate(self) -> "TrainConfig":
         """Raises ConfigError naming the first impossible field; returns self.
 
-        ``check_memory``: also the memory estimate against the device's memory (or
-        ``run.memory_limit_gb``), ``pair_jax.memory.check``."""
+        Static: the config alone (no devices, no env built). What needs the runtime
+        (devices, the env's shapes, the memory estimate) is ``pair_jax.run.build``'s
+        pre-flight, which ``make_trainer`` runs."""
         if self.env not in envs_mjx.registry:
             raise ConfigError(
                 f"env: unknown env {self.env!r}; known envs: {sorted(envs_mjx.registry)}"
@@ -577,11 +626,6 @@ class TrainConfig:
             algorithms.validate(self, ConfigError)
         if self.parallel.num_devices < 0:
             raise ConfigError(f"parallel.num_devices: must be >= 0, got {self.parallel.num_devices}")
-        from pair_jax import memory, parallel  # noqa: PLC0415  (they import this module)
-
-        parallel.check(self)  # the data axis divides every batch
-        if check_memory:
-            memory.check(self)  # the estimate against the device's memory (GPU) or a set cap
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -650,95 +694,6 @@ def _one_of(cfg: Any, name: str, choices: tuple[str, ...], where: str) -> None:
         raise ConfigError(f"{where}.{name}: must be one of {choices}, got {v!r}")
 
 
-# ------------------------------------------------------------------ env options
-def env_config_class(env: str) -> type | None:
-    """The config dataclass an env's constructor takes (its ``config`` argument), if any."""
-    init = envs_mjx.registry[env].__init__
-    try:
-        hint = typing.get_type_hints(init).get("config")
-    except (NameError, TypeError):
-        return None
-    candidates = typing.get_args(hint) or (hint,)
-    return next((c for c in candidates if dataclasses.is_dataclass(c)), None)
-
-
-def env_overrides(cfg: TrainConfig) -> dict[str, Any]:
-    """The env's keyword overrides from ``cfg.env_options`` (``KEY=VALUE`` strings).
-
-    Values are typed by the field types of the env's config class (int, float, bool,
-    str, Literal choices, ``X | None``, tuples as comma-separated values); an env
-    without a config class gets Python literals (else the raw string). Raises
-    ConfigError naming ``env_options`` for a malformed, repeated or unknown key or a
-    value of the wrong type.
-    """
-    if cfg.env not in envs_mjx.registry:
-        raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {sorted(envs_mjx.registry)}")
-    klass = env_config_class(cfg.env)
-    hints = typing.get_type_hints(klass) if klass is not None else {}
-    out: dict[str, Any] = {}
-    for item in cfg.env_options:
-        key, sep, text = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(f"env_options: {item!r} is not KEY=VALUE")
-        if key in out:
-            raise ConfigError(f"env_options: {key!r} is given twice")
-        if klass is not None and key not in hints:
-            raise ConfigError(f"env_options: {cfg.env!r} has no option {key!r}; its options: "
-                              f"{sorted(f.name for f in dataclasses.fields(klass))}")
-        try:
-            out[key] = _parse_value(text.strip(), hints[key]) if key in hints else _literal(text)
-        except ValueError as e:
-            raise ConfigError(f"env_options: {key}={text!r}: {e}") from None
-    return out
-
-
-def _literal(text: str) -> Any:
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
-
-
-def _parse_value(text: str, hint: Any) -> Any:
-    """``text`` as a value of type ``hint``; raises ValueError saying what was expected."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin is Literal:
-        if text not in args:
-            raise ValueError(f"must be one of {args}")
-        return text
-    if origin in (typing.Union, types.UnionType):
-        if type(None) in args and text.lower() == "none":
-            return None
-        rest = [a for a in args if a is not type(None)]
-        for a in rest:
-            try:
-                return _parse_value(text, a)
-            except ValueError:
-                pass
-        raise ValueError(f"must be one of the types {rest} or None")
-    if origin is tuple:
-        parts = [p.strip() for p in text.strip("()").split(",") if p.strip()]
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_parse_value(p, args[0]) for p in parts)
-        if len(parts) != len(args):
-            raise ValueError(f"needs {len(args)} comma-separated values")
-        return tuple(_parse_value(p, a) for p, a in zip(parts, args))
-    if hint is bool:
-        if text.lower() in ("true", "1", "yes"):
-            return True
-        if text.lower() in ("false", "0", "no"):
-            return False
-        raise ValueError("must be true or false")
-    if hint is int:
-        return int(text)
-    if hint is float:
-        return float(text)
-    if hint is str:
-        return text
-    raise ValueError(f"options of type {hint} cannot be set from the command line")
-
-
 def batch_size(cfg: TrainConfig) -> int:
     """Transitions per PPO iteration (num_envs x unroll_length)."""
     return cfg.ppo.num_envs * cfg.ppo.unroll_length
@@ -764,101 +719,3 @@ def replace(cfg: Any, **changes: Any) -> Any:
     return dataclasses.replace(cfg, **flat)
 
 
-# ----------------------------------------------------------------------- presets
-def preset(env: str, scale: Literal["cpu", "gpu"] = "cpu") -> TrainConfig:
-    """The paper's settings for ``env`` (Table 2, Appendix B.3).
-
-    ``scale="gpu"`` keeps the paper's batch per PPO iteration (N_worker x N_steps)
-    spread over many parallel envs; ``scale="cpu"`` is a small run that finishes in
-    minutes on a laptop-class CPU with the same algorithmic settings.
-    """
-    if env not in _PRESETS:
-        raise ConfigError(f"env: no preset for {env!r}; presets exist for {sorted(_PRESETS)}")
-    return _PRESETS[env](scale)
-
-
-def _push(scale: str) -> TrainConfig:
-    # Paper: 4 workers x 4096 steps = 16384 transitions per PPO iteration, MLP 400-300,
-    # N_online = 10 * 2^14 (10 PPO iterations per phase). PAIR on Push uses goal
-    # relabeling only (Sec. 6.1): task reduction is off unless asked for.
-    no_reduction = ReductionConfig(enabled=False, chunk=1024 if scale == "gpu" else 0)
-    if scale == "gpu":
-        ppo = PPOConfig(num_envs=1024, unroll_length=16, intrinsic_alpha=0.5)
-        run = RunConfig(total_env_steps=20_000_000, iterations_per_call=10, eval_episodes=1024)
-        pair = PAIRConfig(online_steps=10 * 2**14, reduction=no_reduction,
-                          stores=StoreConfig(demo_capacity=16384, failure_capacity=4096))
-    else:
-        ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=8, num_epochs=4,
-                        learning_rate=1e-3, intrinsic_alpha=0.5)
-        run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
-        pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction,
-                          stores=StoreConfig(demo_capacity=2048, failure_capacity=512))
-    return TrainConfig(env="push", algo="pair", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
-
-
-def _antmaze(scale: str) -> TrainConfig:
-    # Paper: 64 workers x 4096 steps = 262144 transitions per PPO iteration, MLP 256-256,
-    # Gaussian policy with state-independent log-std; N_online = 20 * 2^18 (20 PPO
-    # iterations per phase); relabeling and task reduction (sub-goal = torso xy).
-    net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
-    if scale == "gpu":
-        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
-        run = RunConfig(total_env_steps=200_000_000, iterations_per_call=4, eval_episodes=1024)
-        # >= 5.2M / 500 = 10486 episodes per phase; reduction in 3 chunks of 4096 tasks
-        pair = PAIRConfig(online_steps=20 * 2**18,
-                          stores=StoreConfig(demo_capacity=32768, failure_capacity=12288),
-                          reduction=ReductionConfig(chunk=4096))
-    else:
-        ppo = PPOConfig(num_envs=16, unroll_length=64, num_minibatches=4, num_epochs=4,
-                        intrinsic_alpha=0.5)
-        run = RunConfig(total_env_steps=20_480, iterations_per_call=2, eval_every=5,
-                        eval_episodes=8)
-        pair = PAIRConfig(online_steps=4 * 1024,
-                          stores=StoreConfig(demo_capacity=64, failure_capacity=16),
-                          reduction=ReductionConfig(cem=CEMConfig(population=256)))
-    # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
-    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
-    return TrainConfig(env="antmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
-
-
-def _stacking(scale: str) -> TrainConfig:
-    # Paper (Sec. 6.3, B.1.3, B.3): 64 workers x 4096 steps = 262144 transitions per PPO
-    # iteration; object-token transformer (2 blocks, 1 head, width 64) with separate
-    # policy and critic; curriculum on the cubes to stack (70% current level, advance
-    # at mean success 0.6) with an adaptive N_online: the online phase ends when the
-    # curriculum advances while success at the new level is below 0.5. The paper gives
-    # no upper bound; 20 PPO iterations (as AntMaze; the authors' code reduces and
-    # clones every 10-20 iterations) is the most a phase runs.
-    # As the authors' code: only tasks of >= 2 cubes are reduced, and the dataset keeps
-    # about 0.1 online successes per reduction episode.
-    net = NetworkConfig(kind="tokens")
-    if scale == "gpu":
-        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
-        run = RunConfig(total_env_steps=150_000_000, eval_episodes=512, eval_every=5)
-        pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True,
-                          self_success_ratio=0.1,
-                          stores=StoreConfig(demo_capacity=16384, failure_capacity=8192),
-                          reduction=ReductionConfig(chunk=512, min_level=2))
-        return TrainConfig(env="stacking", algo="pair", ppo=ppo, network=net, run=run,
-                           pair=pair, curriculum=CurriculumConfig(enabled=True, n_levels=6))
-    ppo = PPOConfig(num_envs=16, unroll_length=32, num_minibatches=4, num_epochs=2,
-                    intrinsic_alpha=0.5)
-    run = RunConfig(total_env_steps=16 * 2048, eval_every=4, eval_episodes=8)
-    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True, self_success_ratio=0.1,
-                      stores=StoreConfig(demo_capacity=64, failure_capacity=16),
-                      reduction=ReductionConfig(cem=CEMConfig(population=64), min_level=2),
-                      bc=BCConfig(epochs=2))
-    cur = CurriculumConfig(enabled=True, n_levels=2, window=100, min_episodes=20)
-    return TrainConfig(env="stacking", env_options=("n_cubes=2",), algo="pair", ppo=ppo,
-                       network=net, run=run, pair=pair, curriculum=cur)
-
-
-_PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking}
-
-CPU_SMOKE_PRESETS = frozenset({"antmaze", "stacking"})
-"""envs whose CPU preset only checks the pipeline (too small to solve the task)"""
-
-
-def register_preset(env: str, fn) -> None:
-    """Adds a preset builder ``fn(scale) -> TrainConfig`` for ``env``."""
-    _PRESETS[env] = fn

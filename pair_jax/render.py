@@ -124,7 +124,7 @@ def make_rollout(env, nets, num_episodes: int, max_steps: int, task: str | None 
     import jax.numpy as jnp
     from mujoco import mjx
 
-    from pair_jax.evaluate import play, start_states
+    from pair_jax.blocks.evaluate import play, start_states
 
     def rollout(params, rng):
         k_reset, k_run = jax.random.split(rng)
@@ -336,8 +336,10 @@ def resolve(path: str) -> tuple[str, int | None]:
 
 def load_policy(path: str):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
-    from pair_jax import config, portable, train
-    from pair_jax.cli import read_run_config
+    from pair_jax import config
+    from pair_jax.run import portable
+    from pair_jax.run.build import make_trainer
+    from pair_jax.run.checkpoint import Checkpointer, read_run_config
 
     if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
         try:
@@ -348,8 +350,8 @@ def load_policy(path: str):
     run_dir, step = resolve(path)
     cfg = read_run_config(os.path.join(run_dir, "config.json"))
     cfg = config.replace(cfg, **{"run.runs_dir": os.path.dirname(run_dir)})
-    trainer = train.Trainer(cfg)
-    ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+    trainer = make_trainer(cfg)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
     try:
         step = ckpt.latest_step() if step is None else step
         if step is None:
@@ -436,7 +438,7 @@ def main(argv: list[str] | None = None, prog: str = "pair-jax render") -> int:
     except RenderError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    from pair_jax.checkpoint import CheckpointError
+    from pair_jax.run.checkpoint import CheckpointError
 
     try:
         render(args.path, args.out, args.episodes, args.task, args.seed, args.max_steps,

@@ -14,7 +14,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import jax
 import numpy as np
 
-from pair_jax import parallel, train
+from pair_jax.run import loop
+from pair_jax.run import parallel
 from tests.test_train import tiny_push
 
 STEPS = 3 * 2 * 8 * 8  # 3 calls of tiny_push
@@ -30,7 +31,7 @@ def main(process_id: int, port: int, runs_dir: str, out: str) -> None:
         "parallel.num_processes": 2, "parallel.process_id": process_id})
     parallel.initialize(cfg.parallel)
     assert jax.process_count() == 2 and jax.device_count() == 2 * jax.local_device_count()
-    state = train.train(cfg)["state"]
+    state = loop.train(cfg)["state"]
     leaves = jax.tree_util.tree_leaves_with_path(jax.device_get(state.params))
     np.savez(out, **{jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves},
              env_steps=np.asarray(state.env_steps), devices=jax.device_count())

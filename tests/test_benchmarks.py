@@ -17,7 +17,7 @@ import sys
 import pytest
 
 import envs_mjx
-from pair_jax import config
+from pair_jax import config, presets
 from tests.probe_env import LineReach
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,7 +41,7 @@ def _line_preset(scale: str) -> config.TrainConfig:
                                    cem=config.CEMConfig(population=8), chunk=4)))
 
 
-config.register_preset("line_reach", _line_preset)
+presets.PRESETS["line_reach"] = _line_preset
 
 
 def _records(out_dir) -> list[dict]:

@@ -20,19 +20,11 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import config, ppo
-from pair_jax.config import (
-    BCConfig,
-    CEMConfig,
-    NetworkConfig,
-    PAIRConfig,
-    PPOConfig,
-    ReductionConfig,
-    RunConfig,
-    StoreConfig,
-    TrainConfig,
-)
-from pair_jax.networks import make_networks
+from pair_jax.blocks import augment
+from pair_jax import config, presets
+from pair_jax.blocks import ppo
+from pair_jax.config import BCConfig, CEMConfig, NetworkConfig, PAIRConfig, PPOConfig, ReductionConfig, RunConfig, StoreConfig, TrainConfig
+from pair_jax.nets.networks import make_networks
 from tests.chain_env import ChainEnv
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -63,10 +55,10 @@ def _chain_preset(scale: str) -> TrainConfig:
 @pytest.fixture(scope="module", autouse=True)
 def chain_registered():
     envs_mjx.registry["chain"] = ShortChain
-    config.register_preset("chain", _chain_preset)
+    presets.PRESETS["chain"] = _chain_preset
     yield
     del envs_mjx.registry["chain"]
-    config._PRESETS.pop("chain", None)
+    presets.PRESETS.pop("chain", None)
 
 
 def _argv(tmp_path, *extra: str) -> list[str]:
@@ -176,17 +168,16 @@ def test_phase_split_without_reduction(tmp_path):
 def test_search_and_execute_match_reduce_failures():
     """The split's search + execution are the phase's reduction cut in two: same keys,
     same sub-goal scores, successes and env steps."""
-    from pair_jax import phase
-    from pair_jax.train import Trainer
+    from pair_jax.run.build import make_trainer
 
     cfg = phase_split.phase_config("chain", "cpu")
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps = trainer.init(jax.random.PRNGKey(0))
     ps, _ = trainer.train_call(ps)  # a phase: the failure buffer is filled
-    valid = np.asarray(phase.reducible(ps.failures, 1))
+    valid = np.asarray(augment.reducible(ps.failures, 1))
     assert valid.sum() > 0
     key = jax.random.PRNGKey(3)
-    res, scores = phase.reduce_failures(trainer.env, trainer.act_fn(ps.params),
+    res, scores = augment.reduce_failures(trainer.env, trainer.act_fn(ps.params),
                                         trainer.value_fn(ps.params), ps.failures, key,
                                         cfg.pair.reduction)
     subgoals, my_scores = phase_split.search_all(trainer, ps, key)
@@ -231,10 +222,10 @@ def test_bf16_compute_close_to_f32_and_params_stay_f32(bins):
 
 
 def test_bad_compute_dtype_is_one_clear_error():
-    cfg = config.replace(config.preset("push", "cpu"), **{"network.compute_dtype": "float16"})
+    cfg = config.replace(presets.preset("push", "cpu"), **{"network.compute_dtype": "float16"})
     with pytest.raises(config.ConfigError, match="network.compute_dtype"):
         cfg.validate()
-    cfg = config.replace(config.preset("push", "cpu"), **{"ppo.minibatch_gather": "batch"})
+    cfg = config.replace(presets.preset("push", "cpu"), **{"ppo.minibatch_gather": "batch"})
     with pytest.raises(config.ConfigError, match="ppo.minibatch_gather"):
         cfg.validate()
 

@@ -17,7 +17,8 @@ import sys
 import numpy as np
 import pytest
 
-from pair_jax import cli, render, train
+from pair_jax import cli, render
+from pair_jax.run import logs
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = [
@@ -68,11 +69,11 @@ def test_python_dash_m_is_the_cli():
 def test_progress_line_shows_named_task_eval_and_curriculum_level():
     row = {"env_steps": 4096, "iteration": 3, "steps_per_s": 1234.0, "train_success": 0.25,
            "eval_success": 0.5, "eval_success_hard": 0.125, "curriculum/level": 2.0}
-    line = train.progress_line(row)
+    line = logs.progress_line(row)
     assert "eval 0.500" in line and "eval hard 0.125" in line and "level 2" in line
     assert line.index("eval 0.500") < line.index("eval hard") < line.index("level")
-    assert "level 1.75" in train.progress_line({**row, "curriculum/level": 1.75})
-    plain = train.progress_line({k: row[k] for k in list(row)[:4]})
+    assert "level 1.75" in logs.progress_line({**row, "curriculum/level": 1.75})
+    plain = logs.progress_line({k: row[k] for k in list(row)[:4]})
     assert "eval" not in plain and "level" not in plain
 
 
@@ -132,7 +133,7 @@ def test_tensorboard_events_have_the_metrics_and_resume_at_the_checkpoint(run_di
 def test_fresh_run_removes_stale_event_files(tmp_path):
     stale = tmp_path / "events.out.tfevents.1.old"
     stale.write_bytes(b"x")
-    log = train.TensorBoardLog(str(tmp_path), None)
+    log = logs.TensorBoardLog(str(tmp_path), None)
     log.append({"env_steps": 10, "iteration": 1, "train_success": 0.5})
     log.close()
     names = os.listdir(tmp_path)

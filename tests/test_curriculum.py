@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from pair_jax import curriculum as cur
-from pair_jax.curriculum import CurriculumConfig
+from pair_jax.blocks import curriculum as cur
+from pair_jax.blocks.curriculum import CurriculumConfig
 
 
 def _batch(level, successes, pad=0):

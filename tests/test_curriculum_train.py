@@ -10,8 +10,12 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import cli, config, curriculum, train
-from pair_jax.checkpoint import config_differences
+from pair_jax import cli, config, env_options, presets
+from pair_jax.blocks import curriculum
+from pair_jax.run import logs
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import config_differences
 from tests.level_env import LevelLine
 from tests.test_phase import assert_same_run_state
 
@@ -44,7 +48,7 @@ def _calls(trainer, n: int):
 
 # ------------------------------------------------------------------ in training
 def test_forced_success_advances_one_level_per_iteration():
-    trainer = train.Trainer(level_cfg(easy=3))
+    trainer = make_trainer(level_cfg(easy=3))
     calls = _calls(trainer, 3)
     # every episode succeeds at once: each iteration ends >= 16 episodes, all successes
     assert [int(ts.curriculum.level) for ts, _ in calls] == [2, 3, 3]
@@ -60,7 +64,7 @@ def test_forced_success_advances_one_level_per_iteration():
 def test_levels_of_ended_episodes_are_their_own():
     """Only level 1 succeeds: the per-level windows must say exactly 1, 0, 0 (reading a
     level after the auto-reset would file level-1 successes under new levels)."""
-    trainer = train.Trainer(level_cfg(easy=1))
+    trainer = make_trainer(level_cfg(easy=1))
     calls = _calls(trainer, 4)
     levels = [int(ts.curriculum.level) for ts, _ in calls]
     assert levels == [2, 2, 2, 2]  # mean success ~0.4 at level 2 < 0.6
@@ -76,7 +80,7 @@ def test_levels_of_ended_episodes_are_their_own():
 # ------------------------------------------------------- adaptive online phase
 def test_adaptive_online_phase_ends_on_switch_offline():
     batch = 16 * 4
-    adaptive = _calls(train.Trainer(level_cfg(easy=1, algo="pair",
+    adaptive = _calls(make_trainer(level_cfg(easy=1, algo="pair",
                                               **{"pair.online_adaptive": True})), 2)
     # N_online is 4 iterations; phase 1 advances the level at its first iteration (success at level 2 is 0): it
     # stops there; phase 2 stays at level 2 and runs the full N_online
@@ -95,18 +99,18 @@ def test_pair_resume_with_curriculum_equals_uninterrupted_run(tmp_path):
         return level_cfg(root, easy=1, algo="pair", **{"pair.online_adaptive": True,
                                                        "run.total_env_steps": steps})
 
-    full = train.train(cfg(tmp_path / "a", 9 * 64), out=io.StringIO())["state"]
+    full = loop.train(cfg(tmp_path / "a", 9 * 64), out=io.StringIO())["state"]
     assert int(full.phase) == 3  # 1 + 4 + 4 online iterations
-    train.train(cfg(tmp_path / "b", 5 * 64), out=io.StringIO())
+    loop.train(cfg(tmp_path / "b", 5 * 64), out=io.StringIO())
     log = io.StringIO()
-    resumed = train.train(cfg(tmp_path / "b", 9 * 64), out=log)["state"]
+    resumed = loop.train(cfg(tmp_path / "b", 9 * 64), out=log)["state"]
     assert "resuming" in log.getvalue()
     # the stores a checkpoint leaves out are compared on their valid slots
-    assert_same_run_state(full, resumed, train.Trainer(cfg(tmp_path / "a", 9 * 64)))
+    assert_same_run_state(full, resumed, make_trainer(cfg(tmp_path / "a", 9 * 64)))
     assert int(resumed.curriculum.recent.count) > 0
     header = (tmp_path / "b" / "lv" / "metrics.csv").read_text().splitlines()[0].split(",")
     assert {"curriculum/level", "curriculum/success_level_3", "online/iterations"} <= set(header)
-    line = train.progress_line({"iteration": 1, "env_steps": 64, "steps_per_s": 1.0,
+    line = logs.progress_line({"iteration": 1, "env_steps": 64, "steps_per_s": 1.0,
                                 "train_success": 0.5, "curriculum/level": 2.0,
                                 "online/iterations": 1.0})
     assert "level 2 | online 1 it" in line
@@ -117,23 +121,23 @@ def test_staged_run_reuses_one_compiled_program(tmp_path, algo):
     """``train(cfg, trainer=...)`` resumes from the checkpoint without compiling the
     training call again (restored arrays are like the compiled call's outputs)."""
     cfg = level_cfg(tmp_path, easy=1, algo=algo, **{"run.total_env_steps": 5 * 64})
-    trainer = train.Trainer(cfg)
-    train.train(cfg, out=io.StringIO(), trainer=trainer)
+    trainer = make_trainer(cfg)
+    loop.train(cfg, out=io.StringIO(), trainer=trainer)
     log = io.StringIO()
-    ts = train.train(config.replace(cfg, **{"run.total_env_steps": 12 * 64}), out=log,
+    ts = loop.train(config.replace(cfg, **{"run.total_env_steps": 12 * 64}), out=log,
                      trainer=trainer)["state"]
     assert "resuming" in log.getvalue() and int(ts.env_steps) >= 12 * 64
     assert trainer.train_call._cache_size() == 1
     with pytest.raises(ValueError, match="ppo.learning_rate"):
-        train.train(config.replace(cfg, **{"ppo.learning_rate": 0.5}), trainer=trainer)
+        loop.train(config.replace(cfg, **{"ppo.learning_rate": 0.5}), trainer=trainer)
 
 
 # ---------------------------------------------------------- config, env options
 def test_env_options_are_typed_by_the_env_config():
-    c = config.replace(config.preset("stacking", "cpu"),
+    c = config.replace(presets.preset("stacking", "cpu"),
                        env_options=("n_cubes=3", "variant=arm", "min_active=none",
                                     "solimp=0.9,0.95,0.001", "shuffle_ids=false"))
-    assert config.env_overrides(c) == {"n_cubes": 3, "variant": "arm", "min_active": None,
+    assert env_options.env_overrides(c) == {"n_cubes": 3, "variant": "arm", "min_active": None,
                                        "solimp": (0.9, 0.95, 0.001), "shuffle_ids": False}
     for opts, match in [(("n_cubes=x",), "env_options: n_cubes='x'"),
                         (("nope=1",), "'stacking' has no option 'nope'"),
@@ -144,7 +148,7 @@ def test_env_options_are_typed_by_the_env_config():
         with pytest.raises(config.ConfigError, match=match):
             config.replace(c, env_options=opts).validate()
     # the probe env has no config class: Python literals
-    assert config.env_overrides(level_cfg()) == {"easy_levels": 3}
+    assert env_options.env_overrides(level_cfg()) == {"easy_levels": 3}
 
 
 def test_cli_sets_env_options_and_curriculum():
@@ -157,7 +161,7 @@ def test_cli_sets_env_options_and_curriculum():
 
 
 def test_stacking_presets_and_their_checks():
-    gpu, cpu = config.preset("stacking", "gpu").validate(), config.preset("stacking", "cpu")
+    gpu, cpu = presets.preset("stacking", "gpu").validate(), presets.preset("stacking", "cpu")
     # paper: 64 workers x 4096 steps per PPO iteration, transformer, curriculum, adaptive
     assert gpu.ppo.num_envs * gpu.ppo.unroll_length == 64 * 4096
     assert gpu.network.kind == "tokens" and gpu.network.token_width == 64
@@ -170,18 +174,18 @@ def test_stacking_presets_and_their_checks():
     with pytest.raises(config.ConfigError, match="curriculum: .*min_episodes"):
         config.replace(cpu, **{"curriculum.min_episodes": 0}).validate()
     with pytest.raises(config.ConfigError, match="curriculum.n_levels: 2 levels, but env"):
-        train.Trainer(config.replace(cpu, env_options=("n_cubes=3",)))
+        make_trainer(config.replace(cpu, env_options=("n_cubes=3",)))
     with pytest.raises(config.ConfigError, match="env_options: .*n_cubes must be in"):
-        train.Trainer(config.replace(cpu, env_options=("n_cubes=99",)))
+        make_trainer(config.replace(cpu, env_options=("n_cubes=99",)))
     with pytest.raises(config.ConfigError, match="curriculum.enabled: env 'push' has no"):
-        train.Trainer(config.replace(config.preset("push", "cpu"), algo="ppo",
+        make_trainer(config.replace(presets.preset("push", "cpu"), algo="ppo",
                                      **{"curriculum.enabled": True, "curriculum.n_levels": 1}))
 
 
 def test_older_checkpoint_configs_resume():
     """A saved config without the fields added since (env_options, curriculum, ...)
     matches a run that leaves them at their defaults."""
-    cfg = config.preset("push", "cpu")
+    cfg = presets.preset("push", "cpu")
     saved = cfg.to_dict()
     for key in ("env_options", "curriculum"):
         del saved[key]

@@ -12,6 +12,8 @@ import sys
 
 import pytest
 
+from pair_jax.run.build import make_trainer
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -50,7 +52,7 @@ def test_every_run_is_a_valid_config(name, scale, tmp_path):
     args = _args(scale=scale, runs_dir=str(tmp_path))
     for run in exp.runs:
         cfg = runner.run_config(name, exp, run, args, ["--run.memory-limit-gb", "80"])
-        cfg.validate()
+        make_trainer(cfg)  # static checks and the pre-flight (devices, env, 80 GiB)
         assert cfg.algo == run.algo and cfg.env == exp.env
         assert cfg.run.num_seeds == exp.seeds
         assert cfg.run.total_env_steps == (exp.total_env_steps if scale == "gpu"
@@ -181,10 +183,10 @@ def test_per_level_evaluation_joins_the_metrics_rows(tmp_path):
     per-level evaluation reads 1, 1, 0, and lands on the metrics row of its env steps."""
     import jax
 
-    from pair_jax import config, train
+    from pair_jax import config
     from tests.test_curriculum_train import level_cfg
 
-    trainer = train.Trainer(config.replace(level_cfg(tmp_path, easy=2), algo="ppo",
+    trainer = make_trainer(config.replace(level_cfg(tmp_path, easy=2), algo="ppo",
                                            **{"run.eval_episodes": 16}))
     ts = trainer.init(jax.random.PRNGKey(0))
     run_dir = str(tmp_path / "lv")

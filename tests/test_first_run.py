@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pair_jax import cli, config, train
+from pair_jax import cli, config, presets
+from pair_jax.run import logs
+from pair_jax.run import loop
 
 
 # --------------------------------------------------------------- PAIR by default
@@ -19,7 +21,7 @@ def test_pair_is_the_default_and_ppo_one_flag_away():
     assert config.TrainConfig().algo == "pair"
     for env in ("push", "antmaze", "stacking"):
         for scale in ("cpu", "gpu"):
-            assert config.preset(env, scale).algo == "pair", (env, scale)
+            assert presets.preset(env, scale).algo == "pair", (env, scale)
     cfg = cli.parse_train_args(["--env", "push", "--scale", "cpu"])
     assert cfg.algo == "pair" and cfg.run_name() == "push-pair-s0"
     assert cli.parse_train_args(["--env", "push", "--scale", "cpu", "--algo", "ppo"]).algo == "ppo"
@@ -28,18 +30,18 @@ def test_pair_is_the_default_and_ppo_one_flag_away():
 # ------------------------------------------------------------------- first line
 def test_first_line_names_the_cpu_smoke_preset_and_what_the_gpu_one_needs():
     for env in ("antmaze", "stacking"):
-        cfg = config.preset(env, "cpu")
+        cfg = presets.preset(env, "cpu")
         line = cli.scale_line(cfg, "cpu", gpu_found=False)
-        p, g = cfg.ppo, config.preset(env, "gpu")
+        p, g = cfg.ppo, presets.preset(env, "gpu")
         assert line.startswith(f"[{env}] pair | no GPU found: a small CPU smoke preset "
                                f"({p.num_envs} envs x {p.unroll_length} steps per PPO "
                                f"iteration, {cfg.run.total_env_steps:,} samples)"), line
         assert (f"--scale gpu: {g.ppo.num_envs} envs x {g.ppo.unroll_length} steps per PPO "
                 f"iteration, {g.run.total_env_steps:,} samples) needs a CUDA GPU") in line
-    push = cli.scale_line(config.preset("push", "cpu"), "cpu", gpu_found=False)
+    push = cli.scale_line(presets.preset("push", "cpu"), "cpu", gpu_found=False)
     assert push.startswith("[push] pair | no GPU found: the CPU preset (64 envs x 32 steps")
     assert "smoke" not in push
-    gpu = cli.scale_line(config.preset("antmaze", "gpu"), "gpu", gpu_found=True)
+    gpu = cli.scale_line(presets.preset("antmaze", "gpu"), "gpu", gpu_found=True)
     assert gpu == ("[antmaze] pair | a GPU found: the paper-scale GPU preset (4096 envs x 64 "
                    "steps per PPO iteration, 200,000,000 samples)")
 
@@ -51,7 +53,7 @@ def test_train_prints_the_scale_line_before_anything_compiles(monkeypatch, capsy
         called.append(capsys.readouterr().out)  # what was printed before training began
         return {"metrics": {}, "run_dir": str(tmp_path / "r")}
 
-    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(loop, "train", fake_train)
     monkeypatch.setattr(cli, "_default_scale", lambda: "cpu")
     assert cli.main(["train", "--env", "antmaze", "--run.runs-dir", str(tmp_path)]) == 0
     assert called[0].splitlines()[0].startswith("[antmaze] pair | no GPU found: a small CPU "
@@ -60,20 +62,20 @@ def test_train_prints_the_scale_line_before_anything_compiles(monkeypatch, capsy
 
 # ---------------------------------------------------------- compilation and ETA
 def test_union_seconds_counts_nested_spans_once():
-    assert train.union_seconds([]) == 0.0
-    assert train.union_seconds([(5.0, 12.0), (0.0, 10.0), (2.0, 3.0), (20.0, 21.0)]) == 13.0
+    assert logs.union_seconds([]) == 0.0
+    assert logs.union_seconds([(5.0, 12.0), (0.0, 10.0), (2.0, 3.0), (20.0, 21.0)]) == 13.0
 
 
 def test_eta_leaves_out_compilation():
     # 20,480 of 204,800 steps in 70 s, 50 s of them compiling: 20 s per 20,480 steps
-    assert train.eta_seconds(70.0, 50.0, 20_480, 184_320) == pytest.approx(180.0)
-    assert train.eta_seconds(70.0, 0.0, 20_480, 184_320) == pytest.approx(630.0)
-    assert train.eta_seconds(10.0, 2.0, 100, 0) == 0.0
-    assert math.isinf(train.eta_seconds(10.0, 2.0, 0, 100))
+    assert logs.eta_seconds(70.0, 50.0, 20_480, 184_320) == pytest.approx(180.0)
+    assert logs.eta_seconds(70.0, 0.0, 20_480, 184_320) == pytest.approx(630.0)
+    assert logs.eta_seconds(10.0, 2.0, 100, 0) == 0.0
+    assert math.isinf(logs.eta_seconds(10.0, 2.0, 0, 100))
 
 
 def test_compile_clock_counts_a_compile_and_stops_when_closed():
-    clock = train.CompileClock()
+    clock = logs.CompileClock()
     jax.jit(lambda x: jnp.sin(x) * 3.0 + 1.0)(jnp.ones(17)).block_until_ready()
     seen = clock.seconds()
     assert seen > 0
@@ -117,14 +119,14 @@ class _FakeTrainer:
 
 def test_progress_eta_and_first_line_compilation_on_fake_timings(monkeypatch):
     clock = _FakeClock()
-    monkeypatch.setattr(train, "time", clock)
+    monkeypatch.setattr(loop, "time", clock)
     cfg = config.replace(config.TrainConfig(), **{"run.total_env_steps": 4000,
                                                   "run.eval_every": 0, "run.name": "x"})
     out = io.StringIO()
     ts = SimpleNamespace(env_steps=np.int32(0), iteration=np.int32(0))
     ckpt = SimpleNamespace(save=lambda *a: None)
-    train._loop(cfg, _FakeTrainer(clock), ckpt, "unused", out, ts, 0, train.NullLog(),
-                [train.NullLog()], clock)
+    loop._loop(cfg, _FakeTrainer(clock), ckpt, "unused", out, ts, 0, logs.NullLog(),
+                [logs.NullLog()], clock)
     etas = [line.split("| ETA ")[1] for line in out.getvalue().splitlines()]
     # call 1: 10 s of work for 1000 steps, 3000 left; then 20 s / 2000, 30 s / 3000, done
     assert etas == ["0m30s (compilation 50s, not counted)", "0m20s", "0m10s", "0m00s"]
@@ -132,7 +134,7 @@ def test_progress_eta_and_first_line_compilation_on_fake_timings(monkeypatch):
 
 # -------------------------------------------------------------------- last lines
 def test_last_lines_say_what_was_reached_and_what_next():
-    cfg = config.preset("push", "cpu")
+    cfg = presets.preset("push", "cpu")
     result = {"run_dir": "runs/push-pair-s0",
               "metrics": {"env_steps": 204_800, "eval_success": 0.984, "train_success": 0.869}}
     lines = cli.finish_lines(cfg, result, 171.4)
@@ -149,10 +151,10 @@ def test_last_lines_say_what_was_reached_and_what_next():
 @pytest.mark.slow
 def test_push_cpu_preset_learns(tmp_path):
     """What `make train ENV=push` runs on a CPU: PAIR reaches evaluation success >= 0.8."""
-    cfg = config.replace(config.preset("push", "cpu"),
+    cfg = config.replace(presets.preset("push", "cpu"),
                          **{"run.runs_dir": str(tmp_path), "run.progress": False})
     assert cfg.algo == "pair"
-    metrics = train.train(cfg, out=io.StringIO())["metrics"]
+    metrics = loop.train(cfg, out=io.StringIO())["metrics"]
     assert metrics["env_steps"] >= cfg.run.total_env_steps
     assert metrics["eval_success"] >= 0.8, metrics
 
@@ -166,11 +168,11 @@ def test_a_refused_checkpoint_leaves_no_event_loop_is_closed_behind(tmp_path, mo
     import sys
     import time
 
-    from pair_jax.checkpoint import CheckpointError, Checkpointer
+    from pair_jax.run.checkpoint import CheckpointError, Checkpointer
 
     seen = []
     monkeypatch.setattr(sys, "unraisablehook", seen.append)
-    cfg = config.preset("push", "cpu")
+    cfg = presets.preset("push", "cpu")
     state = {f"a{i}": jnp.full((64, 300 + i), float(i)) for i in range(60)}
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype,
                                                            sharding=a.sharding), state)

@@ -1,9 +1,9 @@
 """The paths a GPU run takes, on the CPU.
 
-A GPU reports its memory, so ``TrainConfig.validate()`` runs the memory estimate there
+A GPU reports its memory, so ``make_trainer``'s pre-flight runs the memory estimate there
 (and only there): every preset at its **gpu** scale, shrunk only in its batch sizes,
 is validated here under a faked 80 GiB device. Every ``--algo`` completes one compiled
-call of ``pair_jax.train.train`` with evaluation on (``run.eval_every = 1``) on a tiny
+call of ``pair_jax.run.loop.train`` with evaluation on (``run.eval_every = 1``) on a tiny
 config of the pure-JAX probe env ``line_reach`` (one compile per algorithm; MJX Push
 would cost minutes of compiling each); every trainer advances the curriculum (probe env with levels, evaluation
 on the hardest level included). The expensive envs (AntMaze, stacking with object
@@ -21,7 +21,11 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import config, memory, train
+from pair_jax.nets import dt as dt_nets
+from pair_jax import config, presets
+from pair_jax.run import loop
+from pair_jax.run import memory
+from pair_jax.run.build import make_trainer
 from tests.level_env import LevelLine
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
@@ -49,7 +53,7 @@ def gpu_shrunk(env: str, **changes) -> config.TrainConfig:
     """``preset(env, "gpu")`` with only its batch sizes shrunk (envs, stores, CEM,
     reduction chunk, evaluation episodes, N_online): the same env, episode lengths,
     networks, curriculum and switches."""
-    cfg = config.preset(env, "gpu")
+    cfg = presets.preset(env, "gpu")
     small = {"ppo.num_envs": 8, "ppo.unroll_length": 8, "ppo.num_minibatches": 2,
              "ppo.num_epochs": 1, "run.eval_episodes": 4, "run.iterations_per_call": 1,
              "pair.online_steps": 2 * 64, "pair.awac.online_steps": 2 * 64,
@@ -66,22 +70,23 @@ def gpu_shrunk(env: str, **changes) -> config.TrainConfig:
 @pytest.mark.parametrize("env", ["push", "antmaze", "stacking"])
 def test_gpu_presets_shrunk_in_batch_validate_under_a_gpu_limit(monkeypatch, env):
     fake_device(monkeypatch, 80)
-    cfg = gpu_shrunk(env).validate()
+    cfg = gpu_shrunk(env)
+    trainer = make_trainer(cfg)  # static checks, the pre-flight and the memory estimate
     assert cfg.run.memory_limit_gb == 0  # the limit came from the (fake) device
     # the estimate was taken from the trainer of this very config (tokens included)
-    parts = memory.estimate(cfg)
+    parts = memory.estimate(cfg, trainer=trainer)
     assert 0 < sum(parts.values()) < memory.GiB
     # a device far too small refuses it, naming the fields of the largest parts
     fake_device(monkeypatch, 1e-4)
     with pytest.raises(config.ConfigError, match=r"memory: .* more than the memory of the "
                                                  r"device \(Fake GPU\).*largest parts: \w+\."):
-        cfg.validate()
+        make_trainer(cfg)
 
 
 def test_curriculum_with_phasic_awac_on_stacking_validates(monkeypatch):
     """Phasic AWAC advances the curriculum now: stacking's curriculum is accepted."""
     fake_device(monkeypatch, 80)
-    gpu_shrunk("stacking", algo="phasic_awac", **{"pair.online_adaptive": False}).validate()
+    make_trainer(gpu_shrunk("stacking", algo="phasic_awac", **{"pair.online_adaptive": False}))
 
 
 # ------------------------------------------------ every algorithm, eval on
@@ -105,7 +110,7 @@ loaded 2-core CPU), so they run with the slow tests"""
                                   for a in ALGOS])
 def test_every_algo_completes_a_call_with_evaluation(tmp_path, algo):
     cfg = tiny(tmp_path, algo)
-    out = train.train(cfg, out=io.StringIO())
+    out = loop.train(cfg, out=io.StringIO())
     m = out["metrics"]
     assert 0.0 <= m["eval_success"] <= 1.0  # evaluated after the call
     assert np.isfinite(m["train_success"]) and m["env_steps"] >= 1
@@ -146,7 +151,7 @@ def test_phasic_awac_and_dt_advance_the_curriculum(tmp_path, algo):
     cfg = level_cfg(tmp_path, algo)
     if algo == "phasic_dt":
         cfg = config.replace(cfg, **{"run.eval_every": 0})
-    out = train.train(cfg, out=io.StringIO())
+    out = loop.train(cfg, out=io.StringIO())
     assert int(out["state"].curriculum.level) == 3
     m = out["metrics"]
     assert m["curriculum/level"] == 3
@@ -160,7 +165,7 @@ def test_antmaze_gpu_preset_one_call_with_evaluation(tmp_path):
     cfg = gpu_shrunk("antmaze", **{"run.runs_dir": str(tmp_path), "run.name": "ant",
                                   "run.progress": False, "run.eval_every": 1,
                                   "run.total_env_steps": 1})
-    m = train.train(cfg, out=io.StringIO())["metrics"]
+    m = loop.train(cfg, out=io.StringIO())["metrics"]
     # 8 envs x 128 steps end no 500-step episode: the call is one phase without data
     assert {"eval_success", "eval_success_hard"} <= set(m)
 
@@ -171,7 +176,7 @@ def test_stacking_gpu_preset_one_call_with_evaluation(tmp_path):
     cfg = gpu_shrunk("stacking", **{"run.runs_dir": str(tmp_path), "run.name": "stack",
                                    "run.progress": False, "run.eval_every": 1,
                                    "run.total_env_steps": 1})
-    out = train.train(cfg, out=io.StringIO())
+    out = loop.train(cfg, out=io.StringIO())
     m = out["metrics"]
     assert out["state"].params["policy"] is not None and "eval_success_level_6" in m
     assert m["curriculum/level"] >= 1 and np.isfinite(m["loss/bc"])
@@ -180,12 +185,11 @@ def test_stacking_gpu_preset_one_call_with_evaluation(tmp_path):
 def test_dt_trainer_builds_everything_from_its_own_networks(tmp_path):
     """The several-seed evaluation (built by Trainer.__init__) plays the decision
     transformer, and the one-seed evaluation takes task_params (shapes only: no compile).
-    DTTrainer used to replace its networks after the base class had built these from
+    The DT trainer used to replace its networks after the base class had built these from
     the MLPs, and its own evaluation took no task_params."""
-    from pair_jax import dt
 
-    trainer = train.Trainer(tiny(tmp_path, "phasic_dt"))
-    assert isinstance(trainer.nets, dt.DTNetworks)
+    trainer = make_trainer(tiny(tmp_path, "phasic_dt"))
+    assert isinstance(trainer.nets, dt_nets.DTNetworks)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     params = jax.eval_shape(jax.vmap(trainer.init.__wrapped__), keys).params
     assert jax.eval_shape(trainer.evaluate_seeds, params, keys)["success"].shape == (2,)
@@ -200,12 +204,11 @@ def test_dt_actor_carries_the_episode_history():
     """DT's actor as ``evaluate.play`` steps it: after t steps its carry holds the t
     observations it acted on, its actions and the rewards of the steps before the last
     (each reward arrives with the next state), and its step count."""
-    from pair_jax import dt
 
     env = LineReach()
     cfg = config.replace(config.TrainConfig(), **{"pair.dt.embed": 8, "pair.dt.layers": 1,
                                                  "pair.dt.extractor_hidden": (8,)})
-    nets = dt.make_dt_networks(cfg, env.action_size, env.action_bins, env.episode_length)
+    nets = dt_nets.make_dt_networks(cfg, env.action_size, env.action_bins, env.episode_length)
     params = nets.init(jax.random.PRNGKey(0), env.observation_size)
     state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(1), 2))
     actor = nets.actor(deterministic=False)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from pair_jax import config
-from pair_jax.checkpoint import Checkpointer
-from pair_jax.train import Trainer
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import Checkpointer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = [
@@ -36,7 +36,7 @@ def _env():
 def _final_params(runs_dir):
     cfg = config.TrainConfig.from_dict(
         __import__("json").load(open(os.path.join(runs_dir, "k", "config.json"))))
-    trainer = Trainer(cfg)
+    trainer = make_trainer(cfg)
     ckpt = Checkpointer(os.path.join(runs_dir, "k", "checkpoints"), 3)
     state, meta = ckpt.restore(ckpt.latest_step(), trainer.abstract_state(), cfg)
     ckpt.close()

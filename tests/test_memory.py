@@ -1,4 +1,4 @@
-"""The memory estimate of ``TrainConfig.validate()``: its parts against the real buffers
+"""The memory estimate of ``make_trainer``'s pre-flight: its parts against the real buffers
 of a run's state, a config too large for a (faked) device refused with the fields
 that dominate, a configured cap, and no check where the device's memory is unknown."""
 
@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import config, memory, train
+from pair_jax.blocks import bc
+from pair_jax import config, presets
+from pair_jax.run import memory
+from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
@@ -39,7 +42,7 @@ def tiny_pair(**changes):
 
 def test_parts_match_the_state_of_a_run():
     cfg = tiny_pair()
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     parts = memory.estimate(cfg)
     # line_reach: obs 2, goal 1, one int32 action bin, 30-step episodes, value MLP (16,)
@@ -65,18 +68,18 @@ def test_parts_match_the_state_of_a_run():
 def test_rollout_part_is_the_traced_rollout(algo):
     """The Transition the estimate builds from the state's shapes is the one a traced
     rollout returns (DT: its episode contexts), and its PPO batch the traced one."""
-    from pair_jax.rollout import rollout
+    from pair_jax.blocks.rollout import rollout
 
     cfg = tiny_pair(algo=algo, **({"pair.dt.embed": 8, "pair.dt.extractor_hidden": (8,),
                                    "pair.dt.layers": 1} if algo == "phasic_dt" else {}))
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     state = memory.abstract_state(trainer)
     key = jax.random.PRNGKey(0)
     if algo == "ppo":
         traced = jax.eval_shape(lambda s, k: rollout(trainer.auto_env, trainer.nets, s.params,
                                                      s.env_state, k, 16)[1], state, key)
     else:
-        traced = jax.eval_shape(lambda s, k: trainer.collect(s, k)[-1], state, key)
+        traced = jax.eval_shape(lambda s, k: trainer.collect(s, k, cfg.ppo.unroll_length)[-1], state, key)
     built = memory.rollout_shape(trainer, state)
     assert jax.tree.structure(built) == jax.tree.structure(traced)
     for a, b in zip(jax.tree.leaves(built), jax.tree.leaves(traced), strict=True):
@@ -87,32 +90,32 @@ def test_absurd_config_is_refused_naming_the_fields(monkeypatch):
     fake_device(monkeypatch, 80)
     for env in ("push", "antmaze"):  # the paper's GPU presets fit
         for algo in ("ppo", "pair"):
-            config.replace(config.preset(env, "gpu"), algo=algo).validate()
-    huge = config.replace(config.preset("push", "gpu"), algo="ppo", **{"ppo.num_envs": 2**20,
+            make_trainer(config.replace(presets.preset(env, "gpu"), algo=algo))
+    huge = config.replace(presets.preset("push", "gpu"), algo="ppo", **{"ppo.num_envs": 2**20,
                                                          "ppo.unroll_length": 512})
     with pytest.raises(config.ConfigError,
                        match=r"memory: .* more than the memory of the device \(Fake GPU\) "
                              r"\(80.00 GiB\); the largest parts: ppo.num_envs x "
                              r"ppo.unroll_length \(rollout and PPO batch\)"):
-        huge.validate()
-    cem = config.replace(config.preset("antmaze", "gpu"), algo="pair",
+        make_trainer(huge)
+    cem = config.replace(presets.preset("antmaze", "gpu"), algo="pair",
                          **{"pair.reduction.cem.population": 2**16})
     with pytest.raises(config.ConfigError, match=r"largest parts: pair.reduction.cem.population "
                                                  r"x pair.reduction.chunk"):
-        cem.validate()
-    seeds = config.replace(config.preset("antmaze", "gpu"), algo="pair", **{"run.num_seeds": 8})
+        make_trainer(cem)
+    seeds = config.replace(presets.preset("antmaze", "gpu"), algo="pair", **{"run.num_seeds": 8})
     with pytest.raises(config.ConfigError, match="for run.num_seeds = 8 seeds"):
-        seeds.validate()
+        make_trainer(seeds)
     # a configured cap replaces the device's limit (here: a larger one)
-    config.replace(huge, **{"run.memory_limit_gb": 10_000.0}).validate()
+    make_trainer(config.replace(huge, **{"run.memory_limit_gb": 10_000.0}))
 
 
 def test_configured_cap_and_unknown_device():
     assert memory.device_memory_limit() is None  # the CPU reports no limit: no check
     cfg = tiny_pair()
-    cfg.validate()
+    make_trainer(cfg)
     with pytest.raises(config.ConfigError, match=r"more than run.memory_limit_gb \(0.00 GiB\)"):
-        config.replace(cfg, **{"run.memory_limit_gb": 1e-6}).validate()
+        make_trainer(config.replace(cfg, **{"run.memory_limit_gb": 1e-6}))
     with pytest.raises(config.ConfigError, match="run.memory_limit_gb: must be >= 0"):
         config.replace(cfg, **{"run.memory_limit_gb": -1.0}).validate()
 
@@ -120,12 +123,12 @@ def test_configured_cap_and_unknown_device():
 def reference_bytes(cfg) -> int:
     """What the estimate must come near: eval_shape of the trainer's init plus the
     temporaries named here, each shaped by eval_shape where a function gives it."""
-    from pair_jax import phase, ppo
+    from pair_jax.blocks import ppo
 
-    trainer = train.Trainer(cfg, check_memory=False)
+    trainer = make_trainer(cfg, check_memory=False)
     state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     tr = memory.rollout_shape(trainer, state)  # = the traced rollout (test above)
-    batch = jax.eval_shape(lambda p, t: train.ppo_batch(trainer.nets, p, t, cfg.ppo)[0],
+    batch = jax.eval_shape(lambda p, t: ppo.ppo_batch(trainer.nets, p, t, cfg.ppo)[0],
                            state.params, tr)
     grads = jax.eval_shape(lambda prm, b: jax.grad(lambda t: ppo.ppo_loss(
         {**prm, **t}, trainer.nets, b, cfg.ppo)[0])(ppo.trainable(prm)), state.params, batch)
@@ -136,9 +139,9 @@ def reference_bytes(cfg) -> int:
     steps = cfg.ppo.num_envs * cfg.ppo.unroll_length
     total += steps // cfg.ppo.num_minibatches * kept + steps * peak  # the activations
     if cfg.algo != "ppo":
-        weights = jax.eval_shape(lambda p, d: phase.dataset_weights(
+        weights = jax.eval_shape(lambda p, d: bc.dataset_weights(
             trainer.nets, p, d, cfg.pair.bc, 0.99, 0.95, True), state.params, state.demos)
-        values = jax.eval_shape(lambda p, o: phase.dataset_values(trainer.nets, p, o),
+        values = jax.eval_shape(lambda p, o: bc.dataset_values(trainer.nets, p, o),
                                 state.params, state.demos.data.obs)
         total += _bytes(weights) + _bytes(values) + _bytes(state.failures)  # relabeled copy
         total += _bytes(state.params["policy"])  # the offline phase's gradients
@@ -154,8 +157,9 @@ def reference_bytes(cfg) -> int:
                                       ("stacking", "pair")])
 def test_gpu_presets_fit_and_the_estimate_is_near_the_state(monkeypatch, env, algo):
     fake_device(monkeypatch, 80)
-    cfg = config.replace(config.preset(env, "gpu"), algo=algo).validate()
-    estimated = sum(memory.estimate(cfg).values())
+    cfg = config.replace(presets.preset(env, "gpu"), algo=algo)
+    trainer = make_trainer(cfg)  # the pre-flight: it fits the faked 80 GiB
+    estimated = sum(memory.estimate(cfg, trainer=trainer).values())
     reference = reference_bytes(cfg)
     print(f"{env} {algo}: estimate {estimated / memory.GiB:.2f} GiB, reference "
           f"{reference / memory.GiB:.2f} GiB")
@@ -165,11 +169,11 @@ def test_gpu_presets_fit_and_the_estimate_is_near_the_state(monkeypatch, env, al
 
 def test_env_options_size_the_estimate():
     """A 3-cube arm scene is estimated as its own state, not the default scene's."""
-    base = config.preset("stacking", "gpu")
+    base = presets.preset("stacking", "gpu")
     small = config.replace(base, env_options=("n_cubes=3", "variant=arm"),
                            **{"curriculum.n_levels": 3})
     parts, small_parts = memory.estimate(base), memory.estimate(small)
-    trainer = train.Trainer(small)
+    trainer = make_trainer(small)
     state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     assert trainer.env.n_cubes == 3 and trainer.env.config.variant == "arm"
     assert small_parts[ENVS] == 2 * _bytes(state.env_state) != parts[ENVS]

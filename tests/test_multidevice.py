@@ -1,4 +1,4 @@
-"""Data parallelism on 4 devices (``pair_jax.parallel``): the sharded run equals the
+"""Data parallelism on 4 devices (``pair_jax.run.parallel``): the sharded run equals the
 one-device run on the same global batch (PPO on Push, a PAIR run on LineReach),
 checkpoints move between device counts (4 -> 1, 1 -> 2), and batch sizes the devices
 do not divide are refused.
@@ -16,7 +16,9 @@ import pytest
 from jax.sharding import PartitionSpec
 
 import envs_mjx
-from pair_jax import config, train
+from pair_jax import config
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
 from tests.test_train import tiny_push
@@ -41,7 +43,7 @@ def assert_close(a, b, what=""):
 def push(root, devices, calls=3):
     cfg = tiny_push(root, **{"run.total_env_steps": calls * PER_CALL,
                              "parallel.num_devices": devices})
-    return cfg, train.train(cfg, out=io.StringIO())["state"]
+    return cfg, loop.train(cfg, out=io.StringIO())["state"]
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +61,7 @@ def test_ppo_on_four_devices_equals_one_device(one_device, tmp_path):
     kernel = max(jax.tree_util.tree_leaves(four.params), key=lambda x: x.size)
     assert kernel.sharding.is_fully_replicated and len(kernel.sharding.device_set) == 4
     # and the program reduces the gradients and statistics across them
-    hlo = train.Trainer(cfg).train_call.lower(four).compile().as_text()
+    hlo = make_trainer(cfg).train_call.lower(four).compile().as_text()
     assert "all-reduce" in hlo
 
 
@@ -69,7 +71,7 @@ def test_checkpoints_move_between_device_counts(one_device, tmp_path):
     log = io.StringIO()
     cfg = tiny_push(tmp_path / "a", **{"run.total_env_steps": 3 * PER_CALL,
                                        "parallel.num_devices": 1})
-    resumed = train.train(cfg, out=log)["state"]
+    resumed = loop.train(cfg, out=log)["state"]
     assert "resuming" in log.getvalue()
     assert len(resumed.env_state.obs.sharding.device_set) == 1
     assert_close(one_device, resumed, "4 -> 1: ")
@@ -77,7 +79,7 @@ def test_checkpoints_move_between_device_counts(one_device, tmp_path):
     push(tmp_path / "b", 1, calls=2)
     cfg = tiny_push(tmp_path / "b", **{"run.total_env_steps": 3 * PER_CALL,
                                        "parallel.num_devices": 2})
-    resumed = train.train(cfg, out=io.StringIO())["state"]
+    resumed = loop.train(cfg, out=io.StringIO())["state"]
     assert len(resumed.env_state.obs.sharding.device_set) == 2
     assert_close(one_device, resumed, "1 -> 2: ")
 
@@ -87,7 +89,7 @@ def test_pair_on_four_devices_equals_one_device(tmp_path):
     for n in (1, 4):
         cfg = tiny_line(tmp_path / str(n), **{"run.total_env_steps": 600,
                                               "parallel.num_devices": n})
-        states[n] = train.train(cfg, out=io.StringIO())["state"]
+        states[n] = loop.train(cfg, out=io.StringIO())["state"]
     assert int(states[4].phase) == 2 and int(states[4].reduction_steps) > 0
     assert states[4].demos.data.obs.sharding.spec == PartitionSpec("data")
     assert_close(states[1], states[4])
@@ -101,6 +103,7 @@ def test_pair_on_four_devices_equals_one_device(tmp_path):
 ])
 def test_batches_the_devices_do_not_divide_are_refused(changes, match, tmp_path):
     cfg = tiny_push(tmp_path, **{"pair.online_steps": 128, **changes})
+    cfg.validate()  # static: the devices are the pre-flight's
     with pytest.raises(config.ConfigError, match=match):
-        cfg.validate()
-    config.replace(cfg, **{"parallel.num_devices": 1}).validate()
+        make_trainer(cfg)
+    make_trainer(config.replace(cfg, **{"parallel.num_devices": 1}))

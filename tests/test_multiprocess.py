@@ -13,8 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from pair_jax import train
-from pair_jax.checkpoint import Checkpointer
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import Checkpointer
 from tests.multiprocess_driver import STEPS
 from tests.test_train import tiny_push
 
@@ -43,7 +44,7 @@ def test_two_processes_equal_one(tmp_path):
     outs = [p.communicate(timeout=900)[0] for p in procs]
     for p, out in zip(procs, outs, strict=True):
         assert p.returncode == 0, out[-4000:]
-    one = train.train(tiny_push(tmp_path / "one", **{"run.total_env_steps": STEPS}),
+    one = loop.train(tiny_push(tmp_path / "one", **{"run.total_env_steps": STEPS}),
                       out=io.StringIO())["state"]
     expected = {jax.tree_util.keystr(p): np.asarray(x)
                 for p, x in jax.tree_util.tree_leaves_with_path(one.params)}
@@ -59,7 +60,7 @@ def test_two_processes_equal_one(tmp_path):
     assert [int(r.split(",")[0]) for r in rows[1:]] == [STEPS // 3, 2 * STEPS // 3, STEPS]
     cfg = tiny_push(runs, **{"run.total_env_steps": STEPS})
     ckpt = Checkpointer(str(run / "checkpoints"), 3)
-    state, meta = ckpt.restore(3, train.Trainer(cfg).abstract_state(), cfg)
+    state, meta = ckpt.restore(3, make_trainer(cfg).abstract_state(), cfg)
     ckpt.close()
     assert meta["env_steps"] == STEPS
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(one), jax.tree_util.tree_leaves(state),

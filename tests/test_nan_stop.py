@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import config, train
-from pair_jax.checkpoint import Checkpointer
+from pair_jax import config
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import Checkpointer
 from tests.probe_env import LineReach
 
 PER_CALL = 2 * 8 * 8  # 2 iterations of 8 envs x 8 steps
@@ -69,10 +71,10 @@ def _files(directory):
 def test_nan_observations_stop_the_run_and_keep_the_last_checkpoint(tmp_path):
     cfg = tiny(tmp_path, "nan_line_reach")
     run = tmp_path / "nan"
-    with pytest.raises(train.NonFiniteError,
+    with pytest.raises(loop.NonFiniteError,
                        match=r"NaN/inf in observations \(the physics produced NaN/inf\).* "
                              r"iteration 6; stopping without saving"):
-        train.train(cfg, out=io.StringIO())
+        loop.train(cfg, out=io.StringIO())
     ckpts = run / "checkpoints"
     assert sorted(os.listdir(ckpts)) == ["1", "2"]
     rows = (run / "metrics.csv").read_text().strip().splitlines()
@@ -81,8 +83,8 @@ def test_nan_observations_stop_the_run_and_keep_the_last_checkpoint(tmp_path):
     # difference between the envs, and it sits outside what the learner sees)
     clean_cfg = config.replace(tiny(tmp_path / "clean", "line_reach"),
                                **{"run.total_env_steps": 2 * PER_CALL})
-    clean = train.train(clean_cfg, out=io.StringIO())["state"]
-    trainer = train.Trainer(cfg)
+    clean = loop.train(clean_cfg, out=io.StringIO())["state"]
+    trainer = make_trainer(cfg)
     ckpt = Checkpointer(str(ckpts), 3)
     saved, meta = ckpt.restore(2, trainer.abstract_state(), cfg)
     ckpt.close()
@@ -94,7 +96,7 @@ def test_nan_observations_stop_the_run_and_keep_the_last_checkpoint(tmp_path):
     # the checkpoint directory as it was, byte for byte
     before = _files(ckpts)
     log = io.StringIO()
-    with pytest.raises(train.NonFiniteError, match="observations"):
-        train.train(cfg, out=log)
+    with pytest.raises(loop.NonFiniteError, match="observations"):
+        loop.train(cfg, out=log)
     assert "resuming" in log.getvalue()
     assert _files(ckpts) == before

@@ -19,12 +19,23 @@ import numpy as np
 import optax
 import pytest
 
-import envs_mjx
 from envs_mjx.wrappers import AutoReset
-from pair_jax import algorithms, awac, config, dt, phase, train, warm_start
-from pair_jax.checkpoint import Checkpointer
-from pair_jax.episodes import ONLINE, RELABELED, episode_start, store_init, store_valid_steps
-from pair_jax.networks import ActionDist, make_networks
+import envs_mjx
+from pair_jax.blocks import awac as awac_blocks
+from pair_jax.blocks import replay
+from pair_jax.nets import q as q_nets
+from pair_jax import algorithms, config, presets
+from pair_jax.blocks import warm_start
+from pair_jax.blocks.episodes import ONLINE, RELABELED, episode_start, store_init, store_valid_steps
+from pair_jax.nets.networks import ActionDist, make_networks
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import Checkpointer
+from pair_jax.nets import dt as dt_nets
+from pair_jax.trainers import awac, parts
+from pair_jax.trainers import dt
+from pair_jax.trainers import phase
+from pair_jax.trainers.ppo import PPOTrainer
 from tests.test_phase import _line_store, tiny_line, tiny_pair
 
 def _adam_steps(opt_state) -> int:
@@ -45,8 +56,11 @@ def test_variants_in_the_algorithm_table():
     a = algorithms.ALGORITHMS
     assert (a["phasic_awac"].online, a["phasic_awac"].offline) == ("awac", "awac")
     assert (a["phasic_dt"].online, a["phasic_dt"].offline) == ("ppo", "dt")
-    assert a["pair"].offline == "awbc" and set(phase.OFFLINE_STEPS) >= {"awbc", "awac", "dt"}
-    push = config.preset("push", "gpu")
+    assert a["pair"].offline == "awbc" and set(parts.OFFLINE) == {"awbc", "awac", "dt"}
+    for algo in a.values():  # every named part has an implementation
+        assert algo.networks in parts.NETWORKS and algo.online in parts.ONLINE
+        assert algo.offline in parts.OFFLINE and algo.trainer in ("ppo", "phase")
+    push = presets.preset("push", "gpu")
     awac_cfg = config.replace(push, algo="phasic_awac")
     dt_cfg = config.replace(push, algo="phasic_dt")
     # B.2.1: AWAC switches after 200k samples; DT does PAIR's PPO iterations per phase
@@ -61,9 +75,14 @@ def test_variants_in_the_algorithm_table():
         assert r.relabel and not r.reduction and r.phasic
     assert algorithms.intrinsic_alpha(awac_cfg) == 0.0 and algorithms.intrinsic_alpha(dt_cfg) == 0.5
     base = tiny_line("/tmp/unused")
-    assert phase.trainer_class(config.replace(base, algo="phasic_awac")) is awac.AWACTrainer
-    assert phase.trainer_class(config.replace(base, algo="phasic_dt")) is dt.DTTrainer
-    assert phase.trainer_class(config.replace(base, algo="pair")) is phase.PhaseTrainer
+    awac_t = make_trainer(config.replace(base, algo="phasic_awac"))
+    assert isinstance(awac_t, phase.PhaseTrainer) and isinstance(awac_t.online, awac.AWACOnline)
+    assert awac_t._offline_step is awac.awac_offline
+    dt_t = make_trainer(config.replace(base, algo="phasic_dt"))
+    assert isinstance(dt_t.nets, dt_nets.DTNetworks) and dt_t._offline_step is dt.dt_offline
+    pair_t = make_trainer(config.replace(base, algo="pair"))
+    assert isinstance(pair_t.online, phase.PPOOnline) and pair_t._offline_step is phase.awbc_offline
+    assert isinstance(make_trainer(config.replace(base, algo="ppo")), PPOTrainer)
     assert config.TrainConfig.from_dict(awac_cfg.to_dict()) == awac_cfg
 
 
@@ -78,14 +97,14 @@ def test_variants_in_the_algorithm_table():
 ])
 def test_variant_validation_names_the_field(changes, match):
     with pytest.raises(config.ConfigError, match=match):
-        config.replace(config.preset("push", "cpu"), **changes).validate()
+        config.replace(presets.preset("push", "cpu"), **changes).validate()
 
 
 def test_warm_start_must_fit_the_dataset(tmp_path):
     cfg = tiny_line(tmp_path, algo="phasic_dt", **{"pair.warm_start.enabled": True,
                                                    "pair.warm_start.transitions": 48 * 30 + 1})
     with pytest.raises(config.ConfigError, match="pair.warm_start.transitions: 1441 steps"):
-        train.Trainer(cfg)
+        make_trainer(cfg)
 
 
 # ------------------------------------------------------------------ contexts
@@ -97,29 +116,29 @@ def test_episode_context_by_hand():
     rew[5] = 1.0
     rew[7] = 5.0  # past the current step: never read
     cur = np.array([-1.0, -2.0], np.float32)
-    c = jax.device_get(dt.episode_context(obs, act, rew, jnp.int32(2), cur, k, 1.0))
+    c = jax.device_get(dt_nets.episode_context(obs, act, rew, jnp.int32(2), cur, k, 1.0))
     np.testing.assert_array_equal(c.mask, [0, 0, 1, 1, 1])
     np.testing.assert_array_equal(c.obs, [[0, 0], [0, 0], obs[0], obs[1], cur])
     np.testing.assert_array_equal(c.action[:, 0], [0, 0, act[0, 0], act[1, 0], 0])
     np.testing.assert_array_equal(c.timestep, [0, 0, 0, 1, 2])
     np.testing.assert_array_equal(c.rtg, [0, 0, 1, 1, 1])
-    c = jax.device_get(dt.episode_context(obs, act, rew, jnp.int32(7), cur, k, 1.0))
+    c = jax.device_get(dt_nets.episode_context(obs, act, rew, jnp.int32(7), cur, k, 1.0))
     np.testing.assert_array_equal(c.mask, [1] * 5)
     np.testing.assert_array_equal(c.obs, [obs[3], obs[4], obs[5], obs[6], cur])
     np.testing.assert_array_equal(c.action[:, 0], [act[3, 0], act[4, 0], act[5, 0], act[6, 0], 0])
     np.testing.assert_array_equal(c.timestep, [3, 4, 5, 6, 7])
     np.testing.assert_array_equal(c.rtg, [1, 1, 1, 0, 0])  # the reward of step 5 is spent
-    c0 = jax.device_get(dt.episode_context(obs, act, rew, jnp.int32(0), cur, k, 1.0))
+    c0 = jax.device_get(dt_nets.episode_context(obs, act, rew, jnp.int32(0), cur, k, 1.0))
     np.testing.assert_array_equal(c0.mask, [0, 0, 0, 0, 1])
     np.testing.assert_array_equal(c0.obs[-1], cur)
 
 
 def test_transformer_reads_only_the_visible_past():
     cfg = config.replace(config.TrainConfig(), **{**TINY_DT, "pair.dt.layers": 2})
-    nets = dt.make_dt_networks(cfg, 2, 3, 10)
+    nets = dt_nets.make_dt_networks(cfg, 2, 3, 10)
     params = nets.init(jax.random.PRNGKey(0), 3)
     rng = np.random.default_rng(0)
-    ctx = dt.Context(obs=jnp.asarray(rng.normal(size=(1, 5, 3)), jnp.float32),
+    ctx = dt_nets.Context(obs=jnp.asarray(rng.normal(size=(1, 5, 3)), jnp.float32),
                      action=jnp.asarray(rng.integers(0, 3, (1, 5, 2)), jnp.int32),
                      rtg=jnp.ones((1, 5)), timestep=jnp.asarray([[0, 0, 0, 1, 2]]),
                      mask=jnp.asarray([[False, False, True, True, True]]))
@@ -148,14 +167,16 @@ def test_transformer_reads_only_the_visible_past():
 def line_dt(tmp_path_factory):
     cfg = tiny_line(tmp_path_factory.mktemp("dt"), algo="phasic_dt",
                     **{**TINY_DT, "ppo.unroll_length": 40, "pair.online_steps": 8 * 40})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     return trainer, trainer.init(jax.random.PRNGKey(0))
 
 
 def test_dt_rollout_contexts_equal_a_reference_loop(line_dt):
     trainer, ps = line_dt
     k = trainer.cfg.pair.dt.context
-    _, _, _, _, tr = jax.device_get(jax.jit(trainer.collect)(ps, jax.random.PRNGKey(1)))
+    length = trainer.cfg.ppo.unroll_length
+    _, _, _, _, tr = jax.device_get(jax.jit(lambda s, key: trainer.collect(s, key, length))(
+        ps, jax.random.PRNGKey(1)))
     steps, envs = tr.done.shape
     assert tr.done.any(axis=0).all()  # every env ended an episode
     for b in range(envs):
@@ -183,27 +204,27 @@ def test_dt_rollout_contexts_equal_a_reference_loop(line_dt):
 
 # ------------------------------------------------------------- AWAC buffers
 def test_replay_ring_and_dataset_transitions():
-    rep = awac.replay_init(5, jnp.zeros(2), jnp.zeros(1, jnp.int32))
+    rep = replay.replay_init(5, jnp.zeros(2), jnp.zeros(1, jnp.int32))
 
     def rows(start, n):
         v = jnp.arange(start, start + n, dtype=jnp.float32)
-        return awac.TransitionBatch(obs=jnp.stack([v, v], -1), action=v[:, None].astype(jnp.int32),
+        return replay.TransitionBatch(obs=jnp.stack([v, v], -1), action=v[:, None].astype(jnp.int32),
                                     reward=v, next_obs=jnp.stack([v, v], -1) + 1,
                                     terminal=v > 100, mask=jnp.zeros(n, bool))
 
-    assert not bool(awac.replay_sample(rep, jax.random.PRNGKey(0), 4).mask.any())
-    rep = awac.replay_add(rep, rows(0, 3))
-    rep = awac.replay_add(rep, rows(3, 3))  # wraps: slot 0 now holds 5
+    assert not bool(replay.replay_sample(rep, jax.random.PRNGKey(0), 4).mask.any())
+    rep = replay.replay_add(rep, rows(0, 3))
+    rep = replay.replay_add(rep, rows(3, 3))  # wraps: slot 0 now holds 5
     np.testing.assert_array_equal(rep.data.reward, [5, 1, 2, 3, 4])
     assert int(rep.size) == 5 and int(rep.next_index) == 1 and bool(rep.data.mask.all())
-    s = awac.replay_sample(rep, jax.random.PRNGKey(0), 64)
+    s = replay.replay_sample(rep, jax.random.PRNGKey(0), 64)
     assert set(np.asarray(s.reward).tolist()) == {1, 2, 3, 4, 5} and bool(s.mask.all())
     np.testing.assert_array_equal(s.next_obs, s.obs + 1)
     with pytest.raises(ValueError, match="do not fit"):
-        awac.replay_add(rep, rows(0, 6))
+        replay.replay_add(rep, rows(0, 6))
 
     store = _line_store([(0.0, 0.3, [2] * 3), (0.3, 0.0, [0] * 2)], 4, 5)
-    d = jax.device_get(awac.dataset_transitions(store))
+    d = jax.device_get(replay.dataset_transitions(store))
     assert d.mask.sum() == 5 and d.terminal.sum() == 2
     obs = np.asarray(store.data.obs)
     for e, n in ((0, 3), (1, 2)):
@@ -217,7 +238,7 @@ def test_replay_ring_and_dataset_transitions():
 def test_expected_q_is_exact_for_small_categorical_spaces():
     cfg = config.TrainConfig(network=config.NetworkConfig(policy_hidden=(8,), value_hidden=(8,)))
     nets = make_networks(cfg.network, 2, 3)
-    model = awac.make_awac_networks(nets, cfg)
+    model = q_nets.make_awac_networks(nets, cfg)
     assert model.table.shape == (9, 2)
     q_params = model.q.init(jax.random.PRNGKey(0), jnp.zeros((1, 4)), jnp.zeros((1, 2)))
     obs = jax.random.normal(jax.random.PRNGKey(1), (3, 4))
@@ -229,7 +250,7 @@ def test_expected_q_is_exact_for_small_categorical_spaces():
         q_params, obs, jnp.broadcast_to(a, (3, 2))).min(0)))(pairs))  # [9, 3]
     want = sum(p[:, 0, a0] * p[:, 1, a1] * q_min[i] for i, (a0, a1) in enumerate(pairs.tolist()))
     np.testing.assert_allclose(exact, want, rtol=1e-5, atol=1e-6)
-    sampled = jax.jit(awac.AWACNetworks(nets, model.q, None, 4096).expected_q)(
+    sampled = jax.jit(q_nets.AWACNetworks(nets, model.q, None, 4096).expected_q)(
         q_params, obs, logits, jax.random.PRNGKey(3))
     np.testing.assert_allclose(sampled, want, atol=0.05)
 
@@ -240,7 +261,7 @@ def _nll(trainer, params, store):
     valid = np.asarray(store_valid_steps(store)).reshape(-1)
     idx = jnp.asarray(np.flatnonzero(valid))
     action = store.data.action.reshape((-1,) + store.data.action.shape[2:])[idx]
-    if isinstance(trainer, dt.DTTrainer):
+    if isinstance(trainer.nets, dt_nets.DTNetworks):
         x = dt.dataset_contexts(store, idx, trainer.cfg.pair.dt)
     else:
         x = store.data.obs.reshape((-1, store.data.obs.shape[-1]))[idx]
@@ -261,7 +282,7 @@ OFFLINE_CASES = {
 @pytest.mark.parametrize("step", sorted(OFFLINE_CASES))
 def test_offline_step_lowers_its_loss(tmp_path, step):
     algo, changes = OFFLINE_CASES[step]
-    trainer = train.Trainer(tiny_line(tmp_path, algo=algo, **changes))
+    trainer = make_trainer(tiny_line(tmp_path, algo=algo, **changes))
     assert trainer.algo.offline == step
     ps = trainer.init(jax.random.PRNGKey(0))
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3), (-0.2, 0.0, [2, 2])], 4, 6)
@@ -270,8 +291,8 @@ def test_offline_step_lowers_its_loss(tmp_path, step):
     assert after < before - 0.3, (before, after)
     assert all(np.isfinite(v) for v in jax.device_get(metrics).values())
     if step == "awac":  # the critics fit the dataset's TD targets too
-        data = awac.dataset_transitions(store)
-        loss = lambda p: float(awac.awac_losses(trainer.model, p, data, jax.random.PRNGKey(2),  # noqa: E731
+        data = replay.dataset_transitions(store)
+        loss = lambda p: float(awac_blocks.awac_losses(trainer.online.model, p, data, jax.random.PRNGKey(2),  # noqa: E731
                                                 trainer.cfg.pair.awac, 0.99)["loss/awac_critic"])
         assert loss(new.params) < 0.5 * loss(ps.params), (loss(ps.params), loss(new.params))
         assert int(metrics["awac_offline/transitions"]) == 10
@@ -323,10 +344,11 @@ def test_warm_start_yields_only_successful_relabeled_episodes():
 def test_phasic_awac_phase_on_push(tmp_path):
     cfg = tiny_pair(tmp_path, algo="phasic_awac", **{"pair.reduction.enabled": False,
                                                      **TINY_AWAC})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps0 = trainer.init(jax.random.PRNGKey(3))
     ps, m = jax.device_get(trainer.train_call(ps0))
-    assert isinstance(ps, awac.AWACState) and bool(m["finite_params"]) and bool(m["finite_obs"])
+    assert isinstance(ps, phase.PhaseState) and ps.replay is not None
+    assert bool(m["finite_params"]) and bool(m["finite_obs"])
     online = 2 * 8 * 8
     assert int(ps.phase) == 1 and int(ps.iteration) == 2 and int(ps.env_steps) == online
     # every online step went into the replay buffer, successes as terminal
@@ -362,7 +384,7 @@ def test_phasic_dt_phase_warm_started_on_line(tmp_path):
                     **{**TINY_DT, "pair.warm_start.enabled": True,
                        "pair.warm_start.transitions": 200, "pair.warm_start.num_envs": 16,
                        "pair.warm_start.unroll_length": 30, "pair.bc.batch_size": 32})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps0 = jax.device_get(trainer.init(jax.random.PRNGKey(0)))
     # the run starts from the offline phase on the warm-start dataset
     warm = int(ps0.demos.data.mask[ps0.demos.valid].sum())
@@ -384,7 +406,7 @@ def test_phasic_dt_phase_warm_started_on_push(tmp_path):
                     **{**TINY_DT, "pair.reduction.enabled": False,
                        "pair.warm_start.enabled": True, "pair.warm_start.transitions": 200,
                        "pair.warm_start.num_envs": 16, "pair.warm_start.unroll_length": 20})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps0 = jax.device_get(trainer.init(jax.random.PRNGKey(0)))
     warm = int(ps0.demos.data.mask[ps0.demos.valid].sum())
     assert 200 - 20 < warm <= 200
@@ -415,10 +437,10 @@ def test_variant_learns_line_reach(tmp_path, algo):
         "run.total_env_steps": 24 * 1024, "run.eval_episodes": 256, "run.checkpoint_every": 100,
     }
     cfg = tiny_line(tmp_path, algo=algo, **changes)
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     before = float(trainer.evaluate(trainer.init(jax.random.PRNGKey(0)).params,
                                     jax.random.PRNGKey(1))["success"])
-    params = train.train(cfg, out=io.StringIO())["state"].params
+    params = loop.train(cfg, out=io.StringIO())["state"].params
     after = float(trainer.evaluate(params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(params, jax.random.PRNGKey(1), task="far")["success"])
     assert before < 0.6 and after > 0.9 and far == 1.0, (before, after, far)

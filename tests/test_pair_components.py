@@ -11,8 +11,12 @@ import numpy as np
 import pytest
 
 from envs_mjx.base import Snapshot
-from pair_jax import bc, episodes, intrinsic, reduction, relabel
-from pair_jax.episodes import ONLINE, REDUCTION, RELABELED, Episodes
+from pair_jax.blocks import bc
+from pair_jax.blocks import episodes
+from pair_jax.blocks import intrinsic
+from pair_jax.blocks import reduction
+from pair_jax.blocks import relabel
+from pair_jax.blocks.episodes import ONLINE, REDUCTION, RELABELED, Episodes
 from pair_jax.config import CEMConfig, ReductionConfig
 from tests.chain_env import LEFT, RIGHT, ChainEnv, toward_goal_act
 
@@ -68,22 +72,19 @@ def limited_value(gamma: float, reach: int):
 
 
 # ---------------------------------------------------------- intrinsic reward
-def test_reward_streams_value_difference_and_switch():
-    env_reward = jnp.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
+def test_value_difference_scale_and_episode_end():
     values = jnp.array([[0.1, 0.5], [0.4, 0.9], [0.8, 0.2]])
     next_values = jnp.array([[0.4, 0.9], [0.8, 0.95], [0.7, 0.3]])
     end = jnp.array([[0, 0], [0, 1], [1, 0]])
-    f = jax.jit(intrinsic.reward_streams, static_argnums=3)
-    sparse, total = f(env_reward, values, next_values, 0.5)
-    np.testing.assert_allclose(sparse, env_reward)
-    np.testing.assert_allclose(total, env_reward + 0.5 * (next_values - values), atol=1e-6)
-    sparse, total = f(env_reward, values, next_values, None)
-    np.testing.assert_allclose(total, env_reward)
-    sparse, total = f(env_reward, values, next_values, 0.0)
-    np.testing.assert_allclose(total, env_reward)
-    _, total = jax.jit(intrinsic.reward_streams)(env_reward, values, next_values, 0.5, end)
-    expected = np.where(end, 0.0, 0.5 * (next_values - values)) + env_reward
-    np.testing.assert_allclose(total, expected, atol=1e-6)
+    f = jax.jit(intrinsic.value_difference)
+    np.testing.assert_allclose(f(values, next_values, 0.5), 0.5 * (next_values - values),
+                               atol=1e-6)
+    np.testing.assert_allclose(f(values, next_values, 0.0), np.zeros((3, 2)))
+    expected = np.where(end, 0.0, 0.5 * (next_values - values))
+    np.testing.assert_allclose(f(values, next_values, 0.5, end), expected, atol=1e-6)
+    # no gradient flows into the critic through the reward
+    grad = jax.grad(lambda v: f(v, next_values, 0.5).sum())(values)
+    np.testing.assert_allclose(grad, np.zeros((3, 2)))
 
 
 # ----------------------------------------------------------- episode store

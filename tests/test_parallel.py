@@ -1,4 +1,4 @@
-"""``pair_jax.parallel`` on one device: which state fields are split on the data axis,
+"""``pair_jax.run.parallel`` on one device: which state fields are split on the data axis,
 ``constrain`` outside a program, the multi-process settings from the environment; and
 ``tests/test_multidevice.py`` run in a subprocess on 4 CPU host devices."""
 
@@ -12,7 +12,10 @@ import pytest
 from jax.sharding import PartitionSpec as P
 
 import envs_mjx
-from pair_jax import config, parallel, train
+from pair_jax.blocks import sharding
+from pair_jax import config
+from pair_jax.run import parallel
+from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_memory import tiny_pair
 
@@ -27,7 +30,7 @@ def _specs(tree):
 
 def test_batch_fields_are_split_the_rest_replicated():
     for seeds, axis in ((1, 0), (3, 1)):
-        trainer = train.Trainer(tiny_pair(**{"run.num_seeds": seeds}))
+        trainer = make_trainer(tiny_pair(**{"run.num_seeds": seeds}))
         abstract = trainer.abstract_state()
         specs = _specs(trainer.state_sharding(seeds > 1))
         split = P(*([None] * axis), "data")
@@ -40,19 +43,19 @@ def test_batch_fields_are_split_the_rest_replicated():
         # the restore target carries the shardings
         assert abstract.env_state.obs.sharding.spec == split
         assert abstract.env_state.obs.shape[: axis + 1] == (seeds, 8)[-(axis + 1):]
-    ppo = train.Trainer(tiny_pair(algo="ppo"))
+    ppo = make_trainer(tiny_pair(algo="ppo"))
     assert {k for k, s in _specs(ppo.state_sharding()).items() if s != P()} == {
         k for k in _specs(ppo.state_sharding()) if k.startswith(".env_state")}
 
 
 def test_constrain_outside_a_program_is_the_identity():
     x = {"a": jnp.ones((4, 3)), "b": jnp.ones(())}
-    assert parallel.constrain(x) is x
-    mesh = parallel.make_mesh(tiny_pair())
-    with parallel.using(mesh):
-        assert parallel.active_mesh() is mesh
-        y = jax.jit(lambda t: parallel.constrain(t, axis=1))(x)
-    assert parallel.active_mesh() is None
+    assert sharding.constrain(x) is x
+    mesh = sharding.make_mesh(tiny_pair())
+    with sharding.using(mesh):
+        assert sharding.active_mesh() is mesh
+        y = jax.jit(lambda t: sharding.constrain(t, axis=1))(x)
+    assert sharding.active_mesh() is None
     assert y["a"].shape == (4, 3) and float(y["b"]) == 1.0
 
 
@@ -74,7 +77,7 @@ def test_distributed_settings_from_config_and_environment(monkeypatch):
 
 def test_more_devices_than_visible_are_refused():
     with pytest.raises(config.ConfigError, match=r"parallel.num_devices: 64 devices asked for"):
-        tiny_pair(**{"parallel.num_devices": 64}).validate()
+        make_trainer(tiny_pair(**{"parallel.num_devices": 64}))
 
 
 def test_four_host_devices():

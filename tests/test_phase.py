@@ -14,13 +14,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs_mjx
 from envs_mjx.antmaze import AntMaze
 from envs_mjx.base import Snapshot
 from envs_mjx.push import Push
-from pair_jax import algorithms, cli, config, phase, ppo, train
-from pair_jax.episodes import ONLINE, REDUCTION, RELABELED, Episodes, store_add, store_init
-from pair_jax.networks import make_networks
+import envs_mjx
+from pair_jax.blocks import bc
+from pair_jax.blocks import sil as sil_loss_mod
+from pair_jax import algorithms, cli, config, presets
+from pair_jax.blocks import ppo
+from pair_jax.blocks.episodes import ONLINE, REDUCTION, RELABELED, Episodes, store_add, store_init
+from pair_jax.nets.networks import make_networks
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.trainers import phase
+from pair_jax.trainers.ppo import PPOTrainer
 from tests.probe_env import LineReach
 
 
@@ -55,7 +62,7 @@ def test_algo_choices_are_the_algorithm_table():
 
 
 def test_presets_follow_table_2():
-    push, ant = config.preset("push", "gpu"), config.preset("antmaze", "gpu")
+    push, ant = presets.preset("push", "gpu"), presets.preset("antmaze", "gpu")
     assert push.pair.online_steps == 10 * 2**14 and ant.pair.online_steps == 20 * 2**18
     pair = lambda c: config.replace(c, algo="pair")  # noqa: E731
     assert algorithms.online_iterations(pair(push)) == 10
@@ -63,7 +70,7 @@ def test_presets_follow_table_2():
     # the paper's Push PAIR relabels only; AntMaze PAIR relabels and reduces
     assert not algorithms.resolve(pair(push)).reduction and algorithms.resolve(pair(push)).relabel
     assert algorithms.resolve(pair(ant)).reduction
-    for c in (push, ant, config.preset("push"), config.preset("antmaze")):
+    for c in (push, ant, presets.preset("push"), presets.preset("antmaze")):
         assert c.ppo.intrinsic_alpha == 0.5 and c.pair.bc.batch_size == 64
         assert c.pair.bc.epochs == 10 and c.pair.bc.beta == 1.0
         for name in algorithms.ALGORITHMS:
@@ -86,9 +93,9 @@ def test_presets_follow_table_2():
 ])
 def test_validation_names_the_pair_field(changes, match):
     with pytest.raises(config.ConfigError, match=match):
-        config.replace(config.preset("push", "cpu"), **changes).validate()
+        config.replace(presets.preset("push", "cpu"), **changes).validate()
     if changes.get("algo") != "sir":  # ppo ignores the pair settings
-        config.replace(config.preset("push", "cpu"), **{**changes, "algo": "ppo"}).validate()
+        config.replace(presets.preset("push", "cpu"), **{**changes, "algo": "ppo"}).validate()
 
 
 def test_cli_lists_and_parses_the_pair_fields(capsys):
@@ -104,20 +111,20 @@ def test_cli_lists_and_parses_the_pair_fields(capsys):
     cfg = cli.parse_train_args(["--env", "push", "--scale", "cpu", "--algo", "sir",
                                 "--pair.reduction.enabled", "--pair.sl-coef", "0.2"])
     assert cfg.algo == "sir" and cfg.pair.reduction.enabled and cfg.pair.sl_coef == 0.2
-    assert cfg.validate().pair.online_steps == config.preset("push", "cpu").pair.online_steps
+    assert cfg.validate().pair.online_steps == presets.preset("push", "cpu").pair.online_steps
 
 
 def test_trainer_dispatches_on_algo():
     base = config.TrainConfig(env="line_reach", algo="ppo", ppo=config.PPOConfig(num_envs=4, unroll_length=8,
                                                                      num_minibatches=2),
                               pair=config.PAIRConfig(online_steps=64))
-    assert type(train.Trainer(base)) is train.Trainer
+    assert type(make_trainer(base)) is PPOTrainer
     for name in ("pair", "gcsl", "sil"):
-        t = train.Trainer(config.replace(base, algo=name))
+        t = make_trainer(config.replace(base, algo=name))
         assert isinstance(t, phase.PhaseTrainer) and t.algo.name == name
-    assert train.Trainer(config.replace(base, algo="pair")).online_iterations == 2
+    assert make_trainer(config.replace(base, algo="pair")).online_iterations == 2
     with pytest.raises(config.ConfigError, match="pair.reduction.horizon"):
-        train.Trainer(config.replace(base, algo="pair", **{"pair.reduction.horizon": 7}))
+        make_trainer(config.replace(base, algo="pair", **{"pair.reduction.horizon": 7}))
 
 
 # ------------------------------------------------------ offline phase, SL loss
@@ -159,8 +166,8 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
     # 3 demonstrations (5 + 3 + 2 = 10 transitions) in a store of 4 slots of length 6
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3), (-0.2, 0.0, [2, 2])], 4, 6)
     cfg = config.BCConfig(epochs=30, batch_size=4, learning_rate=1e-2)
-    opt = phase.make_bc_optimizer(cfg)
-    run = jax.jit(phase.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9))
+    opt = bc.make_bc_optimizer(cfg)
+    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9))
     new, opt_state, m = run(nets, opt, params, opt.init(params["policy"]), store,
                             jax.random.PRNGKey(1), cfg, 0.99, 0.95, weighted)
     assert int(m["bc/steps"]) == 30 * math.ceil(10 / 4)  # empty slots cost no steps
@@ -179,7 +186,7 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
 def test_sample_sl_batch_and_joint_loss(line_nets):
     nets, params = line_nets
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3)], 4, 6)
-    sl = jax.jit(phase.sample_sl_batch, static_argnums=(2, 3))(jax.random.PRNGKey(0), store, 256,
+    sl = jax.jit(sil_loss_mod.sample_sl_batch, static_argnums=(2, 3))(jax.random.PRNGKey(0), store, 256,
                                                                0.9)
     assert bool(sl.mask.all())
     starts = {0.0: 5, 0.3: 3}  # the returns are gamma^(steps to the end)
@@ -189,26 +196,26 @@ def test_sample_sl_batch_and_joint_loss(line_nets):
         assert a[0] == [2, 0][ep] and r == pytest.approx(0.9 ** ([5, 3][ep] - 1 - t))
     assert len({tuple(o) for o in np.asarray(sl.obs)}) == sum(starts.values())
     empty = _line_store([], 4, 6)
-    sl0 = phase.sample_sl_batch(jax.random.PRNGKey(0), empty, 8, 0.9)
+    sl0 = sil_loss_mod.sample_sl_batch(jax.random.PRNGKey(0), empty, 8, 0.9)
     assert not bool(sl0.mask.any())
-    loss0, m0 = phase.sil_loss(params, nets, sl0, 0.01, -14.0)
+    loss0, m0 = sil_loss_mod.sil_loss(params, nets, sl0, 0.01, -14.0)
     assert float(loss0) == 0.0
 
     rl = ppo.Batch(obs=sl.obs, action=sl.action, log_prob=jnp.zeros(256), advantage=sl.ret,
                    return_total=sl.ret, return_sparse=sl.ret, value_total=jnp.zeros(256),
                    value_sparse=jnp.zeros(256))
     pcfg = config.PPOConfig()
-    joint = phase.JointBatch(rl=rl, sl=sl)
+    joint = sil_loss_mod.JointBatch(rl=rl, sl=sl)
     rl_loss, _ = ppo.ppo_loss(params, nets, rl, pcfg)
-    sil, _ = phase.sil_loss(params, nets, sl, 0.01, -14.0)
-    total, m = phase.joint_loss(params, nets, joint, pcfg, 0.1, 0.01, -14.0)
+    sil, _ = sil_loss_mod.sil_loss(params, nets, sl, 0.01, -14.0)
+    total, m = sil_loss_mod.joint_loss(params, nets, joint, pcfg, 0.1, 0.01, -14.0)
     np.testing.assert_allclose(total, rl_loss + 0.1 * sil, rtol=1e-6)
     assert float(sil) > 0 and "loss/sl" in m and joint.obs.shape == (256, 2)
 
 
 # ------------------------------------------------------------- PAIR on Push
 def tiny_pair(tmp, env="push_near", **changes):
-    cfg = config.preset("push", "cpu")
+    cfg = presets.preset("push", "cpu")
     base = {
         "env": env, "algo": "pair",
         "ppo.num_envs": 8, "ppo.unroll_length": 24, "ppo.num_minibatches": 2, "ppo.num_epochs": 1,
@@ -226,7 +233,7 @@ def tiny_pair(tmp, env="push_near", **changes):
 
 @pytest.fixture(scope="module")
 def push_phase(tmp_path_factory):
-    trainer = train.Trainer(tiny_pair(tmp_path_factory.mktemp("push")))
+    trainer = make_trainer(tiny_pair(tmp_path_factory.mktemp("push")))
     ps0 = trainer.init(jax.random.PRNGKey(3))
     ps1, metrics = trainer.train_call(ps0)
     return trainer, ps1, jax.device_get(ps1), jax.device_get(metrics)
@@ -311,20 +318,20 @@ def tiny_line(tmp, **changes):
 
 def test_pair_resume_equals_uninterrupted_run(tmp_path):
     # a phase is 256 online steps plus what reduction spends (not known in advance)
-    full = train.train(tiny_line(tmp_path / "a", **{"run.total_env_steps": 1000}),
+    full = loop.train(tiny_line(tmp_path / "a", **{"run.total_env_steps": 1000}),
                        out=io.StringIO())["state"]
     assert int(full.phase) >= 3, int(full.phase)
     rows = (tmp_path / "a" / "tiny" / "metrics.csv").read_text().strip().splitlines()
     after_two = int(float(rows[2].split(",")[0]))  # env_steps after phase 2
-    part = train.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": after_two}),
+    part = loop.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": after_two}),
                        out=io.StringIO())["state"]
     assert int(part.phase) == 2
     log = io.StringIO()
-    resumed = train.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": 1000}),
+    resumed = loop.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": 1000}),
                           out=log)["state"]
     assert "resuming" in log.getvalue()
-    # the checkpoints leave out the stores that the next phase clears (pair_jax.portable)
-    assert_same_run_state(full, resumed, train.Trainer(tiny_line(tmp_path / "a")))
+    # the checkpoints leave out the stores that the next phase clears (pair_jax.run.portable)
+    assert_same_run_state(full, resumed, make_trainer(tiny_line(tmp_path / "a")))
     assert int(resumed.reduction_steps) > 0 and int(resumed.demos.valid.sum()) > 0
     rows = (tmp_path / "b" / "tiny" / "metrics.csv").read_text().strip().splitlines()
     header = rows[0].split(",")
@@ -335,7 +342,7 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
 
 def assert_same_run_state(a, b, trainer) -> None:
     """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots."""
-    from pair_jax import portable  # noqa: PLC0415
+    from pair_jax.run import portable  # noqa: PLC0415
 
     dead = portable.dead_fields(trainer)
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
@@ -354,7 +361,7 @@ def assert_same_run_state(a, b, trainer) -> None:
 def test_baselines_keep_their_dataset_and_switch_blocks(tmp_path, algo):
     cfg = tiny_line(tmp_path, algo=algo, **{"run.iterations_per_call": 2,
                                            "pair.stores.demo_capacity": 256})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps0 = trainer.init(jax.random.PRNGKey(0))
     ps1, m1 = trainer.train_call(ps0)
     ps2, m2 = jax.device_get(trainer.train_call(ps1))
@@ -387,10 +394,10 @@ def test_pair_learns_line_reach(tmp_path):
         "pair.bc.learning_rate": 1e-3,
         "run.total_env_steps": 48 * 1024, "run.eval_episodes": 256, "run.checkpoint_every": 100,
     })
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     before = float(trainer.evaluate(trainer.init(jax.random.PRNGKey(0)).params,
                                     jax.random.PRNGKey(1))["success"])
-    result = train.train(cfg, out=io.StringIO())
+    result = loop.train(cfg, out=io.StringIO())
     params = result["state"].params
     after = float(trainer.evaluate(params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(params, jax.random.PRNGKey(1), task="far")["success"])
@@ -413,7 +420,7 @@ envs_mjx.registry.setdefault("antmaze_short", ShortAntMaze)
 
 @pytest.mark.slow
 def test_one_pair_phase_on_antmaze(tmp_path):
-    cfg = config.replace(config.preset("antmaze", "cpu"), **{
+    cfg = config.replace(presets.preset("antmaze", "cpu"), **{
         "env": "antmaze_short", "algo": "pair", "ppo.num_envs": 4, "ppo.unroll_length": 16,
         "ppo.num_minibatches": 2, "ppo.num_epochs": 1,
         "network.policy_hidden": (16,), "network.value_hidden": (16,),
@@ -421,7 +428,7 @@ def test_one_pair_phase_on_antmaze(tmp_path):
         "pair.stores.failure_capacity": 8, "pair.reduction.cem.population": 16,
         "pair.bc.epochs": 1, "pair.bc.batch_size": 16,
     })
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps, m = jax.device_get(trainer.train_call(trainer.init(jax.random.PRNGKey(0))))
     assert bool(m["finite_obs"]) and bool(m["finite_params"])
     n_fail = int(m["episodes"] - m["successes"])

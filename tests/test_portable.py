@@ -23,7 +23,11 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import algorithms, cli, config, portable, train
+from pair_jax import algorithms, cli, config, presets
+from pair_jax.run import checkpoint
+from pair_jax.run import loop
+from pair_jax.run import portable
+from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_offline import TINY_AWAC, TINY_DT
 from tests.test_phase import assert_same_run_state, tiny_line
@@ -45,14 +49,14 @@ def _nbytes(tree) -> int:
     ("sil", ("failures.data", "failures.valid")),
 ])
 def test_dead_fields_follow_keep_dataset(algo, dead):
-    cfg = config.replace(config.preset("push"), algo=algo)
+    cfg = config.replace(presets.preset("push"), algo=algo)
     algo_ = None if algo == "ppo" else algorithms.resolve(cfg)
     assert portable.dead_fields(types.SimpleNamespace(algo=algo_)) == dead
 
 
 def test_full_checkpoint_leaves_out_the_stores(tmp_path):
     cfg = tiny_line(tmp_path, **{"run.total_env_steps": 1})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     abstract = trainer.abstract_state()
     stripped = portable.strip(trainer, abstract)
     assert _nbytes(stripped) == _nbytes(abstract) - _nbytes(abstract.demos.data) \
@@ -72,16 +76,16 @@ def test_resume_equals_uninterrupted_run_every_algo(tmp_path, algo):
     total = 1000
     tiny = TINY_AWAC if algo == "phasic_awac" else TINY_DT if algo == "phasic_dt" else {}
     cfg = tiny_line(tmp_path / "a", algo=algo, **{"run.total_env_steps": total, **tiny})
-    trainer = train.Trainer(cfg)  # one compile for the three runs
-    full = train.train(cfg, out=io.StringIO(), trainer=trainer)["state"]
+    trainer = make_trainer(cfg)  # one compile for the three runs
+    full = loop.train(cfg, out=io.StringIO(), trainer=trainer)["state"]
     rows = (tmp_path / "a" / "tiny" / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) >= 4, rows  # at least 3 calls
     after_two = int(float(rows[2].split(",")[0]))
     part_cfg = config.replace(cfg, **{"run.runs_dir": str(tmp_path / "b")})
-    train.train(config.replace(part_cfg, **{"run.total_env_steps": after_two}),
+    loop.train(config.replace(part_cfg, **{"run.total_env_steps": after_two}),
                 out=io.StringIO(), trainer=trainer)
     log = io.StringIO()
-    resumed = train.train(part_cfg, out=log, trainer=trainer)["state"]
+    resumed = loop.train(part_cfg, out=log, trainer=trainer)["state"]
     assert "resuming" in log.getvalue()
     assert_same_run_state(full, resumed, trainer)
 
@@ -91,7 +95,7 @@ def test_resume_equals_uninterrupted_run_every_algo(tmp_path, algo):
 def gpu_shapes():
     out = {}
     for env in ("antmaze", "stacking"):
-        trainer = train.Trainer(config.replace(config.preset(env, "gpu"), algo="pair"))
+        trainer = make_trainer(config.replace(presets.preset(env, "gpu"), algo="pair"))
         out[env] = (trainer, jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0)))
     return out
 
@@ -115,7 +119,7 @@ def test_gpu_preset_sizes(gpu_shapes, env):
 def ppo_file(tmp_path_factory):
     root = tmp_path_factory.mktemp("portable")
     cfg = probe_cfg(root / "runs")
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     state = trainer.init_run()
     path = str(root / "x.pair")
     portable.export(path, state, cfg, {"calls": 0, "env_steps": 0, "seed_env_steps": [0]})
@@ -141,7 +145,7 @@ def _refused(cfg, path, match, root):
     (run / "metrics.csv").write_text("env_steps,iteration\n8,1\n")
     cfg = config.replace(cfg, **{"run.runs_dir": str(root / "target"), "run.resume_from": path})
     with pytest.raises(portable.PortableError, match=match):
-        train.train(cfg, out=io.StringIO())
+        loop.train(cfg, out=io.StringIO())
     assert (run / "metrics.csv").read_text() == "env_steps,iteration\n8,1\n"  # untouched
     assert not (run / "config.json").exists()
     assert not (run / "checkpoints").exists() or not os.listdir(run / "checkpoints")
@@ -175,10 +179,10 @@ import io, json, sys
 import envs_mjx
 from tests.probe_env import LineReach
 envs_mjx.registry.setdefault("line_reach", LineReach)
-from pair_jax import config, train
+from pair_jax import config
 cfg = config.TrainConfig.from_dict(json.loads(sys.argv[1]))
-trainer = train.Trainer(cfg)
-train.train(cfg, out=sys.stdout, trainer=trainer)
+trainer = make_trainer(cfg)
+loop.train(cfg, out=sys.stdout, trainer=trainer)
 print("train_call programs", trainer.train_call._cache_size())
 """
 
@@ -188,7 +192,7 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     per_call = 8 * 32 * 32
     first = probe_cfg(tmp_path / "one", **{"run.total_env_steps": 2 * per_call,
                                            "run.export_every": 1})
-    train.train(first, out=io.StringIO())
+    loop.train(first, out=io.StringIO())
     path = portable.run_file(first)
     assert os.path.getsize(path) < 1e6
     moved = str(tmp_path / "moved.pair")
@@ -210,8 +214,8 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
                                                  "moved.pair"]
     assert sorted(os.listdir(run / "checkpoints"), key=int) == ["3", "4", "5"]  # calls go on
     # learns as the uninterrupted run of test_train.test_ppo_learns_line_reach must
-    trainer = train.Trainer(second)
-    ckpt = train.Checkpointer(str(run / "checkpoints"), 10)
+    trainer = make_trainer(second)
+    ckpt = checkpoint.Checkpointer(str(run / "checkpoints"), 10)
     ts, meta = portable.restore_full(ckpt, 5, trainer, second)
     ckpt.close()
     after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pair_jax import ppo
+from pair_jax.blocks import ppo
 from pair_jax.config import NetworkConfig, PPOConfig
-from pair_jax.networks import ActionDist, make_networks
+from pair_jax.nets.networks import ActionDist, make_networks
 
 
 def test_gae_hand_computed_termination():

@@ -5,8 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import envs_mjx
 from envs_mjx.wrappers import AutoReset
+import envs_mjx
 from tests.goal_contract import assert_success_is_reward
 
 B = 32  # batch of envs for every compiled function

@@ -18,9 +18,13 @@ import jax
 import numpy as np
 import pytest
 
-from pair_jax import ckpt_integrity, cli, train
-from pair_jax.checkpoint import CheckpointError, CorruptCheckpointError
-from pair_jax.runlock import RunLock, RunLockedError
+from pair_jax import cli
+from pair_jax.run import checkpoint
+from pair_jax.run import ckpt_integrity
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import CheckpointError, CorruptCheckpointError
+from pair_jax.run.runlock import RunLock, RunLockedError
 from tests.test_train import tiny_push
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -32,14 +36,14 @@ def run(tmp_path_factory):
     """``(cfg, run_dir, final state)`` of a 3-call run with checkpoints 1, 2, 3."""
     root = tmp_path_factory.mktemp("reliable")
     cfg = tiny_push(root, **{"run.total_env_steps": STEPS})
-    out = train.train(cfg, out=io.StringIO())
+    out = loop.train(cfg, out=io.StringIO())
     return cfg, os.path.join(str(root), "tiny"), out["state"]
 
 
 def restore_last(cfg, run_dir):
-    ckpt = train.Checkpointer(os.path.join(run_dir, "checkpoints"), 3)
+    ckpt = checkpoint.Checkpointer(os.path.join(run_dir, "checkpoints"), 3)
     try:
-        return ckpt.restore(3, train.Trainer(cfg).abstract_state(), cfg)[0]
+        return ckpt.restore(3, make_trainer(cfg).abstract_state(), cfg)[0]
     finally:
         ckpt.close()
 
@@ -141,7 +145,7 @@ def test_evaluate_exits_nonzero_on_a_damaged_checkpoint(run, tmp_path, capsys):
 # ------------------------------------------------------------------------ run lock
 HOLDER = textwrap.dedent("""
     import sys, time
-    from pair_jax.runlock import RunLock
+    from pair_jax.run.runlock import RunLock
     with RunLock(sys.argv[1]):
         print("held", flush=True)
         time.sleep(120)
@@ -180,7 +184,7 @@ def test_train_refuses_a_held_run_and_leaves_its_checkpoints(run, tmp_path):
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(RunLockedError, match=f"pid {holder.pid}"):
-            train.train(cfg, out=io.StringIO())
+            loop.train(cfg, out=io.StringIO())
     finally:
         holder.kill()
         holder.wait()

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import plotting, train
+from pair_jax import plotting
+from pair_jax.run import loop
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
 from tests.test_train import tiny_push
@@ -45,14 +46,14 @@ def push_seeds(tmp_path_factory):
     two-seed run is stopped after 2 calls and resumed."""
     root = tmp_path_factory.mktemp("seeds")
     steps = 3 * PER_CALL
-    singles = [train.train(tiny_push(root / f"s{s}", **{"run.seed": s, "run.total_env_steps": steps}),
+    singles = [loop.train(tiny_push(root / f"s{s}", **{"run.seed": s, "run.total_env_steps": steps}),
                            out=io.StringIO())["state"] for s in (3, 4)]
     many = {"run.seed": 3, "run.num_seeds": 2, "run.eval_every": 3, "run.name": "",
             "run.progress": True}
-    train.train(tiny_push(root / "m", **many, **{"run.total_env_steps": 2 * PER_CALL}),
+    loop.train(tiny_push(root / "m", **many, **{"run.total_env_steps": 2 * PER_CALL}),
                 out=io.StringIO())
     log = io.StringIO()
-    result = train.train(tiny_push(root / "m", **many, **{"run.total_env_steps": steps}), out=log)
+    result = loop.train(tiny_push(root / "m", **many, **{"run.total_env_steps": steps}), out=log)
     return singles, result, log.getvalue(), root / "m" / "push-ppo-s3-4"
 
 
@@ -103,11 +104,11 @@ def test_plot_averages_the_seeds_of_one_run(push_seeds, tmp_path):
 def test_pair_seeds_stop_where_their_own_runs_stop(tmp_path):
     # a phase spends 256 online steps plus what reduction spends, different for each seed
     steps = 700
-    singles = [train.train(tiny_line(tmp_path / f"s{s}", **{"run.seed": s,
+    singles = [loop.train(tiny_line(tmp_path / f"s{s}", **{"run.seed": s,
                                                             "run.total_env_steps": steps}),
                            out=io.StringIO())["state"] for s in (0, 1)]
     cfg = tiny_line(tmp_path / "m", **{"run.num_seeds": 2, "run.total_env_steps": steps})
-    state = train.train(cfg, out=io.StringIO())["state"]
+    state = loop.train(cfg, out=io.StringIO())["state"]
     assert int(singles[0].env_steps) != int(singles[1].env_steps)  # the freeze was needed
     for k, single in enumerate(singles):
         _assert_close_trees(single, jax.tree.map(lambda x, k=k: x[k], state), what=f"seed {k}: ")

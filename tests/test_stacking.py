@@ -901,7 +901,7 @@ def test_reduction_needs_the_release_and_stops_at_the_tasks_own_limit(env):
     the env's success needs the hand away: holding still, task reduction toward that
     goal never succeeds, and it stops at the 1-cube task's 100 steps, not the 6-cube
     env's 300 (the buffer keeps 300)."""
-    from pair_jax import reduction
+    from pair_jax.blocks import reduction
 
     start, goal = env.compose(_constructed_layouts(env)[1])
     state = jax.jit(env.reset_task)(jax.random.PRNGKey(0), start, goal)

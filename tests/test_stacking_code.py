@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from envs_mjx.base import Snapshot
-from pair_jax import algorithms, config, phase
+from pair_jax.blocks import augment
+from pair_jax import algorithms, config, presets
 from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig
-from pair_jax.episodes import (ONLINE, REDUCTION, RELABELED, provenance_counts, store_add,
+from pair_jax.blocks.episodes import (ONLINE, REDUCTION, RELABELED, provenance_counts, store_add,
                                store_init)
 from tests.level_env import LevelLine
 
@@ -52,7 +53,7 @@ def test_reduction_skips_failures_below_min_level(min_level):
     env = LevelLine(n_levels=3, easy_levels=3, episode_length=4)
     failures = level_failures()
     cfg = ReductionConfig(min_level=min_level, cem=CEMConfig(population=8), chunk=5)
-    res, _ = jax.jit(lambda f, k: phase.reduce_failures(env, act_fn, value_fn, f, k, cfg))(
+    res, _ = jax.jit(lambda f, k: augment.reduce_failures(env, act_fn, value_fn, f, k, cfg))(
         failures, jax.random.PRNGKey(0))
     expect = np.zeros(10, bool)
     expect[:len(LEVELS)] = np.asarray(LEVELS) >= min_level
@@ -61,7 +62,7 @@ def test_reduction_skips_failures_below_min_level(min_level):
     assert int(res.success.sum()) == int((np.asarray(LEVELS) >= min_level).sum())
     # augment: only the reduced tasks count as tried; the dataset holds their demos
     pcfg = PAIRConfig(reduction=cfg)
-    demos, m, steps = phase.augment(env, act_fn, value_fn, store(16), failures,
+    demos, m, steps = augment.augment(env, act_fn, value_fn, store(16), failures,
                                     jax.random.PRNGKey(1), algorithms.ALGORITHMS["pair"], pcfg)
     assert int(m["reduction/tasks"]) == int(expect.sum()) == int(m["reduction/successes"])
     assert int(m["data/reduction"]) == int(expect.sum()) and int(m["data/failures"]) == 8
@@ -73,8 +74,8 @@ def test_reduction_skips_failures_below_min_level(min_level):
 def test_min_level_is_ignored_without_levels():
     s = level_failures()
     no_levels = s.replace(data=s.data.replace(start=s.data.start.replace(extra={})))
-    np.testing.assert_array_equal(phase.reducible(no_levels, 3), s.valid)
-    np.testing.assert_array_equal(phase.reducible(s, 2), s.valid & (s.data.goal[:, 0] >= 2))
+    np.testing.assert_array_equal(augment.reducible(no_levels, 3), s.valid)
+    np.testing.assert_array_equal(augment.reducible(s, 2), s.valid & (s.data.goal[:, 0] >= 2))
 
 
 def dataset(online: int, relabeled: int, reduction: int, capacity: int = 40):
@@ -91,7 +92,7 @@ def dataset(online: int, relabeled: int, reduction: int, capacity: int = 40):
                                                      (2.0, 10, 13), (0.1, 0, 0)])
 def test_online_successes_are_subsampled(ratio, reduction, kept):
     demos = dataset(13, 4, reduction)
-    out, dropped = jax.jit(phase.subsample_online, static_argnums=2)(
+    out, dropped = jax.jit(augment.subsample_online, static_argnums=2)(
         demos, jax.random.PRNGKey(2), ratio)
     np.testing.assert_array_equal(provenance_counts(out), [kept, 4, reduction])
     assert int(dropped) == 13 - kept
@@ -105,7 +106,7 @@ def test_online_successes_are_subsampled(ratio, reduction, kept):
 def test_subsample_is_uniform_without_replacement():
     demos = dataset(13, 4, 10)
     keys = jax.random.split(jax.random.PRNGKey(3), 2000)
-    valid = jax.vmap(lambda k: phase.subsample_online(demos, k, 0.3)[0].valid)(keys)
+    valid = jax.vmap(lambda k: augment.subsample_online(demos, k, 0.3)[0].valid)(keys)
     chosen = np.asarray(valid)[:, :13]
     np.testing.assert_array_equal(chosen.sum(1), 3)  # 3 distinct episodes every time
     freq = chosen.mean(0)
@@ -118,7 +119,7 @@ def test_augment_subsamples_and_counts():
     demos = dataset(13, 0, 0)
     pcfg = PAIRConfig(self_success_ratio=0.3,
                       reduction=ReductionConfig(min_level=2, cem=CEMConfig(population=8)))
-    out, m, _ = phase.augment(env, act_fn, value_fn, demos, failures, jax.random.PRNGKey(4),
+    out, m, _ = augment.augment(env, act_fn, value_fn, demos, failures, jax.random.PRNGKey(4),
                               algorithms.ALGORITHMS["pair"], pcfg)
     counts = np.asarray(provenance_counts(out))
     assert counts[REDUCTION] == int(m["reduction/successes"]) == 10
@@ -129,9 +130,9 @@ def test_augment_subsamples_and_counts():
 
 def test_stacking_preset_and_validation():
     for scale in ("cpu", "gpu"):
-        cfg = config.preset("stacking", scale)
+        cfg = presets.preset("stacking", scale)
         assert cfg.pair.reduction.min_level == 2 and cfg.pair.self_success_ratio == 0.1
-    base = config.preset("push", "cpu")
+    base = presets.preset("push", "cpu")
     with pytest.raises(config.ConfigError, match="pair.reduction.min_level"):
         config.replace(base, **{"algo": "pair", "pair.reduction.min_level": 0}).validate()
     with pytest.raises(config.ConfigError, match="pair.self_success_ratio"):

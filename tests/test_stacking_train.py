@@ -7,11 +7,12 @@ import jax
 import numpy as np
 import pytest
 
-from pair_jax import config, train
+from pair_jax import config, presets
+from pair_jax.run.build import make_trainer
 
 
 def tiny_stacking(**changes) -> config.TrainConfig:
-    cfg = config.preset("stacking", "cpu")
+    cfg = presets.preset("stacking", "cpu")
     base = {
         "env_options": ("n_cubes=2", "horizon_short=2"),  # every episode ends after 2 steps
         "ppo.num_envs": 4, "ppo.unroll_length": 4, "ppo.num_minibatches": 2,
@@ -24,7 +25,7 @@ def tiny_stacking(**changes) -> config.TrainConfig:
 
 @pytest.fixture(scope="module")
 def ppo_calls():
-    trainer = train.Trainer(tiny_stacking(algo="ppo"))
+    trainer = make_trainer(tiny_stacking(algo="ppo"))
     ts0 = trainer.init(jax.random.PRNGKey(0))
     ts1, m1 = trainer.train_call(ts0)
     ts2, m2 = trainer.train_call(ts1)
@@ -66,7 +67,7 @@ def test_pair_phase_on_stacking():
         "pair.stores.demo_capacity": 16, "pair.stores.failure_capacity": 8,
         "pair.reduction.cem.population": 16, "pair.bc.epochs": 1, "pair.bc.batch_size": 8,
     })
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ps, m = jax.device_get(trainer.train_call(trainer.init(jax.random.PRNGKey(0))))
     assert bool(m["finite_obs"]) and bool(m["finite_params"])
     n = int(m["online/iterations"])

@@ -33,9 +33,11 @@ import pytest
 from flax import struct
 
 from envs_mjx.base import GoalEnv, Snapshot, State, bins_to_action
-from pair_jax import algorithms, bc, phase
+from pair_jax import algorithms
+from pair_jax.blocks import bc
 from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig, RelabelConfig
-from pair_jax.episodes import (
+from pair_jax.trainers import phase
+from pair_jax.blocks.episodes import (
     ONLINE,
     Episodes,
     store_add,

@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 from envs_mjx.stacking import CUBE_DIM, ROBOT_DIM, Stacking
-from pair_jax import config, token_net
-from pair_jax.networks import make_networks
+from pair_jax import config, presets
+from pair_jax.nets import token_net
+from pair_jax.nets.networks import make_networks
+from pair_jax.run.build import make_trainer
 
 N = 4  # cube slots
 OBS = ROBOT_DIM + CUBE_DIM * N + 2 * (3 + N)
@@ -114,6 +116,5 @@ def test_token_config_is_checked():
     with pytest.raises(config.ConfigError, match="network.token_blocks"):
         config.NetworkConfig(kind="tokens", token_blocks=0).validate()
     with pytest.raises(config.ConfigError, match="network.kind: 'tokens' needs object tokens"):
-        from pair_jax import train
 
-        train.Trainer(config.replace(config.preset("push", "cpu"), algo="ppo", **{"network.kind": "tokens"}))
+        make_trainer(config.replace(presets.preset("push", "cpu"), algo="ppo", **{"network.kind": "tokens"}))

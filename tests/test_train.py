@@ -9,15 +9,17 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from pair_jax import cli, config, train
-from pair_jax.checkpoint import CheckpointError
+from pair_jax import cli, config, presets
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
+from pair_jax.run.checkpoint import CheckpointError
 from tests.probe_env import LineReach
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
 
 
 def tiny_push(tmp_path, **changes):
-    cfg = config.preset("push", "cpu")
+    cfg = presets.preset("push", "cpu")
     base = {
         "algo": "ppo", "ppo.num_envs": 8, "ppo.unroll_length": 8, "ppo.num_minibatches": 2, "ppo.num_epochs": 2,
         "network.policy_hidden": (32, 32), "network.value_hidden": (32, 32),
@@ -31,7 +33,7 @@ def tiny_push(tmp_path, **changes):
 
 # ------------------------------------------------------------------------- config
 def test_impossible_batch_split_is_refused():
-    cfg = config.replace(config.preset("push"), **{"ppo.num_envs": 10, "ppo.unroll_length": 3,
+    cfg = config.replace(presets.preset("push"), **{"ppo.num_envs": 10, "ppo.unroll_length": 3,
                                                   "ppo.num_minibatches": 4})
     with pytest.raises(config.ConfigError, match="ppo.num_minibatches.*30.*not divisible"):
         cfg.validate()
@@ -47,11 +49,11 @@ def test_impossible_batch_split_is_refused():
 ])
 def test_validation_names_the_field(field, value, match):
     with pytest.raises(config.ConfigError, match=match):
-        config.replace(config.preset("push"), **{field: value}).validate()
+        config.replace(presets.preset("push"), **{field: value}).validate()
 
 
 def test_config_json_round_trip():
-    cfg = config.preset("push", "gpu")
+    cfg = presets.preset("push", "gpu")
     assert config.TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
@@ -59,7 +61,7 @@ def test_cli_overrides_every_field():
     cfg = cli.parse_train_args(["--env", "push", "--scale", "cpu", "--ppo.num-envs", "16",
                                 "--network.policy-hidden", "8", "8", "--run.name", "x"])
     assert cfg.ppo.num_envs == 16 and cfg.network.policy_hidden == (8, 8) and cfg.run.name == "x"
-    assert cfg.ppo.learning_rate == config.preset("push", "cpu").ppo.learning_rate
+    assert cfg.ppo.learning_rate == presets.preset("push", "cpu").ppo.learning_rate
 
 
 def test_cli_help_lists_fields(capsys):
@@ -81,10 +83,10 @@ def resumed_pair(tmp_path_factory):
     """An uninterrupted 3-call run and a run stopped after 2 calls then resumed."""
     root = tmp_path_factory.mktemp("resume")
     steps = 3 * 2 * 64
-    full = train.train(tiny_push(root / "a", **{"run.total_env_steps": steps}), out=io.StringIO())
-    train.train(tiny_push(root / "b", **{"run.total_env_steps": 2 * 2 * 64}), out=io.StringIO())
+    full = loop.train(tiny_push(root / "a", **{"run.total_env_steps": steps}), out=io.StringIO())
+    loop.train(tiny_push(root / "b", **{"run.total_env_steps": 2 * 2 * 64}), out=io.StringIO())
     log = io.StringIO()
-    resumed = train.train(tiny_push(root / "b", **{"run.total_env_steps": steps}), out=log)
+    resumed = loop.train(tiny_push(root / "b", **{"run.total_env_steps": steps}), out=log)
     return full, resumed, log.getvalue(), root
 
 
@@ -114,7 +116,7 @@ def test_mismatched_config_is_refused_and_checkpoint_kept(resumed_pair):
     before = sorted(os.listdir(run / "checkpoints"))
     cfg = tiny_push(root / "b", **{"run.total_env_steps": 10_000, "ppo.learning_rate": 0.123})
     with pytest.raises(CheckpointError, match=r"ppo.learning_rate: checkpoint has 0.001, this run asks for 0.123"):
-        train.train(cfg, out=io.StringIO())
+        loop.train(cfg, out=io.StringIO())
     assert sorted(os.listdir(run / "checkpoints")) == before
 
 
@@ -130,16 +132,16 @@ def test_corrupted_checkpoint_is_refused(resumed_pair):
                     f.write(b"garbage")
     cfg = tiny_push(broken, **{"run.total_env_steps": 10_000})
     with pytest.raises(CheckpointError, match="is damaged: .*file state/"):
-        train.train(cfg, out=io.StringIO())
+        loop.train(cfg, out=io.StringIO())
 
 
 def test_nonfinite_metrics_stop_with_location():
     good = {"finite_obs": True, "finite_params": True, "loss/total": 1.0, "loss/policy": 0.5}
-    train.check_finite(good, 3)
-    with pytest.raises(train.NonFiniteError, match="losses loss/policy"):
-        train.check_finite({**good, "loss/policy": float("nan")}, 3)
-    with pytest.raises(train.NonFiniteError, match="observations"):
-        train.check_finite({**good, "finite_obs": False}, 3)
+    loop.check_finite(good, 3)
+    with pytest.raises(loop.NonFiniteError, match="losses loss/policy"):
+        loop.check_finite({**good, "loss/policy": float("nan")}, 3)
+    with pytest.raises(loop.NonFiniteError, match="observations"):
+        loop.check_finite({**good, "finite_obs": False}, 3)
 
 
 # ------------------------------------------------------------------------ learning
@@ -153,10 +155,10 @@ def test_ppo_learns_line_reach(tmp_path):
                              iterations_per_call=8, eval_every=100, eval_episodes=256,
                              progress=False, checkpoint_every=100),
     )
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     ts0 = trainer.init(jax.random.PRNGKey(0))
     before = float(trainer.evaluate(ts0.params, jax.random.PRNGKey(1))["success"])
-    result = train.train(cfg, out=io.StringIO())
+    result = loop.train(cfg, out=io.StringIO())
     after = float(trainer.evaluate(result["state"].params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(result["state"].params, jax.random.PRNGKey(1), task="far")["success"])
     assert before < 0.6

@@ -15,7 +15,15 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from pair_jax.ppo import gae
+from typing import Any, Callable
+
+import optax
+
+from pair_jax.blocks.episodes import EpisodeStore, store_valid_steps
+from pair_jax.blocks.ppo import gae
+from pair_jax.config import BCConfig
+from pair_jax.nets.networks import Networks
+
 
 def episode_gae(
     rewards: jax.Array,
@@ -25,7 +33,7 @@ def episode_gae(
     gamma: float | jax.Array,
     lam: float | jax.Array,
 ) -> tuple[jax.Array, jax.Array]:
-    """GAE on stored episodes ``[C, L]``, by ``pair_jax.ppo.gae`` (time-major).
+    """GAE on stored episodes ``[C, L]``, by ``pair_jax.blocks.ppo.gae`` (time-major).
 
     Each episode's steps are ``t < length`` (``mask``); it terminates at its last
     step if the reward there is positive (success ends an episode) and is truncated
@@ -139,3 +147,117 @@ def shuffled_valid_indices(rng: jax.Array, valid: jax.Array) -> tuple[jax.Array,
     keys = jax.random.uniform(rng, valid.shape)
     keys = jnp.where(valid, keys, 2.0)  # invalid last
     return jnp.argsort(keys).astype(jnp.int32), jnp.sum(valid.astype(jnp.int32))
+
+
+# ------------------------------------------------------------- the offline phase
+InputFn = Callable[[jax.Array], Any]
+"""flat dataset step indices ``[m]`` -> the policy's input for those steps"""
+
+_VALUE_CHUNK = 65536
+"""observations per critic call when valuing a whole dataset (bounds memory)"""
+
+_BC_STEP_METRICS = ("loss/bc", "bc/nll", "bc/entropy", "bc/grad_norm")
+"""what ``bc_step`` reports (averaged over the offline phase)"""
+
+
+# ----------------------------------------------------------------- offline phase
+def dataset_values(nets: Networks, params, obs: jax.Array) -> jax.Array:
+    """Sparse-head values ``V_s`` of a whole store's observations ``[C, L, O] -> [C, L]``,
+    a bounded number of observations at a time."""
+    per_call = max(1, min(obs.shape[0], _VALUE_CHUNK // obs.shape[1]))
+    return jax.lax.map(lambda o: nets.values(params, o)[1], obs, batch_size=per_call)
+
+
+def dataset_weights(nets: Networks, params, demos: EpisodeStore, cfg: BCConfig, gamma: float,
+                    lam: float, weighted: bool) -> jax.Array:
+    """Per-step BC weights ``[C, L]``: ``exp((R - V_s) / beta)`` (GAE advantage of the
+    frozen critic on each demonstration), or 1 for plain BC; 0 on invalid steps."""
+    valid = store_valid_steps(demos)
+    if not weighted:
+        return valid.astype(jnp.float32)
+    values = dataset_values(nets, params, demos.data.obs)
+    adv, _ = episode_gae(demos.data.reward, values, valid,
+                            jnp.zeros((demos.capacity,), jnp.float32), gamma, lam)
+    return jnp.where(valid, bc_weights(adv, cfg.beta, cfg.weight_clip), 0.0)
+
+
+def make_bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
+    """The offline phase's Adam (after global-norm clipping), over policy parameters."""
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
+                       optax.adam(cfg.learning_rate, eps=cfg.adam_eps))
+
+
+def bc_step(nets: Networks, optimizer, params, opt_state, obs, action, weight, mask,
+            cfg: BCConfig):
+    """One BC gradient step on a minibatch ``[m, ...]``; only ``params['policy']`` moves.
+
+    Returns ``(params, opt_state, metrics)``.
+    """
+
+    def loss_fn(policy):
+        out = nets.policy_out({**params, "policy": policy}, obs)
+        log_prob = nets.dist.log_prob(out, action)
+        entropy = nets.dist.entropy(out)
+        return bc_loss(log_prob, entropy, weight, mask, cfg.ent_coef, cfg.log_prob_floor)
+
+    grads, m = jax.grad(loss_fn, has_aux=True)(params["policy"])
+    updates, opt_state = optimizer.update(grads, opt_state, params["policy"])
+    policy = optax.apply_updates(params["policy"], updates)
+    metrics = {"loss/bc": m["bc_loss"], "bc/nll": m["bc_nll"], "bc/entropy": m["bc_entropy"],
+               "bc/grad_norm": optax.tree.norm(grads)}
+    assert tuple(metrics) == _BC_STEP_METRICS
+    return {**params, "policy": policy}, opt_state, metrics
+
+
+def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore,
+               rng: jax.Array, cfg: BCConfig, gamma: float, lam: float, weighted: bool,
+               inputs: InputFn | None = None):
+    """``cfg.epochs`` epochs of (advantage-weighted) BC over the dataset's valid steps.
+
+    Each epoch visits the valid transitions in a fresh random order in minibatches of
+    ``cfg.batch_size`` (the last one partial, masked); the number of minibatches
+    follows the dataset's size (a ``fori_loop`` with a traced trip count), so an
+    empty or small dataset costs no empty optimiser steps. ``inputs`` gives the
+    policy's input of flat step indices (default: the stored observations; phasic
+    DT passes its contexts).
+
+    Returns ``(params, opt_state, metrics)``, metrics averaged over all steps.
+    """
+    m = cfg.batch_size
+    weights = dataset_weights(nets, params, demos, cfg, gamma, lam, weighted).reshape(-1)
+    valid = store_valid_steps(demos).reshape(-1)
+    obs = demos.data.obs.reshape((-1,) + demos.data.obs.shape[2:])
+    action = demos.data.action.reshape((-1,) + demos.data.action.shape[2:])
+    size = valid.shape[0]
+    padded = -(-size // m) * m
+    zero = {k: jnp.zeros((), jnp.float32) for k in _BC_STEP_METRICS}
+
+    def epoch(carry, key):
+        order, count = shuffled_valid_indices(key, valid)
+        order = jnp.pad(order, (0, padded - size))
+
+        def step(k, c):
+            params, opt_state, sums = c
+            idx = jax.lax.dynamic_slice(order, (k * m,), (m,))
+            mask = k * m + jnp.arange(m) < count
+            x = obs[idx] if inputs is None else inputs(idx)
+            params, opt_state, met = bc_step(nets, optimizer, params, opt_state, x,
+                                             action[idx], weights[idx], mask, cfg)
+            return params, opt_state, jax.tree.map(jnp.add, sums, met)
+
+        steps = (count + m - 1) // m
+        params, opt_state, sums = jax.lax.fori_loop(0, steps, step, (*carry, zero))
+        return (params, opt_state), (sums, steps)
+
+    (params, opt_state), (sums, steps) = jax.lax.scan(
+        epoch, (params, opt_state), jax.random.split(rng, cfg.epochs)
+    )
+    total = jnp.maximum(jnp.sum(steps), 1).astype(jnp.float32)
+    metrics = jax.tree.map(lambda s: jnp.sum(s) / total, sums)
+    n_valid = jnp.maximum(jnp.sum(valid), 1)
+    metrics.update({
+        "bc/steps": jnp.sum(steps),
+        "bc/weight_mean": jnp.sum(weights) / n_valid,
+        "bc/weight_max": jnp.max(jnp.where(valid, weights, 0.0)),
+    })
+    return params, opt_state, metrics

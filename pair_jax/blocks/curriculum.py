@@ -30,7 +30,7 @@ mask. Note for the trainer: read an ended episode's level from the state *before
 the step, since ``AutoReset`` replaces ``info['n_to_stack']`` with the new episode's.
 This module is learning-side code; ``envs_mjx`` never imports it.
 
-In training (``pair_jax.train``), ``CurriculumConfig.enabled`` turns it on: the
+In training (``pair_jax.trainers``), ``CurriculumConfig.enabled`` turns it on: the
 state lives in the run's state (checkpointed), every PPO iteration ends with one
 ``update`` on the episodes that ended in its rollout, whose level is read from
 ``info[LEVEL_KEY]`` of the state before each step, and the new probabilities become
@@ -39,68 +39,17 @@ every env's ``task_params``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Literal
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+from pair_jax.config import CurriculumConfig
+
 
 LEVEL_KEY = "n_to_stack"
 """the ``state.info`` field holding an episode's level (1-based)"""
-
-
-@dataclass(frozen=True)
-class CurriculumConfig:
-    """Curriculum over the number of cubes to stack (defaults: the paper's rule)."""
-
-    enabled: bool = False
-    """train with the curriculum: env resets draw their level from its probabilities
-    (the stacking preset turns it on)"""
-    n_levels: int = 6
-    """number of levels (the stacking env's n_cubes)"""
-    variant: Literal["paper", "code"] = "paper"
-    """advancement rule: the paper's (mean success) or the authors' code (mean and per-level)"""
-    current_prob: float = 0.7
-    """probability of the current level; the other levels share the rest uniformly"""
-    advance_threshold: float = 0.6
-    """mean success that advances the level (paper: reaches it; code: exceeds it)"""
-    offline_threshold: float = 0.5
-    """on advancing, raise switch_offline if success at the new level is below this"""
-    window: int = 1000
-    """episodes (all levels) in the mean-success window"""
-    level_window: int = 500
-    """episodes per level in the per-level windows"""
-    level_threshold_cap: float = 0.8
-    """code variant: cap of the per-level threshold min(cap, 1 - 1 / (n_levels + 1 - n))"""
-    min_episodes: int = 1000
-    """episodes the all-level window must hold before the level may advance"""
-    min_level_episodes: int = 1
-    """code variant: episodes at the current level needed before it may advance"""
-    clear_on_advance: bool = True
-    """empty the all-level window when the level advances (the code keeps its deque)"""
-    start_level: int = 1
-    """level to start from"""
-
-    def validate(self) -> None:
-        """Raises ``ValueError`` naming the first impossible field."""
-        if self.n_levels < 1:
-            raise ValueError("CurriculumConfig.n_levels must be >= 1")
-        if self.variant not in ("paper", "code"):
-            raise ValueError(
-                f"CurriculumConfig.variant must be 'paper' or 'code', got {self.variant!r}"
-            )
-        if not 0.0 < self.current_prob <= 1.0:
-            raise ValueError("CurriculumConfig.current_prob must be in (0, 1]")
-        if self.window < 1 or self.level_window < 1:
-            raise ValueError("CurriculumConfig.window and level_window must be >= 1")
-        if not 1 <= self.min_episodes <= self.window:
-            raise ValueError("CurriculumConfig.min_episodes must be in 1..window")
-        if not 1 <= self.min_level_episodes <= self.level_window:
-            raise ValueError("CurriculumConfig.min_level_episodes must be in 1..level_window")
-        if not 1 <= self.start_level <= self.n_levels:
-            raise ValueError("CurriculumConfig.start_level must be in 1..n_levels")
 
 
 @struct.dataclass
@@ -254,4 +203,35 @@ def metrics(cfg: CurriculumConfig, state: CurriculumState) -> dict[str, jax.Arra
     }
     for i in range(cfg.n_levels):
         out[f"curriculum/success_level_{i + 1}"] = per_level[i]
+    return out
+
+
+# ------------------------------------------------------------ in a trainer
+def with_task_params(env_state, task_params: jax.Array):
+    """Every env of the batch ``env_state`` draws its next task with ``task_params``."""
+    n = env_state.obs.shape[0]
+    tiled = jnp.broadcast_to(task_params, (n,) + jnp.shape(task_params))
+    return env_state.replace(info={**env_state.info, "task_params": tiled})
+
+
+def curriculum_update(cfg: CurriculumConfig, state: CurriculumState, env_state,
+                      tr: Any) -> tuple[CurriculumState, Any]:
+    """One curriculum update on the episodes that ended in ``tr [T, B]`` (a ``Transition``).
+
+    An ended episode's level is ``tr.level`` (read before the step, so the auto-reset's
+    new episode does not overwrite it) and its success ``tr.success`` at its last
+    step; they enter the windows in time order. Returns the new state and
+    ``env_state`` with the new level probabilities as every env's ``task_params``.
+    """
+    state, probs = update(cfg, state, tr.level.reshape(-1), tr.success.reshape(-1),
+                                     tr.done.reshape(-1) > 0.5)
+    return state, with_task_params(env_state, probs)
+
+
+def curriculum_metrics(cfg: CurriculumConfig | None, state: CurriculumState | None) -> dict:
+    """The curriculum's scalars at the end of a call (none without a curriculum)."""
+    if cfg is None:
+        return {}
+    out = metrics(cfg, state)
+    del out["curriculum/switch_offline"]  # a flag of one update, not of a call
     return out

@@ -367,7 +367,6 @@ def assembler_step(
     return asm.replace(current=new), finished, ended
 
 
-
 def record_env_step(env: GoalEnv, asm: EpisodeAssembler, obs: jax.Array, action: jax.Array,
                     next_state: State) -> tuple[EpisodeAssembler, Episodes, jax.Array]:
     """``assembler_step`` for one step of the auto-resetting envs: ``obs`` and
@@ -378,6 +377,7 @@ def record_env_step(env: GoalEnv, asm: EpisodeAssembler, obs: jax.Array, action:
     starts = jax.vmap(partial(episode_start, env))(next_state)
     return assembler_step(asm, obs, action, info["final_achieved_goal"], info["success"],
                           next_state.done, starts)
+
 
 def route_finished(
     demos: EpisodeStore, failures: EpisodeStore, finished: Episodes, ended: jax.Array

@@ -1,22 +1,19 @@
 """Success on freshly sampled tasks and on an env's named tasks (e.g. AntMaze 'hard').
 
-``python -m pair_jax.evaluate runs/<name>`` loads a run's last checkpoint and
-prints its success rate; ``make_evaluate`` builds the jitted evaluation that the
-trainer calls between phases. ``play`` is the one evaluation loop of every policy: it
+``make_evaluate`` builds the evaluation that the trainer jits and calls between calls
+(``pair-jax evaluate`` runs it on a saved run). ``play`` is the one evaluation loop of every policy: it
 steps an ``Actor`` (carry in, carry out), so a decision transformer plays with its
 episode history as its carry and a feed-forward policy with none.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Callable
-
 import jax
 import jax.numpy as jnp
 
 from envs_mjx.base import GoalEnv
-from pair_jax.networks import Networks
+from pair_jax.nets.actor import Actor, actor_of
+from pair_jax.nets.networks import Networks
 
 
 def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | None = None,
@@ -28,37 +25,6 @@ def start_states(env: GoalEnv, rng: jax.Array, num_episodes: int, task: str | No
         return jax.vmap(env.reset, in_axes=(0, None))(keys, task_params)
     start, goal = env.task(task)
     return jax.vmap(lambda k: env.reset_task(k, start, goal))(keys)
-
-
-@dataclass(frozen=True)
-class Actor:
-    """A policy as ``play`` steps it: a carry per batch of episodes (None for a policy of
-    the current observation; a decision transformer's episode history).
-
-    ``init(params, state [E], steps) -> carry`` before the first step of episodes of at
-    most ``steps`` steps; ``act(params, carry, state [E], rng) -> (carry, env_action [E, A])``
-    at every step (``state.reward`` is the previous step's reward).
-    """
-
-    init: Callable[[Any, Any, int], Any]
-    act: Callable[[Any, Any, Any, jax.Array], tuple[Any, jax.Array]]
-
-
-def policy_actor(nets: Networks, deterministic: bool = True) -> Actor:
-    """The actor of networks that read the current observation (MLP, object tokens)."""
-    return Actor(init=lambda params, state, steps: None,
-                 act=lambda params, carry, state, rng: (
-                     carry, nets.act(params, state.obs, rng, deterministic)[1]))
-
-
-def actor_of(nets, deterministic: bool = True) -> Actor:
-    """``nets.actor(deterministic)`` where the networks define their own (phasic DT's),
-    else ``policy_actor``; an ``Actor`` is returned as is."""
-    if isinstance(nets, Actor):
-        return nets
-    if hasattr(nets, "actor"):
-        return nets.actor(deterministic)
-    return policy_actor(nets, deterministic)
 
 
 def play(env: GoalEnv, actor: Actor | Networks, params, state, rng, steps: int,
@@ -116,12 +82,3 @@ def make_evaluate(env: GoalEnv, nets, num_episodes: int, deterministic: bool = T
     return evaluate
 
 
-def main(argv: list[str] | None = None) -> None:
-    """CLI: evaluate a run directory's latest checkpoint."""
-    from pair_jax import cli
-
-    cli.main(["evaluate", *(argv if argv is not None else __import__("sys").argv[1:])])
-
-
-if __name__ == "__main__":
-    main()

@@ -43,26 +43,3 @@ def value_difference(
     return jax.lax.stop_gradient(r_int)
 
 
-def reward_streams(
-    env_reward: jax.Array,
-    values: jax.Array,
-    next_values: jax.Array,
-    alpha: float | jax.Array | None,
-    episode_end: jax.Array | None = None,
-) -> tuple[jax.Array, jax.Array]:
-    """The (sparse, total) reward streams of a rollout.
-
-    Args:
-      env_reward: the sparse 0/1 env reward, ``[T, B]``.
-      values, next_values, episode_end: as in ``value_difference`` (sparse head).
-      alpha: intrinsic scale; ``None`` (static) or 0 switches the intrinsic reward
-        off, so that total == sparse.
-
-    Returns:
-      ``(sparse [T, B], total [T, B])``: the target of the sparse-only head ``V_s``
-      and of the total-reward head.
-    """
-    sparse = env_reward.astype(jnp.float32)
-    if alpha is None:
-        return sparse, sparse
-    return sparse, sparse + value_difference(values, next_values, alpha, episode_end)

@@ -12,9 +12,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from pair_jax import parallel
+from pair_jax.blocks import intrinsic
+from pair_jax.blocks.rollout import Transition
+from pair_jax.blocks.sharding import constrain
 from pair_jax.config import PPOConfig
-from pair_jax.networks import Networks
+from pair_jax.nets.networks import Networks
 
 
 def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: float):
@@ -58,6 +60,42 @@ class Batch:
     return_sparse: jax.Array
     value_total: jax.Array
     value_sparse: jax.Array
+
+
+def ppo_batch(nets: Networks, params, tr: Transition, cfg, alpha: float | None = None
+              ) -> tuple[Batch, dict]:
+    """GAE targets for both value heads, with the intrinsic reward on the total head.
+
+    ``tr`` is ``[T, B]``; values are those of the current parameters (the ones
+    that collected ``tr``). The intrinsic reward is ``intrinsic.value_difference`` of
+    the sparse head, scaled by ``alpha`` (``None``: ``cfg.intrinsic_alpha``; an
+    algorithm without it passes 0). Returns a flat ``Batch`` and reward metrics.
+    """
+    v_total, v_sparse = nets.values(params, tr.obs)
+    nv_total, nv_sparse = nets.values(params, tr.next_obs)
+    r_int = intrinsic.value_difference(
+        v_sparse, nv_sparse, cfg.intrinsic_alpha if alpha is None else alpha,
+        tr.done if cfg.intrinsic_zero_at_episode_end else None,
+    )
+    adv, ret_total = gae(
+        tr.reward + r_int, v_total, nv_total, tr.success, tr.done, cfg.gamma, cfg.gae_lambda
+    )
+    _, ret_sparse = gae(
+        tr.reward, v_sparse, nv_sparse, tr.success, tr.done, cfg.gamma, cfg.gae_lambda
+    )
+    batch = Batch(
+        obs=tr.obs,
+        action=tr.action,
+        log_prob=tr.log_prob,
+        advantage=adv,
+        return_total=ret_total,
+        return_sparse=ret_sparse,
+        value_total=v_total,
+        value_sparse=v_sparse,
+    )
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+    return flat, {"reward/env": tr.reward.mean(), "reward/intrinsic": r_int.mean(),
+                  "value/sparse": v_sparse.mean()}
 
 
 def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
@@ -160,7 +198,7 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
         return (params, opt_state), metrics
 
     def minibatch_step(carry, index):  # ppo.minibatch_gather == "minibatch"
-        minibatch = parallel.constrain(jax.tree_util.tree_map(lambda x: x[index], batch))
+        minibatch = constrain(jax.tree_util.tree_map(lambda x: x[index], batch))
         return sgd_step(carry, minibatch)
 
     def epoch(carry, key):
@@ -170,9 +208,9 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
         shuffled = jax.tree_util.tree_map(
             lambda x: x[perm].reshape((cfg.num_minibatches, mb) + x.shape[1:]), batch
         )
-        # each minibatch split over the devices (pair_jax.parallel); the loss means, and
+        # each minibatch split over the devices (pair_jax.blocks.sharding); the loss means, and
         # so the gradients, are over the whole minibatch
-        shuffled = parallel.constrain(shuffled, axis=1)
+        shuffled = constrain(shuffled, axis=1)
         return jax.lax.scan(sgd_step, carry, shuffled)
 
     (params, opt_state), metrics = jax.lax.scan(

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from envs_mjx.base import GoalEnv
 from pair_jax.config import RELABEL_STRATEGIES
-from pair_jax.episodes import RELABELED, Episodes, zero_padding
+from pair_jax.blocks.episodes import RELABELED, Episodes, zero_padding
 
 
 def pick_relabel_step(rng: jax.Array, length: jax.Array, strategy: str) -> jax.Array:

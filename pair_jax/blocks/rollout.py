@@ -8,8 +8,8 @@ from flax import struct
 
 from envs_mjx.base import State
 from envs_mjx.wrappers import AutoReset
-from pair_jax.curriculum import LEVEL_KEY
-from pair_jax.networks import Networks
+from pair_jax.blocks.curriculum import LEVEL_KEY
+from pair_jax.nets.networks import Networks
 
 
 @struct.dataclass

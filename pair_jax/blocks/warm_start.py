@@ -4,9 +4,9 @@
 successful samples and do goal relabelling on failed trajectories. Therefore, the
 dataset only consists of successful demonstrations." ``build`` does this in one
 compiled program: ``num_envs`` auto-resetting envs driven by a uniformly random
-policy, whole episodes assembled in-graph (``pair_jax.episodes``); every ended
+policy, whole episodes assembled in-graph (``pair_jax.blocks.episodes``); every ended
 success goes into the store as it is (provenance ``ONLINE``) and every ended
-failure goes in relabeled to a goal it reached (``pair_jax.relabel``: rewards and
+failure goes in relabeled to a goal it reached (``pair_jax.blocks.relabel``: rewards and
 observations rewritten, cut at the first step that reaches the new goal; an
 episode whose new goal already held at its first state is dropped). Rounds of
 ``unroll_length`` steps repeat (``lax.while_loop``) until the store holds at least
@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from envs_mjx.base import GoalEnv
 from pair_jax.config import WarmStartConfig
-from pair_jax.episodes import (
+from pair_jax.blocks.episodes import (
     ONLINE,
     RELABELED,
     EpisodeStore,
@@ -35,8 +35,8 @@ from pair_jax.episodes import (
     store_add,
     store_valid_steps,
 )
-from pair_jax.networks import ActionDist
-from pair_jax.relabel import relabel_episodes
+from pair_jax.nets.networks import ActionDist
+from pair_jax.blocks.relabel import relabel_episodes
 
 
 def random_actions(dist: ActionDist, rng: jax.Array, num: int) -> tuple[jax.Array, jax.Array]:

@@ -12,7 +12,7 @@ Policy actions are what the distribution samples (int32 bins, or unclipped
 floats); ``to_env_action`` turns them into the env's ``[-1, 1]`` actions.
 
 ``NetworkConfig.kind`` picks the modules: MLPs on the flat observation, or the
-object-token transformer of ``pair_jax.token_net`` on the env's ``object_tokens``.
+object-token transformer of ``pair_jax.nets.token_net`` on the env's ``object_tokens``.
 Either way every caller goes through ``Networks`` (``policy_out``, ``values``,
 ``act``) with flat observations ``[..., O]``: the token networks cut them inside,
 after normalisation, and take the presence mask from the raw observation (an
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from brax.training.acme import running_statistics
 
 from envs_mjx.base import bins_to_action
-from pair_jax import token_net
+from pair_jax.nets import token_net
 from pair_jax.config import NetworkConfig
 
 _ACTIVATIONS: dict[str, Callable] = {"tanh": nn.tanh, "relu": nn.relu, "silu": nn.silu}

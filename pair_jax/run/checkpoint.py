@@ -6,13 +6,14 @@ and ``meta`` (format version, config, counters). Orbax writes to a temporary
 directory and renames it on completion, so a run killed mid-save leaves the last
 complete checkpoint intact. Restoring checks the format version and that the
 saved config is compatible with the requested one, and says what differs.
-Each step also holds digests of its arrays and files (``pair_jax.ckpt_integrity``);
+Each step also holds digests of its arrays and files (``pair_jax.run.ckpt_integrity``);
 restoring verifies them and refuses a damaged checkpoint (``CorruptCheckpointError``),
 naming the damaged entries and the older checkpoints a resume could use instead.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 from typing import Any
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from pair_jax import ckpt_integrity
+from pair_jax.run import ckpt_integrity
 from pair_jax.config import TrainConfig
 
 FORMAT_VERSION = 1
@@ -258,3 +259,15 @@ def _check_shapes(state: Any, abstract: Any, where: str) -> None:
     want = jax.tree_util.tree_map(lambda x: (x.shape, str(x.dtype)), abstract)
     if got != want:
         raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this run")
+
+
+def read_run_config(path: str):
+    """The ``TrainConfig`` of a run's ``config.json``; a ``CheckpointError`` naming the file
+    if it is not one."""
+    try:
+        with open(path) as f:
+            return TrainConfig.from_dict(json.load(f))
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{path} is not a readable run config ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}); restore it "
+                              "from a copy, or start a new run") from None

@@ -1,19 +1,19 @@
 """Device memory a config needs, estimated before anything is compiled.
 
 ``estimate(cfg)`` takes its sizes from the run's own abstract state: ``jax.eval_shape``
-of the trainer's ``init`` (``pair_jax.train.Trainer``, so the env's options and every
+of the trainer's ``init`` (``pair_jax.trainers``, so the env's options and every
 kind of network are what training allocates; nothing is computed), and adds the
 largest temporaries of an iteration: the rollout's ``Transition [T, B]`` (built from the
 state's shapes: tracing an env step would cost seconds), the flat PPO batch and its
-shuffled copy (``eval_shape`` of ``train.ppo_batch``), the minibatch activations, the CEM
+shuffled copy (``eval_shape`` of ``blocks.ppo.ppo_batch``), the minibatch activations, the CEM
 population of one reduction chunk and its two-segment rollouts, the evaluation envs
 (and their policy's carry), the gradients of both optimisers. Parts are keyed by the
 config fields that size them; everything is multiplied by ``run.num_seeds``. With
 several devices the batch-sized parts are split over the data axis
-(``pair_jax.parallel``). ``check(cfg)`` (called by ``TrainConfig.validate``) compares the
+(``pair_jax.blocks.sharding``). ``problem(trainer)`` (part of ``make_trainer``'s pre-flight) compares the
 per-device sum with the device's memory (``memory_stats()['bytes_limit']``, or
-``run.memory_limit_gb``) and raises ``ConfigError`` naming the fields of the largest
-parts when it does not fit. Activations are estimated from the networks' widths, not
+``run.memory_limit_gb``) and, when it does not fit, says so naming the fields of the
+largest parts. Activations are estimated from the networks' widths, not
 measured, so a config that passes can still run out of memory; one that fails cannot
 fit.
 """
@@ -26,7 +26,15 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from pair_jax.config import ConfigError, TrainConfig
+from pair_jax import algorithms
+from pair_jax.blocks.curriculum import LEVEL_KEY
+from pair_jax.blocks.ppo import ppo_batch
+from pair_jax.blocks.rollout import Transition
+from pair_jax.config import TrainConfig
+from pair_jax.nets.actor import actor_of
+from pair_jax.nets.dt import batch_context
+from pair_jax.trainers.parts import build
+from pair_jax.trainers.checks import make_env
 
 GiB = 2**30
 F32 = 4
@@ -56,26 +64,19 @@ def _bytes(tree: Any) -> int:
 def abstract_state(trainer) -> Any:
     """``jax.eval_shape`` of ``trainer.init`` (one seed), shared with the trainer's
     shardings (``Trainer.state_sharding``)."""
-    if trainer._abstract is None:
-        trainer._abstract = jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0))
-    return trainer._abstract
+    return trainer.one_seed_abstract()
 
 
 def rollout_shape(trainer, state) -> Any:
     """The abstract ``Transition [T, B]`` of one online round of ``trainer`` from ``state``
     (``T``: ``ppo.unroll_length``, phasic AWAC's ``pair.awac.unroll_length``), built from
     the state's shapes without tracing an env step (which costs seconds of CPU time)."""
-    from pair_jax.curriculum import LEVEL_KEY  # noqa: PLC0415
-    from pair_jax.rollout import Transition  # noqa: PLC0415
-
     cfg = trainer.cfg
     t = cfg.pair.awac.unroll_length if is_awac(trainer) else cfg.ppo.unroll_length
     env_state = state.env_state
     b = env_state.obs.shape[0]
     obs = env_state.obs
     if cfg.algo == "phasic_dt":  # the transformer's input: each env's episode context
-        from pair_jax.dt import batch_context  # noqa: PLC0415
-
         cur, dt = state.assembler.current, cfg.pair.dt
         obs = jax.eval_shape(lambda c, o: batch_context(c.obs, c.action, c.reward, c.length, o,
                                                         dt.context, dt.target_return),
@@ -95,16 +96,14 @@ def rollout_shape(trainer, state) -> Any:
 
 
 def ppo_batch_shape(trainer, state, tr) -> Any:
-    """The abstract flat PPO batch ``train.ppo_batch`` builds from ``tr``."""
-    from pair_jax.train import ppo_batch  # noqa: PLC0415
-
+    """The abstract flat PPO batch ``blocks.ppo.ppo_batch`` builds from ``tr``."""
     return jax.eval_shape(lambda p, t: ppo_batch(trainer.nets, p, t, trainer.cfg.ppo, 0.0)[0],
                           state.params, tr)
 
 
 def is_awac(trainer) -> bool:
-    """Whether ``trainer`` is phasic AWAC's (``pair_jax.awac.AWACTrainer``)."""
-    return hasattr(trainer, "awac_optimizers")
+    """Whether ``trainer`` learns online with AWAC (``pair_jax.trainers.awac``)."""
+    return algorithms.ALGORITHMS[trainer.cfg.algo].online == "awac"
 
 
 _PROBE = 97
@@ -148,25 +147,15 @@ def activation_bytes(trainer, params, obs) -> tuple[int, int]:
     return -(-(sum(policy) + sum(value)) // _PROBE), -(-2 * max(value) // _PROBE)
 
 
-_LAST: dict[tuple[TrainConfig, int], dict[str, int]] = {}
-"""the estimate of the last config estimated without a trainer given"""
-
-
 def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, int]:
     """Bytes per device of the run's large buffers, keyed by the config fields that
-    size them, on a data axis of ``num_devices`` (``pair_jax.parallel``).
+    size them, on a data axis of ``num_devices`` (``pair_jax.blocks.sharding``).
 
-    ``trainer``: a ``Trainer`` of ``cfg`` already built (default: one is built here,
-    without compiling anything). Every part is multiplied by ``run.num_seeds``.
+    ``trainer``: a trainer of ``cfg`` already built (default: one is built here, without
+    checks or compiling anything). Every part is multiplied by ``run.num_seeds``.
     """
     if trainer is None:
-        key = (cfg, num_devices)
-        if key not in _LAST:  # validate() runs again in Trainer(cfg): build one trainer
-            from pair_jax.train import Trainer  # noqa: PLC0415  (train imports config)
-
-            _LAST.clear()
-            _LAST[key] = estimate(cfg, num_devices, Trainer(cfg, check_memory=False))
-        return dict(_LAST[key])
+        trainer = build(cfg.validate(), make_env(cfg))
     s = abstract_state(trainer)
     p = cfg.ppo
     length = trainer.env.episode_length
@@ -213,8 +202,6 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
     e = cfg.run.eval_episodes
     evaluation = 2 * e * per_env
     if e:
-        from pair_jax.evaluate import actor_of  # noqa: PLC0415
-
         eval_state = jax.tree.map(lambda x: jax.ShapeDtypeStruct((e,) + x.shape[1:], x.dtype),
                                   s.env_state)
         actor = actor_of(trainer.nets)
@@ -242,30 +229,27 @@ def _gib(n: float) -> str:
     return f"{n / GiB:.2f} GiB"
 
 
-def check(cfg: TrainConfig) -> None:
-    """Raises ConfigError when ``estimate(cfg)`` exceeds the memory limit (see the module
-    docstring); does nothing where no limit is known (and then builds no trainer)."""
-    from pair_jax import parallel
-
-    devices = parallel.devices(cfg)
+def problem(trainer) -> str | None:
+    """Why ``trainer``'s config cannot fit its devices' memory (see the module docstring),
+    or None; None also where no limit is known (the CPU without run.memory_limit_gb)."""
+    cfg = trainer.cfg
+    devices = list(trainer.mesh.devices.flat)
     if cfg.run.memory_limit_gb > 0:
         limit, where = int(cfg.run.memory_limit_gb * GiB), "run.memory_limit_gb"
     else:
         found = device_memory_limit(devices[0])
         if found is None:
-            return
+            return None
         limit, where = found[0], f"the memory of the device ({found[1]})"
-    parts = estimate(cfg, len(devices))
+    parts = estimate(cfg, len(devices), trainer)
     total = sum(parts.values())
     if total <= limit:
-        return
+        return None
     largest = sorted(parts.items(), key=lambda kv: -kv[1])[:3]
     listed = "; ".join(f"{name}: {_gib(b)}" for name, b in largest)
     seeds = f" for run.num_seeds = {cfg.run.num_seeds} seeds" if cfg.run.num_seeds > 1 else ""
     if len(devices) > 1:
         seeds += f" per device of {len(devices)}"
-    raise ConfigError(
-        f"memory: the config needs about {_gib(total)}{seeds}, more than {where} "
-        f"({_gib(limit)}); the largest parts: {listed}. Lower those fields (or "
-        "run.num_seeds), or set run.memory_limit_gb if the estimate is wrong."
-    )
+    return (f"memory: the config needs about {_gib(total)}{seeds}, more than {where} "
+            f"({_gib(limit)}); the largest parts: {listed}. Lower those fields (or "
+            "run.num_seeds), or set run.memory_limit_gb if the estimate is wrong.")

@@ -1,16 +1,8 @@
-"""Data parallelism over devices (and hosts) with ``jax.sharding``.
+"""Processes and the device checks of a config (data parallelism with ``jax.sharding``;
+the shardings themselves are ``pair_jax.blocks.sharding``).
 
-A run's devices form a ``Mesh`` with one axis, ``"data"``. The trainers compile their
-calls with ``jax.jit`` and in/out shardings from ``state_shardings``: the fields of the
-state that hold a batch (the envs, PAIR's episodes in progress and both stores) are
-split on their batch axis, everything else (parameters, optimiser states, RNG,
-counters) is replicated. Inside, ``constrain`` pins the large intermediates (PPO's
-minibatches, task reduction's chunk of tasks and its CEM populations) to the data
-axis. The program is the one-device program: XLA's SPMD partitioner inserts the
-collectives, so gradients, the running observation statistics and the advantage
-normalisation are reduced over the global batch, and a run on N devices equals the
-one-device run on the same global batch up to float rounding. One device is a mesh
-of size one, with no code path of its own.
+The run's devices must divide every batch that is split over them (``divisibility``,
+``problems``: part of ``pair_jax.run.make_trainer``'s pre-flight).
 
 Past one host, the same mesh spans processes through ``jax.distributed.initialize``
 (``initialize``: from ``parallel.*`` or ``$JAX_COORDINATOR_ADDRESS``,
@@ -19,21 +11,13 @@ Past one host, the same mesh spans processes through ``jax.distributed.initializ
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Callable
 from typing import Any
 
 import jax
-import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pair_jax.config import ConfigError, ParallelConfig, TrainConfig
-
-AXIS = "data"
-"""the mesh axis that batches are split on"""
-
-_ACTIVE: list[Mesh] = []
+from pair_jax import algorithms
+from pair_jax.config import ParallelConfig, TrainConfig, minibatch_size
 
 
 # ------------------------------------------------------------------- processes
@@ -69,28 +53,8 @@ def is_main_process() -> bool:
     return jax.process_index() == 0
 
 
-# ---------------------------------------------------------------------- devices
-def devices(cfg: TrainConfig) -> list:
-    """The devices of the run's data axis: the first ``parallel.num_devices`` of
-    ``jax.devices()`` (every process's), or all of them."""
-    initialize(cfg.parallel)
-    visible = jax.devices()
-    n = cfg.parallel.num_devices or len(visible)
-    if n > len(visible):
-        raise ConfigError(f"parallel.num_devices: {n} devices asked for, {len(visible)} visible")
-    return visible[:n]
-
-
-def make_mesh(cfg: TrainConfig) -> Mesh:
-    """The run's ``Mesh`` with the one axis ``"data"``."""
-    return Mesh(np.asarray(devices(cfg)), (AXIS,))
-
-
 def divisibility(cfg: TrainConfig, n: int) -> list[tuple[str, int]]:
     """``(field, value)`` of every batch size that the data axis of ``n`` devices splits."""
-    from pair_jax import algorithms
-    from pair_jax.config import minibatch_size
-
     out = [("ppo.num_envs", cfg.ppo.num_envs),
            ("ppo.num_minibatches (the minibatch size)", minibatch_size(cfg))]
     if cfg.algo != "ppo":
@@ -102,114 +66,17 @@ def divisibility(cfg: TrainConfig, n: int) -> list[tuple[str, int]]:
     return out
 
 
-def check(cfg: TrainConfig) -> None:
-    """Raises ConfigError naming a batch size that the run's devices do not divide."""
-    n = len(devices(cfg))
+def problems(cfg: TrainConfig) -> list[str]:
+    """The device problems of ``cfg``: more devices asked for than visible, and every
+    batch size that the run's devices do not divide (one line each, naming the field)."""
+    visible = len(jax.devices())
+    n = cfg.parallel.num_devices or visible
+    if n > visible:
+        return [f"parallel.num_devices: {n} devices asked for, {visible} visible"]
     if n == 1:
-        return
-    for name, value in divisibility(cfg, n):
-        if value % n:
-            raise ConfigError(
-                f"{name}: {value} is not divisible by the {n} devices of the data axis "
-                "(set parallel.num_devices to use fewer)")
+        return []
+    return [f"{name}: {value} is not divisible by the {n} devices of the data axis "
+            "(set parallel.num_devices to use fewer)"
+            for name, value in divisibility(cfg, n) if value % n]
 
 
-# -------------------------------------------------------------------- shardings
-def replicated(mesh: Mesh) -> NamedSharding:
-    return NamedSharding(mesh, PartitionSpec())
-
-
-def batch_spec(axis: int) -> PartitionSpec:
-    """Dimension ``axis`` on the data axis, the others whole."""
-    return PartitionSpec(*([None] * axis), AXIS)
-
-
-def _dotted(path) -> str:
-    parts = []
-    for key in path:
-        for attr in ("name", "key", "idx"):
-            if hasattr(key, attr):
-                parts.append(str(getattr(key, attr)))
-                break
-    return ".".join(parts)
-
-
-def state_shardings(mesh: Mesh, state: Any, fields: tuple[str, ...], axis: int = 0) -> Any:
-    """A ``NamedSharding`` for every leaf of ``state`` (arrays or ``ShapeDtypeStruct``):
-    dimension ``axis`` on the data axis for the leaves under one of the dotted
-    ``fields`` (e.g. ``"env_state"``, ``"demos.data"``), replicated for the rest.
-    ``axis`` is 1 for a several-seed state (the seed axis comes first)."""
-
-    def one(path, leaf):
-        name = _dotted(path)
-        batched = any(name == f or name.startswith(f + ".") for f in fields)
-        if batched and len(leaf.shape) > axis:
-            return NamedSharding(mesh, batch_spec(axis))
-        return replicated(mesh)
-
-    return jax.tree_util.tree_map_with_path(one, state)
-
-
-def with_shardings(abstract: Any, shardings: Any) -> Any:
-    """``ShapeDtypeStruct``s of ``abstract`` carrying ``shardings`` (for restoring)."""
-    return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
-                        abstract, shardings)
-
-
-# ----------------------------------------------------------- inside a program
-@contextlib.contextmanager
-def using(mesh: Mesh):
-    """Makes ``mesh`` the one ``constrain`` uses while tracing."""
-    _ACTIVE.append(mesh)
-    try:
-        yield mesh
-    finally:
-        _ACTIVE.pop()
-
-
-def active_mesh() -> Mesh | None:
-    return _ACTIVE[-1] if _ACTIVE else None
-
-
-def constrain(tree: Any, axis: int = 0) -> Any:
-    """Pins dimension ``axis`` of every leaf of ``tree`` to the data axis of the mesh
-    being traced for (``using``); the identity outside a trainer's program or when a
-    leaf has no such dimension or the mesh does not divide it."""
-    mesh = active_mesh()
-    if mesh is None:
-        return tree
-    size = mesh.shape[AXIS]
-
-    def one(x):
-        if x.ndim <= axis or x.shape[axis] % size:
-            return x
-        return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, batch_spec(axis)))
-
-    return jax.tree.map(one, tree)
-
-
-class MeshJit:
-    """``jax.jit(fun, **shardings())`` built on first use and traced under ``using(mesh)``
-    (the shardings may follow state shapes known only once the trainer exists).
-    ``__wrapped__`` is ``fun``."""
-
-    def __init__(self, mesh: Mesh, fun: Callable, shardings: Callable[[], dict[str, Any]]):
-        self.mesh, self.__wrapped__, self._shardings, self._jitted = mesh, fun, shardings, None
-
-    @property
-    def jitted(self):
-        if self._jitted is None:
-            self._jitted = jax.jit(self.__wrapped__, **self._shardings())
-        return self._jitted
-
-    def __call__(self, *args, **kwargs):
-        with using(self.mesh):
-            return self.jitted(*args, **kwargs)
-
-    def lower(self, *args, **kwargs):
-        with using(self.mesh):
-            return self.jitted.lower(*args, **kwargs)
-
-    def _cache_size(self) -> int:
-        """Compiled programs so far (as ``jax.jit``'s own ``_cache_size``)."""
-        return self.jitted._cache_size()

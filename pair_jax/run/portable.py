@@ -1,6 +1,6 @@
 """What a checkpoint needs to hold, and the portable checkpoint: one small file.
 
-Full checkpoints (``pair_jax.checkpoint``) resume a run bit for bit on the same kind of
+Full checkpoints (``pair_jax.run.checkpoint``) resume a run bit for bit on the same kind of
 machine. Between two compiled calls some of the state is dead: every phase starts by
 clearing the failure buffer, and the demonstration dataset too unless the algorithm
 keeps it (``Algorithm.keep_dataset``). ``dead_fields`` names those leaves; ``strip``
@@ -36,9 +36,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pair_jax.checkpoint import CheckpointError, config_differences
+from pair_jax.run.checkpoint import CheckpointError, config_differences
 from pair_jax.config import TrainConfig
-from pair_jax.parallel import _dotted
+from pair_jax import config
+from pair_jax.blocks import sharding
+from pair_jax.blocks.sharding import dotted as _dotted
+from pair_jax.blocks.tree import strong_types
+from pair_jax.run.build import make_trainer
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
@@ -239,15 +243,12 @@ def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
 def fresh_state_fn(trainer):
     """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
     the run's state so that ``train_call`` compiles once."""
-    from pair_jax import parallel  # noqa: PLC0415
-    from pair_jax.train import strong_types  # noqa: PLC0415  (train imports this module)
-
     base = getattr(trainer, "initial_state", None) or trainer.init.__wrapped__
     fn = lambda k: strong_types(base(k))  # noqa: E731
     seeds = trainer.num_seeds > 1
     if seeds:
         fn = jax.vmap(fn)
-    return parallel.MeshJit(trainer.mesh, fn,
+    return sharding.MeshJit(trainer.mesh, fn,
                             lambda: {"out_shardings": trainer.state_sharding(seeds)})
 
 
@@ -285,12 +286,10 @@ def is_portable(path: str) -> bool:
 def load_policy(path: str, **changes):
     """``(trainer, params, meta)`` of a portable file, ``params`` of every seed (a leading
     seed axis for several); ``changes``: config fields to replace (``run.eval_episodes``)."""
-    from pair_jax import config, train  # noqa: PLC0415  (train imports this module)
-
     header, leaves = load(path)
     cfg = config.replace(TrainConfig.from_dict(header["config"]),
                          **{"run.runs_dir": os.path.dirname(os.path.abspath(path)), **changes})
-    trainer = train.Trainer(cfg)
+    trainer = make_trainer(cfg)
     abstract = trainer.abstract_state().params
     flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     values = []

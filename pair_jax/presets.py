@@ -1,0 +1,124 @@
+"""The paper's settings for each env (Table 2, Appendix B.3), at GPU and CPU scale.
+
+``preset(env, scale)`` is the config ``pair-jax train --env ENV --scale SCALE`` starts
+from; every field can then be changed on the command line. ``scale="gpu"`` keeps the
+paper's batch per PPO iteration spread over many parallel envs; ``scale="cpu"`` is a
+small run of the same algorithm (for antmaze and stacking only a pipeline check,
+``CPU_SMOKE_PRESETS``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from pair_jax.config import (
+    AWACConfig,
+    BCConfig,
+    CEMConfig,
+    CurriculumConfig,
+    NetworkConfig,
+    PAIRConfig,
+    PPOConfig,
+    ReductionConfig,
+    RunConfig,
+    StoreConfig,
+    TrainConfig,
+)
+from pair_jax.errors import ConfigError
+
+
+# ----------------------------------------------------------------------- presets
+def preset(env: str, scale: Literal["cpu", "gpu"] = "cpu") -> TrainConfig:
+    """The paper's settings for ``env`` (Table 2, Appendix B.3).
+
+    ``scale="gpu"`` keeps the paper's batch per PPO iteration (N_worker x N_steps)
+    spread over many parallel envs; ``scale="cpu"`` is a small run that finishes in
+    minutes on a laptop-class CPU with the same algorithmic settings.
+    """
+    if env not in PRESETS:
+        raise ConfigError(f"env: no preset for {env!r}; presets exist for {sorted(PRESETS)}")
+    return PRESETS[env](scale)
+
+
+def _push(scale: str) -> TrainConfig:
+    # Paper: 4 workers x 4096 steps = 16384 transitions per PPO iteration, MLP 400-300,
+    # N_online = 10 * 2^14 (10 PPO iterations per phase). PAIR on Push uses goal
+    # relabeling only (Sec. 6.1): task reduction is off unless asked for.
+    no_reduction = ReductionConfig(enabled=False, chunk=1024 if scale == "gpu" else 0)
+    if scale == "gpu":
+        ppo = PPOConfig(num_envs=1024, unroll_length=16, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=20_000_000, iterations_per_call=10, eval_episodes=1024)
+        pair = PAIRConfig(online_steps=10 * 2**14, reduction=no_reduction,
+                          stores=StoreConfig(demo_capacity=16384, failure_capacity=4096))
+    else:
+        ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=8, num_epochs=4,
+                        learning_rate=1e-3, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
+        pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction,
+                          stores=StoreConfig(demo_capacity=2048, failure_capacity=512))
+    return TrainConfig(env="push", algo="pair", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
+
+
+def _antmaze(scale: str) -> TrainConfig:
+    # Paper: 64 workers x 4096 steps = 262144 transitions per PPO iteration, MLP 256-256,
+    # Gaussian policy with state-independent log-std; N_online = 20 * 2^18 (20 PPO
+    # iterations per phase); relabeling and task reduction (sub-goal = torso xy).
+    net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
+    if scale == "gpu":
+        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=200_000_000, iterations_per_call=4, eval_episodes=1024)
+        # >= 5.2M / 500 = 10486 episodes per phase; reduction in 3 chunks of 4096 tasks
+        pair = PAIRConfig(online_steps=20 * 2**18,
+                          stores=StoreConfig(demo_capacity=32768, failure_capacity=12288),
+                          reduction=ReductionConfig(chunk=4096))
+    else:
+        ppo = PPOConfig(num_envs=16, unroll_length=64, num_minibatches=4, num_epochs=4,
+                        intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=20_480, iterations_per_call=2, eval_every=5,
+                        eval_episodes=8)
+        pair = PAIRConfig(online_steps=4 * 1024,
+                          stores=StoreConfig(demo_capacity=64, failure_capacity=16),
+                          reduction=ReductionConfig(cem=CEMConfig(population=256)))
+    # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
+    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
+    return TrainConfig(env="antmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
+
+
+def _stacking(scale: str) -> TrainConfig:
+    # Paper (Sec. 6.3, B.1.3, B.3): 64 workers x 4096 steps = 262144 transitions per PPO
+    # iteration; object-token transformer (2 blocks, 1 head, width 64) with separate
+    # policy and critic; curriculum on the cubes to stack (70% current level, advance
+    # at mean success 0.6) with an adaptive N_online: the online phase ends when the
+    # curriculum advances while success at the new level is below 0.5. The paper gives
+    # no upper bound; 20 PPO iterations (as AntMaze; the authors' code reduces and
+    # clones every 10-20 iterations) is the most a phase runs.
+    # As the authors' code: only tasks of >= 2 cubes are reduced, and the dataset keeps
+    # about 0.1 online successes per reduction episode.
+    net = NetworkConfig(kind="tokens")
+    if scale == "gpu":
+        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=150_000_000, eval_episodes=512, eval_every=5)
+        pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True,
+                          self_success_ratio=0.1,
+                          stores=StoreConfig(demo_capacity=16384, failure_capacity=8192),
+                          reduction=ReductionConfig(chunk=512, min_level=2))
+        return TrainConfig(env="stacking", algo="pair", ppo=ppo, network=net, run=run,
+                           pair=pair, curriculum=CurriculumConfig(enabled=True, n_levels=6))
+    ppo = PPOConfig(num_envs=16, unroll_length=32, num_minibatches=4, num_epochs=2,
+                    intrinsic_alpha=0.5)
+    run = RunConfig(total_env_steps=16 * 2048, eval_every=4, eval_episodes=8)
+    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True, self_success_ratio=0.1,
+                      stores=StoreConfig(demo_capacity=64, failure_capacity=16),
+                      reduction=ReductionConfig(cem=CEMConfig(population=64), min_level=2),
+                      bc=BCConfig(epochs=2))
+    cur = CurriculumConfig(enabled=True, n_levels=2, window=100, min_episodes=20)
+    return TrainConfig(env="stacking", env_options=("n_cubes=2",), algo="pair", ppo=ppo,
+                       network=net, run=run, pair=pair, curriculum=cur)
+
+
+PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking}
+"""the preset builder ``fn(scale) -> TrainConfig`` of each env"""
+
+CPU_SMOKE_PRESETS = frozenset({"antmaze", "stacking"})
+"""envs whose CPU preset only checks the pipeline (too small to solve the task)"""

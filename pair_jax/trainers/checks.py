@@ -1,0 +1,89 @@
+"""The checks a config needs its env for (the env's shapes, tokens, levels), and the env.
+
+``make_env(cfg)`` builds the env of ``cfg`` (``ConfigError`` on bad ``env_options``);
+``problems(cfg, env)`` lists, one line each naming the field, everything that
+cannot run with that env. ``pair_jax.run.build`` reports them with the device checks,
+all at once, before anything is built.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+import envs_mjx
+from envs_mjx.base import GoalEnv
+from pair_jax import algorithms
+from pair_jax.blocks.curriculum import LEVEL_KEY
+from pair_jax.config import TrainConfig
+from pair_jax.env_options import env_overrides
+from pair_jax.errors import ConfigError
+
+
+def make_env(cfg: TrainConfig) -> GoalEnv:
+    """The env of ``cfg`` with its ``env_options``; ConfigError naming ``env_options``
+    if the env refuses them."""
+    try:
+        return envs_mjx.make(cfg.env, **env_overrides(cfg))
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"env_options: {e}") from None
+
+
+def tokens_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+    """``network.kind = 'tokens'`` needs the env's ``object_tokens``."""
+    if cfg.network.kind != "tokens":
+        return None
+    obs = jax.ShapeDtypeStruct((env.observation_size,), jnp.float32)
+    try:
+        jax.eval_shape(env.object_tokens, obs)
+    except NotImplementedError as e:
+        return f"network.kind: 'tokens' needs object tokens: {e}"
+    return None
+
+
+def curriculum_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+    """The curriculum needs the env's episode levels and one probability per level."""
+    cur = cfg.curriculum
+    if not cur.enabled:
+        return None
+    info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
+    if LEVEL_KEY not in info:
+        return (f"curriculum.enabled: env {cfg.env!r} has no info[{LEVEL_KEY!r}] (an "
+                "episode's level)")
+    shape = getattr(jax.eval_shape(env.default_task_params), "shape", None)
+    if shape != (cur.n_levels,):
+        return (f"curriculum.n_levels: {cur.n_levels} levels, but env {cfg.env!r} takes "
+                f"task_params of shape {shape} (stacking: one probability per cube count; "
+                f"set --curriculum.n-levels to its n_cubes)")
+    return None
+
+
+def phase_problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
+    """What a phasic algorithm cannot do with this env's episodes."""
+    if algorithms.ALGORITHMS[cfg.algo].trainer != "phase":
+        return []
+    out = []
+    algo = algorithms.resolve(cfg)
+    ws = cfg.pair.warm_start
+    if ws.enabled and cfg.pair.stores.demo_capacity * env.episode_length < \
+            algorithms.warm_start_transitions(cfg):
+        out.append(
+            f"pair.warm_start.transitions: {algorithms.warm_start_transitions(cfg)} steps "
+            f"cannot fit pair.stores.demo_capacity = {cfg.pair.stores.demo_capacity} "
+            f"episodes of at most {env.episode_length} steps")
+    horizon = cfg.pair.reduction.horizon
+    if algo.reduction and horizon not in (None, env.episode_length):
+        out.append(f"pair.reduction.horizon: {horizon} != the env's episode_length "
+                   f"{env.episode_length} (reduced episodes go into the same dataset)")
+    if algo.reduction and algo.networks == "dt":
+        out.append("pair.reduction.enabled: phasic DT does not run task reduction (its "
+                   "policy needs an episode context)")
+    return out
+
+
+def problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
+    """Every problem of ``cfg`` with ``env`` (empty: it can be built)."""
+    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env)]
+    return [p for p in found if p] + phase_problems(cfg, env)
