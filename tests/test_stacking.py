@@ -1,4 +1,4 @@
-"""Tests of the stacking env (envs_mjx/stacking.py).
+"""Tests of the stacking env (envs_mjx/stacking/).
 
 MJX programs compile slowly on the CPU, so the physics runs in one compiled rollout
 program (``stacking_helpers.make_rollout``: a scan of env steps over a batch of 4,
