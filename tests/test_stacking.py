@@ -387,6 +387,53 @@ def test_registry_sizes_and_config(env):
             Stacking(**bad)
 
 
+def test_physics_levers_reach_the_model():
+    """Each physics lever of StackingConfig changes the compiled model as its docstring
+    says; the defaults are the scene as it was (box cubes, condim 3 / 4, pyramidal,
+    implicitfast, eulerdamp off, MuJoCo's tolerance)."""
+    default = Stacking().mj_model
+    assert default.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert default.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    assert default.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    assert default.opt.tolerance == pytest.approx(1e-8) and default.npair == 6 + 15 + 18 + 2
+    palm = default.geom("palm").id
+    dims = {(int(g1 == palm or g2 == palm), int(d)) for g1, g2, d in
+            zip(default.pair_geom1, default.pair_geom2, default.pair_dim, strict=True)}
+    assert dims == {(0, 3), (0, 4), (1, 4)}
+    m = Stacking(cone="elliptic", tolerance=1e-4, integrator="euler", eulerdamp=True).mj_model
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.tolerance == pytest.approx(1e-4)
+    assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    assert not m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    m = Stacking(cube_condim=4, palm_condim=1).mj_model
+    fingers = {m.geom("finger_l").id, m.geom("finger_r").id}
+    table = m.geom("table").id
+    for g1, g2, d in zip(m.pair_geom1, m.pair_geom2, m.pair_dim, strict=True):
+        if palm in (g1, g2):
+            assert d == 1
+        elif {g1, g2} & fingers:
+            assert d == (3 if table in (g1, g2) else 4)
+        else:  # cube-cube and cube-table
+            assert d == 4
+    caps = Stacking(cube_shape="capsules", n_cubes=2).mj_model
+    kinds = {int(caps.geom_type[g]) for g in range(caps.ngeom) if caps.geom_bodyid[g] ==
+             caps.body("cube0").id}
+    assert kinds == {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    paired = set(caps.pair_geom1) | set(caps.pair_geom2)
+    assert caps.geom("cube0").id not in paired  # the box is for show only
+    assert caps.npair == 2 * 4 + 16 + 2 * 3 * 4 + 2
+    np.testing.assert_allclose(caps.body_inertia[caps.body("cube0").id],
+                               Stacking(n_cubes=2).mj_model.body_inertia[caps.body("cube0").id])
+    # the capsules span the box: a cube resting on the table touches it at z = 0
+    lo = [caps.geom_pos[g][2] - caps.geom_size[g][0] for g in range(caps.ngeom)
+          if caps.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE]
+    np.testing.assert_allclose(min(lo), -HALF)
+    for bad in ({"cone": "round"}, {"cube_condim": 2}, {"palm_condim": 5}, {"cube_shape": "ball"},
+                {"integrator": "rk4"}, {"eulerdamp": 1}, {"tolerance": -1.0}):
+        field = next(iter(bad))
+        with pytest.raises(ValueError, match=f"StackingConfig.{field}"):
+            Stacking(**bad)
+
+
 def test_time_limits():
     cfg = StackingConfig()
     assert [int(time_limit(n, cfg)) for n in range(1, 7)] == [100, 100, 150, 200, 250, 300]

@@ -47,6 +47,25 @@ class StackingConfig:
     """contact impedance (dmin, dmax, width); MuJoCo's (0.9, 0.95) doubles slip and creep"""
     impratio: float = 3.0
     """friction-to-normal impedance ratio: 3 halves grasp slip and tower creep; 5 explodes"""
+    cone: Literal["pyramidal", "elliptic"] = "pyramidal"
+    """friction cone; 'elliptic' exploded at impratio 3 in the CPU trials"""
+    tolerance: float = 1e-8
+    """solver tolerance for early exit (MuJoCo's default); larger stops iterating sooner"""
+    cube_condim: int = 3
+    """contact dimension of cube-cube and cube-table pairs (4 adds torsional friction and
+    shares the fingers' culling group)"""
+    palm_condim: int = 4
+    """contact dimension of palm-cube pairs; other than 4 puts them in a culling group
+    apart from the fingers' (condim 4); 3 joins the cube-cube group"""
+    cube_shape: Literal["box", "capsules"] = "box"
+    """cube collision shape: 'box', or 'capsules' (four capsules, a cube with rounded
+    edges: 1-2 contacts a pair instead of box-box's 4; max_geom_pairs then counts
+    capsule pairs, 16 per cube pair)"""
+    integrator: Literal["implicitfast", "euler"] = "implicitfast"
+    """MuJoCo integrator: 'implicitfast' (servo damping implicit) or 'euler' (cheaper)"""
+    eulerdamp: bool = False
+    """'euler': integrate joint damping implicitly (off: MJX's float32 Euler step as is)"""
+
     # robot
     hand_kp: float = 4000.0
     """hand position servo stiffness (N/m) per Cartesian axis"""
@@ -145,6 +164,23 @@ def validate(cfg: StackingConfig) -> None:
         raise ValueError("StackingConfig.rest_check must be 'velocity' or 'simulate'")
     if cfg.subgoal_heights not in ("placeable", "box"):
         raise ValueError("StackingConfig.subgoal_heights must be 'placeable' or 'box'")
+    if cfg.cone not in ("pyramidal", "elliptic"):
+        raise ValueError(f"StackingConfig.cone must be 'pyramidal' or 'elliptic', got {cfg.cone!r}")
+    for name in ("cube_condim", "palm_condim"):
+        if getattr(cfg, name) not in (1, 3, 4, 6):
+            raise ValueError(f"StackingConfig.{name} must be 1, 3, 4 or 6 (MuJoCo's condim), "
+                             f"got {getattr(cfg, name)!r}")
+    if cfg.cube_shape not in ("box", "capsules"):
+        raise ValueError(
+            f"StackingConfig.cube_shape must be 'box' or 'capsules', got {cfg.cube_shape!r}"
+        )
+    if cfg.integrator not in ("implicitfast", "euler"):
+        raise ValueError(f"StackingConfig.integrator must be 'implicitfast' or 'euler', "
+                         f"got {cfg.integrator!r}")
+    if not isinstance(cfg.eulerdamp, bool):
+        raise ValueError(f"StackingConfig.eulerdamp must be True or False, got {cfg.eulerdamp!r}")
+    if not cfg.tolerance >= 0:
+        raise ValueError(f"StackingConfig.tolerance must be >= 0, got {cfg.tolerance!r}")
     if cfg.substeps < 1 or cfg.action_bins < 2 or cfg.placement_candidates < 1:
         raise ValueError(
             "StackingConfig.substeps >= 1, action_bins >= 2, placement_candidates >= 1"

@@ -90,6 +90,45 @@ def _xml_arm(cfg: StackingConfig) -> tuple[str, str]:
     return body, act
 
 
+_INTEGRATORS = {"implicitfast": "implicitfast", "euler": "Euler"}  # MJCF spellings
+CAPSULE_RADIUS = HALF / 2
+"""radius of the four capsules of a ``cube_shape="capsules"`` cube (m)"""
+
+
+def cube_collision_geoms(cfg: StackingConfig, i: int) -> list[str]:
+    """Names of cube ``i``'s collision geoms: the box, or its four capsules."""
+    return [f"cube{i}"] if cfg.cube_shape == "box" else [f"cube{i}_c{k}" for k in range(4)]
+
+
+def _xml_cube(cfg: StackingConfig, i: int) -> str:
+    """Cube ``i``'s body, parked: a 0.1 kg box, or (``cube_shape="capsules"``) the box
+    for show (no pairs) and four capsules of radius ``HALF / 2`` that collide: the
+    bottom two along x, the top two along y, so that the cube's outline is the box's
+    with rounded edges and a cube on a cube touches it at four crossings."""
+    head = f"""    <body name="cube{i}" pos="{PARK[0] + 0.2 * i} {PARK[1]} {PARK[2]}">
+      <freejoint name="cube{i}"/>"""
+    box = _fmt((HALF, HALF, HALF))
+    rgba = f"{_fmt(COLORS[i])} 1"
+    if cfg.cube_shape == "box":
+        return f"""{head}
+      <geom name="cube{i}" type="box" size="{box}" mass="0.1" rgba="{rgba}"/>
+    </body>"""
+    r = CAPSULE_RADIUS
+    c, e = HALF - r, HALF - r  # capsule axis offset from the centre, segment half length
+    axes = [((-e, y, -c), (e, y, -c)) for y in (-c, c)] + [((x, -e, c), (x, e, c)) for x in (-c, c)]
+    caps = "".join(
+        f"""
+      <geom name="cube{i}_c{k}" type="capsule" size="{r:g}" fromto="{_fmt(a + b)}" group="3"
+            rgba="{rgba}"/>"""
+        for k, (a, b) in enumerate(axes)
+    )
+    inertia = 0.1 * (2 * HALF) ** 2 / 6
+    return f"""{head}
+      <inertial pos="0 0 0" mass="0.1" diaginertia="{inertia:.8g} {inertia:.8g} {inertia:.8g}"/>
+      <geom name="cube{i}" type="box" size="{box}" rgba="{rgba}"/>{caps}
+    </body>"""
+
+
 def stacking_xml(cfg: StackingConfig) -> str:
     """The MJCF of the stacking scene for ``cfg`` (``n_cubes`` cubes, one robot).
 
@@ -99,36 +138,37 @@ def stacking_xml(cfg: StackingConfig) -> str:
     collider and the plane is never culled); MJX's ``max_geom_pairs`` keeps only the
     closest box-box pairs each step and ``max_contact_points`` the deepest contacts;
     Newton with few iterations, implicitfast (servo damping integrated implicitly),
-    eulerdamp off. The hand and fingers have gravity compensation so the servos
+    eulerdamp off. ``StackingConfig``'s physics fields change these (``PHYSICS.md``). The hand and fingers have gravity compensation so the servos
     hold them without sag.
     """
     n = cfg.n_cubes
     timeconst = max(cfg.solref_timeconst, 2 * cfg.timestep)  # MuJoCo's own floor
     solref = f'solref="{timeconst:g} 1" solimp="{" ".join(f"{v:g}" for v in cfg.solimp)}"'
-    box = _fmt((HALF, HALF, HALF))
-    cubes = "\n".join(
-        f"""    <body name="cube{i}" pos="{PARK[0] + 0.2 * i} {PARK[1]} {PARK[2]}">
-      <freejoint name="cube{i}"/>
-      <geom name="cube{i}" type="box" size="{box}" mass="0.1" rgba="{_fmt(COLORS[i])} 1"/>
-    </body>"""
-        for i in range(n)
-    )
+    cubes = "\n".join(_xml_cube(cfg, i) for i in range(n))
     cf, ff = cfg.cube_friction, cfg.finger_friction
+    cc, pc = cfg.cube_condim, cfg.palm_condim
     # condim decides MJX's collision groups and max_geom_pairs caps each group
     # separately: hand-cube pairs (condim 4) never crowd cube-cube pairs (condim 3,
-    # a tower's supports) out of the cap
+    # a tower's supports) out of the cap; a palm_condim other than 4 gives the palm's
+    # pairs a group of their own, apart from the fingers'
     fric = lambda mu: f'friction="{mu} {mu} 0.005 0.0001 0.0001"'  # noqa: E731
+    shapes = [cube_collision_geoms(cfg, i) for i in range(n)]
     pairs = [
-        f'<pair geom1="table" geom2="cube{i}" condim="3" {fric(cf)} {solref}/>' for i in range(n)
+        f'<pair geom1="table" geom2="{g}" condim="{cc}" {fric(cf)} {solref}/>'
+        for i in range(n)
+        for g in shapes[i]
     ]
     pairs += [
-        f'<pair geom1="cube{i}" geom2="cube{j}" condim="3" {fric(cf)} {solref}/>'
+        f'<pair geom1="{a}" geom2="{b}" condim="{cc}" {fric(cf)} {solref}/>'
         for i, j in itertools.combinations(range(n), 2)
+        for a in shapes[i]
+        for b in shapes[j]
     ]
     pairs += [
-        f'<pair geom1="{f}" geom2="cube{i}" condim="4" {fric(ff)} {solref}/>'
+        f'<pair geom1="{f}" geom2="{g}" condim="{pc if f == "palm" else 4}" {fric(ff)} {solref}/>'
         for i in range(n)
         for f in ("finger_l", "finger_r", "palm")
+        for g in shapes[i]
     ]
     pairs += [
         f'<pair geom1="table" geom2="{f}" condim="3" {solref}/>' for f in ("finger_l", "finger_r")
@@ -146,8 +186,9 @@ def stacking_xml(cfg: StackingConfig) -> str:
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" iterations="{cfg.solver_iterations}"
           ls_iterations="{cfg.ls_iterations}"
-          solver="Newton" integrator="implicitfast" cone="pyramidal" impratio="{cfg.impratio:g}">
-    <flag eulerdamp="disable"/>
+          tolerance="{cfg.tolerance:g}" solver="Newton" integrator="{_INTEGRATORS[cfg.integrator]}"
+          cone="{cfg.cone}" impratio="{cfg.impratio:g}">
+    <flag eulerdamp="{'enable' if cfg.eulerdamp else 'disable'}"/>
   </option>
   {custom}
   <default>
