@@ -1,8 +1,8 @@
 """Tests of the stacking env (envs_mjx/stacking/).
 
 MJX programs compile slowly on the CPU, so the physics runs in one compiled rollout
-program (``stacking_helpers.make_rollout``: a scan of env steps over a batch of 4,
-each env driven by the scripted controller, random bins or holding still), and the
+program (``envs_mjx.stacking.checks.make_rollout``: a scan of env steps over a batch
+of 4, each env driven by the scripted controller, random bins or holding still), and the
 module-scoped fixtures below run it a few times on purpose-built batches that the
 tests then inspect: random play, scripted pick-and-place, constructed states
 (resting 6-cube tower, cube held at the goal, falling target, cube dropped onto the
@@ -21,8 +21,6 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from flax import struct
-
 from envs_mjx.base import Snapshot, bins_to_action
 from envs_mjx.stacking import (
     CUBE_DIM,
@@ -32,7 +30,6 @@ from envs_mjx.stacking import (
     ROBOT_DIM,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
-    Layout,
     Stacking,
     StackingConfig,
     PANDA_HOME,
@@ -46,187 +43,16 @@ from envs_mjx.stacking import (
 )
 
 
-# ------------------------------------------------ scripted controller, rollout
-# controller phases
-APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RETREAT, DONE = range(9)
-#: modes of the rollout program, per env
-SCRIPTED, RANDOM, HOLD, NOISY = range(4)
-
-
-@struct.dataclass
-class Script:
-    """Scripted controller state: phase, steps spent in a timed phase, eef target."""
-
-    phase: jax.Array
-    timer: jax.Array
-    target: jax.Array
-
-
-def script_init(obs: jax.Array) -> Script:
-    """The controller state at an episode start (the env's eef target is the eef)."""
-    return Script(phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32), target=obs[:3])
-
-
-def _waypoint(env: Stacking, obs: jax.Array, phase: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Where the eef should go in ``phase`` and whether the fingers are open."""
-    goal = obs[-env.goal_size :]
-    tid = env.goal_id(goal)
-    cube = jax.lax.dynamic_slice(obs, (11 + 16 * tid,), (3,))
-    safe = jnp.maximum(0.12, goal[2] + 0.07)
-    way = jnp.stack(
-        [
-            jnp.array([cube[0], cube[1], safe]),  # APPROACH
-            cube,  # DESCEND: eef at the cube centre
-            cube,  # CLOSE
-            jnp.array([cube[0], cube[1], safe]),  # LIFT
-            jnp.array([goal[0], goal[1], safe]),  # CARRY
-            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # LOWER
-            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # OPEN
-            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # RETREAT
-            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # DONE
-        ]
-    )
-    is_open = jnp.array([True, True, False, False, False, False, True, True, True])
-    return way[phase], is_open[phase]
-
-
-def script_step(env: Stacking, obs: jax.Array, s: Script) -> tuple[jax.Array, Script]:
-    """One scripted action as integer bins ``[4]`` and the next controller state.
-
-    Moves its own copy of the env's eef target toward the phase's waypoint (at most
-    ``eef_step`` per axis, quantised to the action bins) and advances when the
-    measured eef is within 6 mm of the waypoint, or after 4 steps in the timed
-    CLOSE and OPEN phases. Phases: above the target cube, down to its centre, close,
-    lift, over the goal, down to 3 mm above the goal, open, up 16 cm, done.
-    """
-    nb = env.action_bins
-    way, is_open = _waypoint(env, obs, s.phase)
-    delta = jnp.clip((way - s.target) / env.config.eef_step, -1.0, 1.0)
-    move_bins = jnp.round((delta + 1.0) * (nb - 1) / 2.0).astype(jnp.int32)
-    finger_bin = jnp.where(is_open, nb - 1, 0)
-    bins = jnp.concatenate([move_bins, finger_bin[None]])
-    a = bins_to_action(bins, nb)
-    target = jnp.clip(
-        s.target + a[:3] * env.config.eef_step,
-        jnp.asarray(WORKSPACE_LOW),
-        jnp.asarray(WORKSPACE_HIGH),
-    )
-    reached = jnp.max(jnp.abs(obs[:3] - way)) < 0.006
-    timed = (s.phase == CLOSE) | (s.phase == OPEN)
-    advance = jnp.where(timed, s.timer >= 3, reached) & (s.phase < DONE)
-    phase = s.phase + advance.astype(jnp.int32)
-    timer = jnp.where(advance, 0, s.timer + 1)
-    return bins, Script(phase=phase, timer=timer, target=target)
-
-
-def make_rollout(env: Stacking, horizon: int):
-    """A jitted batched rollout ``(state, script, mode [B], key) -> (state, script, out)``.
-
-    Each env acts by its mode: the scripted controller, uniform random bins, hold
-    (no movement, the finger target kept on its bin) or the script with 30% random
-    actions. ``out`` holds per step: ``obs``, ``success``, ``at_rest``, ``truncation``,
-    ``done`` and the deepest
-    penetrations (m, >= 0) of the last physics step: ``pen_cubes`` (cube into
-    cube), ``pen_table`` (cube into table) and ``pen_hand`` (finger or palm into cube).
-    """
-    nb = env.action_bins
-    geom = lambda name: env.mj_model.geom(name).id  # noqa: E731
-    cubes = np.array([geom(f"cube{i}") for i in range(env.n_cubes)])
-    hand = np.array([geom(g) for g in ("finger_l", "finger_r", "palm")])
-
-    def penetration(data):
-        """Deepest penetration (m, >= 0) of cube-cube, cube-table and hand-cube contacts."""
-        c = data._impl.contact  # MJX contact arrays of the last physics step
-        g1, g2 = c.geom[:, 0], c.geom[:, 1]
-        cube1, cube2 = jnp.isin(g1, cubes), jnp.isin(g2, cubes)
-        table = (g1 == geom("table")) | (g2 == geom("table"))
-        hand_pair = (jnp.isin(g1, hand) & cube2) | (cube1 & jnp.isin(g2, hand))
-        deepest = lambda m: jnp.maximum(0.0, -jnp.min(jnp.where(m, c.dist, jnp.inf)))  # noqa: E731
-        return deepest(cube1 & cube2), deepest(table & (cube1 | cube2)), deepest(hand_pair)
-
-    def one(state, script, mode, key):
-        k1, k2 = jax.random.split(key)
-        bins_s, script = script_step(env, state.obs, script)
-        bins_r = jax.random.randint(k1, (4,), 0, nb)
-        finger_now = state.pipeline_state.ctrl[-1] / env.config.finger_max * (nb - 1)
-        bins_h = (
-            jnp.array([(nb - 1) // 2] * 3 + [0]).at[3].set(jnp.round(finger_now).astype(jnp.int32))
-        )
-        noisy = jnp.where(jax.random.bernoulli(k2, 0.3), bins_r, bins_s)
-        bins = jnp.select(
-            [mode == SCRIPTED, mode == RANDOM, mode == HOLD], [bins_s, bins_r, bins_h], noisy
-        )
-        state = env.step(state, bins_to_action(bins, nb))
-        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
-        out = {
-            "obs": state.obs,
-            "success": state.info["success"],
-            "at_rest": state.info["at_rest"],
-            "success_under_goal": env.success(state, state.info["goal"]),
-            "truncation": state.info["truncation"],
-            "done": state.done,
-            "pen_cubes": pen_cubes,
-            "pen_table": pen_table,
-            "pen_hand": pen_hand,
-        }
-        return state, script, out
-
-    batched = jax.vmap(one)
-
-    @jax.jit
-    def rollout(state, script, mode, key):
-        def body(carry, k):
-            st, sc = carry
-            st, sc, out = batched(st, sc, mode, jax.random.split(k, mode.shape[0]))
-            return (st, sc), out
-
-        (state, script), out = jax.lax.scan(body, (state, script), jax.random.split(key, horizon))
-        return state, script, out
-
-    return rollout
-
-
-def layout(
-    env: Stacking,
-    base_xy,
-    n_base: int,
-    free_xy,
-    target: int = None,
-    eef=(0.3, -0.2, 0.15),
-    n_to_stack: int = 1,
-    finger: float = 0.0,
-    absent=(),
-) -> Layout:
-    """A hand-made layout: cubes ``0..n_base-1`` form the base tower at ``base_xy``,
-    the next ones lie on the table at ``free_xy`` (one xy each), ids in ``absent``
-    are parked; the target defaults to the first free cube."""
-    n = env.n_cubes
-    pos = np.zeros((n, 3), np.float32)
-    mask = np.ones(n, np.float32)
-    base = np.zeros(n, np.float32)
-    for i in range(n_base):
-        pos[i] = [base_xy[0], base_xy[1], float(tower_height(i))]
-        base[i] = 1
-    free = [i for i in range(n_base, n) if i not in absent]
-    for i, xy in zip(free, free_xy, strict=False):
-        pos[i] = [xy[0], xy[1], HALF]
-    for i in absent:
-        mask[i] = 0
-    return Layout(
-        eef=jnp.asarray(eef, jnp.float32),
-        finger=jnp.asarray(finger, jnp.float32),
-        cube_pos=jnp.asarray(pos),
-        cube_mask=jnp.asarray(mask),
-        base_mask=jnp.asarray(base),
-        target=jnp.asarray(n_base if target is None else target, jnp.int32),
-        n_to_stack=jnp.asarray(n_to_stack, jnp.int32),
-        base_xy=jnp.asarray(base_xy, jnp.float32),
-    )
-
-
-def stack_layouts(layouts: list[Layout]) -> Layout:
-    """Batches layouts along a new leading axis."""
-    return jax.tree.map(lambda *x: jnp.stack(x), *layouts)
+from envs_mjx.stacking import checks
+from envs_mjx.stacking.checks import (
+    HOLD,
+    NOISY,
+    RANDOM,
+    SCRIPTED,
+    layout,
+    make_rollout,
+    stack_layouts,
+)
 
 
 # ----------------------------------------------------------------- constants
@@ -248,10 +74,6 @@ def lapack_cholesky():
 B = 4  # batch of every physics program
 T = 32  # control steps per rollout call
 N_SAMPLE = 512  # batch of the task-sampling program
-
-
-def _concat(chunks):
-    return jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *chunks)
 
 
 def _take(tree, idx):
@@ -277,14 +99,7 @@ def programs(env):
 
 def _run(programs, state, modes, key, chunks):
     """Rolls ``state`` out for ``chunks * T`` steps; returns (final state, outputs [t, b])."""
-    script = jax.vmap(script_init)(state.obs)
-    outs = []
-    for c in range(chunks):
-        state, script, out = programs["rollout"](
-            state, script, jnp.asarray(modes), jax.random.fold_in(key, c)
-        )
-        outs.append(out)
-    return state, _concat(outs)
+    return checks.run(programs["rollout"], state, modes, key, chunks)
 
 
 @pytest.fixture(scope="module")
@@ -304,14 +119,7 @@ def random_play(env, programs, samples):
 
 
 def _scripted_layouts(env):
-    return [
-        layout(
-            env, (0.45, 0.05), 1, [(0.3, -0.15), (0.55, -0.2), (0.3, 0.2), (0.55, 0.2), (0.4, -0.1)]
-        ),
-        layout(env, (0.5, -0.1), 2, [(0.3, 0.15), (0.35, -0.2), (0.55, 0.18), (0.42, 0.1)]),
-        layout(env, (0.35, 0.0), 3, [(0.55, 0.15), (0.5, -0.2), (0.58, -0.05)]),
-        layout(env, (0.5, 0.1), 1, [(0.3, -0.2)], absent=(2, 3, 4, 5)),
-    ]
+    return checks.scripted_layouts(env)
 
 
 @pytest.fixture(scope="module")
@@ -329,8 +137,7 @@ def _constructed_layouts(env):
     cube at the goal, the target falling from 20 cm far away. D: target dropped from
     2.5 cm onto the goal."""
     far = (0.3, -0.2, 0.15)
-    a = layout(env, (0.45, 0.0), 5, [(0.0, 0.0)], eef=far)
-    a = a.replace(cube_pos=a.cube_pos.at[5].set(jnp.array([0.45, 0.0, float(tower_height(5))])))
+    a = checks.tower_layout(env, (0.45, 0.0), eef=far)  # cubes 0-4 the base, 5 on top
     b = layout(
         env,
         (0.45, 0.1),
@@ -571,9 +378,9 @@ def test_random_play_is_finite_and_cubes_do_not_interpenetrate(env, random_play)
     assert np.all(np.isfinite(np.asarray(final.pipeline_state.qpos)))
     # MJX's soft contacts let resting cubes sink ~0.1 mm; hits and grasps a few mm at
     # the 8 ms default (3.6 mm worst in 2048 random steps; 4 ms halves it)
-    assert out["pen_cubes"].max() < 5e-3, out["pen_cubes"].max()
-    # cubes pressed into the table by the gripper sink deeper (see the module docs)
-    assert out["pen_table"].max() < 3e-2
+    assert out["pen_cubes"].max() < checks.RANDOM_PEN_CUBES, out["pen_cubes"].max()
+    # cubes pressed into the table by the gripper sink deeper (see PHYSICS.md)
+    assert out["pen_table"].max() < checks.RANDOM_PEN_TABLE
     assert np.all(np.asarray(final.info["steps"]) == 2 * T)
 
 
@@ -583,7 +390,7 @@ def test_scripted_pick_and_place_stacks_through_the_discrete_actions(env, script
     success = out["success"]  # [t, b]
     assert success.any(axis=0).all(), success.any(axis=0)
     first = success.argmax(axis=0)
-    assert np.all(first > 10)  # it takes a pick, a carry and a release
+    assert np.all(first > checks.PICK_PLACE_MIN_STEP)  # it takes a pick, a carry and a release
     goal = np.asarray(final.info["goal"])
     target = goal[:, 3:].argmax(-1)
     obs_first = out["obs"][first, np.arange(B)]
@@ -596,8 +403,9 @@ def test_scripted_pick_and_place_stacks_through_the_discrete_actions(env, script
     # the base towers were not disturbed, and the cubes never interpenetrated
     qpos = np.asarray(final.pipeline_state.qpos)[:, 5:].reshape(B, env.n_cubes, 7)[..., :3]
     base = np.asarray(lay.base_mask) > 0.5
-    np.testing.assert_allclose(qpos[base], np.asarray(lay.cube_pos)[base], atol=3e-3)
-    assert out["pen_cubes"].max() < 2e-3
+    np.testing.assert_allclose(qpos[base], np.asarray(lay.cube_pos)[base],
+                               atol=checks.PICK_PLACE_BASE_MOVE)
+    assert out["pen_cubes"].max() < checks.PICK_PLACE_PEN_CUBES
     # parked cubes stayed parked, out of the observation
     parked = np.asarray(lay.cube_mask) < 0.5
     assert np.all(np.abs(qpos[parked][:, 1:] - np.asarray(PARK[1:])) < 0.1)
@@ -605,16 +413,22 @@ def test_scripted_pick_and_place_stacks_through_the_discrete_actions(env, script
         2 * T, B, env.n_cubes, CUBE_DIM
     )
     assert np.all(slots[:, parked] == -1.0)
+    # the benchmark's summary of the same rollout agrees
+    metrics = checks.pick_place_metrics(env, lay, final, out)
+    assert metrics["pick_place_ok"] and metrics["pick_place_success_rate"] == 1.0, metrics
 
 
-def test_six_cube_tower_stays_put(constructed):
+def test_six_cube_tower_stays_put(env, constructed):
     _, _, out = constructed
     n = 6
     pos = out["obs"][:, 0, ROBOT_DIM : ROBOT_DIM + CUBE_DIM * n].reshape(-1, n, CUBE_DIM)[..., :3]
     settled = 7  # 0.56 s
     ten_s = settled + 125  # + 10 s
     drift = np.abs(pos[settled : ten_s + 1] - pos[settled]).max()
-    assert drift < 1e-3, drift
+    assert drift < checks.TOWER_DRIFT, drift
+    # the benchmark's measure of the same: settle 0.56 s, then 10 s
+    np.testing.assert_allclose(checks.tower_drift(env, out["obs"][:, 0]), drift)
+    assert checks.tower_metrics(env, {k: v[:, :1] for k, v in out.items()})["tower_ok"]
 
 
 def test_success_fires_exactly_under_the_three_conditions(env, constructed):

@@ -1,0 +1,403 @@
+"""Physics acceptance checks of the stacking scene, as batched jitted rollouts over an env.
+
+A setting of the physics (``StackingConfig``'s timestep, solver and contact fields) is
+acceptable when the scene still does what stacking needs:
+
+* ``pick_place``: a scripted controller (``script_step``: above the target, down,
+  close, lift, carry, lower, open, retreat), acting through the env's 21-bin actions,
+  builds towers of 2, 3, 4 and 2 cubes (``scripted_layouts``), each success after a
+  pick, a carry and a release, the base towers undisturbed, cubes never
+  interpenetrating;
+* ``tower``: a constructed resting tower of all ``n_cubes`` (``tower_layout``), held
+  still, drifts less than ``TOWER_DRIFT`` over 10 s once it has settled.
+
+``acceptance(env, batch)`` runs both (one compiled rollout program, ``make_rollout``)
+and returns named metrics with ``pick_place_ok`` / ``tower_ok``; the bounds below are
+those of ``tests/test_stacking.py``, which builds its rollouts from the same pieces.
+Penetration is measured from MJX's contact arrays of each control step's last physics
+step (``pen_cubes`` cube into cube, ``pen_table`` cube into table, ``pen_hand`` hand
+into cube, m, >= 0).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs_mjx.base import bins_to_action
+from envs_mjx.stacking.env import Stacking
+from envs_mjx.stacking.geometry import CUBE_DIM, HALF, ROBOT_DIM, WORKSPACE_HIGH, WORKSPACE_LOW
+from envs_mjx.stacking.tasks import Layout, tower_height
+
+# ------------------------------------------------------------------ bounds
+PICK_PLACE_MIN_STEP = 10
+"""a scripted success must come after this many control steps (pick, carry, release)"""
+PICK_PLACE_PEN_CUBES = 2e-3
+"""deepest cube-cube penetration (m) allowed during the scripted pick-and-place"""
+PICK_PLACE_BASE_MOVE = 3e-3
+"""largest displacement (m) of a base-tower cube by the scripted pick-and-place"""
+TOWER_SETTLE_S = 0.56
+"""simulated time (s) a constructed tower may take to settle (its soft contacts bounce)"""
+TOWER_WINDOW_S = 10.0
+"""simulated time (s) over which a settled tower's drift is measured"""
+TOWER_DRIFT = 1e-3
+"""largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``"""
+RANDOM_PEN_CUBES = 5e-3
+"""deepest cube-cube penetration (m) allowed in random play (tests only)"""
+RANDOM_PEN_TABLE = 3e-2
+"""deepest cube-into-table sink (m) allowed in random play (tests only)"""
+
+HORIZON = 32
+"""control steps per call of the rollout program (``make_rollout``)"""
+PICK_PLACE_CHUNKS = 2
+"""rollout calls of the scripted pick-and-place (64 control steps)"""
+TOWER_CHUNKS = 5
+"""rollout calls of the resting tower (160 control steps, 12.8 s at 80 ms; more where
+the control step is shorter)"""
+
+# controller phases
+APPROACH, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RETREAT, DONE = range(9)
+#: modes of the rollout program, per env
+SCRIPTED, RANDOM, HOLD, NOISY = range(4)
+
+
+# ------------------------------------------------------ scripted controller
+@struct.dataclass
+class Script:
+    """Scripted controller state: phase, steps spent in a timed phase, eef target."""
+
+    phase: jax.Array
+    timer: jax.Array
+    target: jax.Array
+
+
+def script_init(obs: jax.Array) -> Script:
+    """The controller state at an episode start (the env's eef target is the eef)."""
+    return Script(phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32), target=obs[:3])
+
+
+def _waypoint(env: Stacking, obs: jax.Array, phase: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Where the eef should go in ``phase`` and whether the fingers are open."""
+    goal = obs[-env.goal_size :]
+    tid = env.goal_id(goal)
+    cube = jax.lax.dynamic_slice(obs, (ROBOT_DIM + CUBE_DIM * tid,), (3,))
+    safe = jnp.maximum(0.12, goal[2] + 0.07)
+    way = jnp.stack(
+        [
+            jnp.array([cube[0], cube[1], safe]),  # APPROACH
+            cube,  # DESCEND: eef at the cube centre
+            cube,  # CLOSE
+            jnp.array([cube[0], cube[1], safe]),  # LIFT
+            jnp.array([goal[0], goal[1], safe]),  # CARRY
+            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # LOWER
+            goal[:3] + jnp.array([0.0, 0.0, 0.003]),  # OPEN
+            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # RETREAT
+            goal[:3] + jnp.array([0.0, 0.0, 0.16]),  # DONE
+        ]
+    )
+    is_open = jnp.array([True, True, False, False, False, False, True, True, True])
+    return way[phase], is_open[phase]
+
+
+def script_step(env: Stacking, obs: jax.Array, s: Script) -> tuple[jax.Array, Script]:
+    """One scripted action as integer bins ``[4]`` and the next controller state.
+
+    Moves its own copy of the env's eef target toward the phase's waypoint (at most
+    ``eef_step`` per axis, quantised to the action bins) and advances when the
+    measured eef is within 6 mm of the waypoint, or after 4 steps in the timed
+    CLOSE and OPEN phases. Phases: above the target cube, down to its centre, close,
+    lift, over the goal, down to 3 mm above the goal, open, up 16 cm, done.
+    """
+    nb = env.action_bins
+    way, is_open = _waypoint(env, obs, s.phase)
+    delta = jnp.clip((way - s.target) / env.config.eef_step, -1.0, 1.0)
+    move_bins = jnp.round((delta + 1.0) * (nb - 1) / 2.0).astype(jnp.int32)
+    finger_bin = jnp.where(is_open, nb - 1, 0)
+    bins = jnp.concatenate([move_bins, finger_bin[None]])
+    a = bins_to_action(bins, nb)
+    target = jnp.clip(
+        s.target + a[:3] * env.config.eef_step,
+        jnp.asarray(WORKSPACE_LOW),
+        jnp.asarray(WORKSPACE_HIGH),
+    )
+    reached = jnp.max(jnp.abs(obs[:3] - way)) < 0.006
+    timed = (s.phase == CLOSE) | (s.phase == OPEN)
+    advance = jnp.where(timed, s.timer >= 3, reached) & (s.phase < DONE)
+    phase = s.phase + advance.astype(jnp.int32)
+    timer = jnp.where(advance, 0, s.timer + 1)
+    return bins, Script(phase=phase, timer=timer, target=target)
+
+
+# ------------------------------------------------------------------ rollout
+def penetration_fn(env: Stacking):
+    """``data -> (pen_cubes, pen_table, pen_hand)``: the deepest penetrations (m, >= 0)
+    among the last physics step's contacts, cube geoms found by their bodies (so that
+    a capsule cube counts as its cube)."""
+    m = env.mj_model
+    cube_bodies = np.array([m.body(f"cube{i}").id for i in range(env.n_cubes)])
+    hand_bodies = np.array([m.body(b).id for b in ("hand", "finger_l", "finger_r")])
+    body = jnp.asarray(m.geom_bodyid)
+    table = m.geom("table").id
+
+    def penetration(data):
+        c = data._impl.contact  # MJX contact arrays of the last physics step
+        g1, g2 = c.geom[:, 0], c.geom[:, 1]
+        cube1, cube2 = jnp.isin(body[g1], cube_bodies), jnp.isin(body[g2], cube_bodies)
+        on_table = (g1 == table) | (g2 == table)
+        hand1, hand2 = jnp.isin(body[g1], hand_bodies), jnp.isin(body[g2], hand_bodies)
+        hand_pair = (hand1 & cube2) | (cube1 & hand2)
+        deepest = lambda mask: jnp.maximum(0.0, -jnp.min(jnp.where(mask, c.dist, jnp.inf)))  # noqa: E731
+        return deepest(cube1 & cube2), deepest(on_table & (cube1 | cube2)), deepest(hand_pair)
+
+    return penetration
+
+
+def make_rollout(env: Stacking, horizon: int = HORIZON):
+    """A jitted batched rollout ``(state, script, mode [B], key) -> (state, script, out)``.
+
+    Each env acts by its mode: the scripted controller, uniform random bins, hold
+    (no movement, the finger target kept on its bin) or the script with 30% random
+    actions. ``out`` holds per step ``[horizon, B]``: ``obs``, ``success``,
+    ``at_rest``, ``success_under_goal``, ``truncation``, ``done`` and the deepest
+    penetrations of the step's last physics step (``pen_cubes``, ``pen_table``,
+    ``pen_hand``).
+    """
+    nb = env.action_bins
+    penetration = penetration_fn(env)
+
+    def one(state, script, mode, key):
+        k1, k2 = jax.random.split(key)
+        bins_s, script = script_step(env, state.obs, script)
+        bins_r = jax.random.randint(k1, (4,), 0, nb)
+        finger_now = state.pipeline_state.ctrl[-1] / env.config.finger_max * (nb - 1)
+        bins_h = (
+            jnp.array([(nb - 1) // 2] * 3 + [0]).at[3].set(jnp.round(finger_now).astype(jnp.int32))
+        )
+        noisy = jnp.where(jax.random.bernoulli(k2, 0.3), bins_r, bins_s)
+        bins = jnp.select(
+            [mode == SCRIPTED, mode == RANDOM, mode == HOLD], [bins_s, bins_r, bins_h], noisy
+        )
+        state = env.step(state, bins_to_action(bins, nb))
+        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
+        out = {
+            "obs": state.obs,
+            "success": state.info["success"],
+            "at_rest": state.info["at_rest"],
+            "success_under_goal": env.success(state, state.info["goal"]),
+            "truncation": state.info["truncation"],
+            "done": state.done,
+            "pen_cubes": pen_cubes,
+            "pen_table": pen_table,
+            "pen_hand": pen_hand,
+        }
+        return state, script, out
+
+    batched = jax.vmap(one)
+
+    @jax.jit
+    def rollout(state, script, mode, key):
+        def body(carry, k):
+            st, sc = carry
+            st, sc, out = batched(st, sc, mode, jax.random.split(k, mode.shape[0]))
+            return (st, sc), out
+
+        (state, script), out = jax.lax.scan(body, (state, script), jax.random.split(key, horizon))
+        return state, script, out
+
+    return rollout
+
+
+def _concat(chunks):
+    return jax.tree.map(lambda *x: np.concatenate([np.asarray(v) for v in x]), *chunks)
+
+
+def run(rollout, state, modes, key, chunks: int):
+    """Rolls ``state`` out for ``chunks`` calls of ``rollout``; returns (final state,
+    outputs ``[t, b]`` as numpy)."""
+    script = jax.vmap(script_init)(state.obs)
+    outs = []
+    for c in range(chunks):
+        state, script, out = rollout(state, script, jnp.asarray(modes), jax.random.fold_in(key, c))
+        outs.append(out)
+    return state, _concat(outs)
+
+
+# ------------------------------------------------------------------ layouts
+def layout(
+    env: Stacking,
+    base_xy,
+    n_base: int,
+    free_xy,
+    target: int | None = None,
+    eef=(0.3, -0.2, 0.15),
+    n_to_stack: int = 1,
+    finger: float = 0.0,
+    absent=(),
+) -> Layout:
+    """A hand-made layout: cubes ``0..n_base-1`` form the base tower at ``base_xy``,
+    the next ones lie on the table at ``free_xy`` (one xy each), ids in ``absent``
+    are parked; the target defaults to the first free cube."""
+    n = env.n_cubes
+    pos = np.zeros((n, 3), np.float32)
+    mask = np.ones(n, np.float32)
+    base = np.zeros(n, np.float32)
+    for i in range(n_base):
+        pos[i] = [base_xy[0], base_xy[1], float(tower_height(i))]
+        base[i] = 1
+    free = [i for i in range(n_base, n) if i not in absent]
+    for i, xy in zip(free, free_xy, strict=False):
+        pos[i] = [xy[0], xy[1], HALF]
+    for i in absent:
+        mask[i] = 0
+    return Layout(
+        eef=jnp.asarray(eef, jnp.float32),
+        finger=jnp.asarray(finger, jnp.float32),
+        cube_pos=jnp.asarray(pos),
+        cube_mask=jnp.asarray(mask),
+        base_mask=jnp.asarray(base),
+        target=jnp.asarray(n_base if target is None else target, jnp.int32),
+        n_to_stack=jnp.asarray(n_to_stack, jnp.int32),
+        base_xy=jnp.asarray(base_xy, jnp.float32),
+    )
+
+
+def stack_layouts(layouts: list[Layout]) -> Layout:
+    """Batches layouts along a new leading axis."""
+    return jax.tree.map(lambda *x: jnp.stack(x), *layouts)
+
+
+#: the scripted pick-and-place tasks at 6 cubes: (base xy, base size, free cubes' xy, parked)
+_SCRIPTED = (
+    ((0.45, 0.05), 1, ((0.3, -0.15), (0.55, -0.2), (0.3, 0.2), (0.55, 0.2), (0.4, -0.1)), ()),
+    ((0.5, -0.1), 2, ((0.3, 0.15), (0.35, -0.2), (0.55, 0.18), (0.42, 0.1)), ()),
+    ((0.35, 0.0), 3, ((0.55, 0.15), (0.5, -0.2), (0.58, -0.05)), ()),
+    ((0.5, 0.1), 1, ((0.3, -0.2),), (2, 3, 4, 5)),
+)
+
+
+def scripted_layouts(env: Stacking) -> list[Layout]:
+    """Four pick-and-place tasks: towers of 2, 3, 4 and 2 (with four cubes parked) at
+    6 cubes; with fewer cubes the bases shrink to leave a target (``n_cubes - 1`` at most)."""
+    n = env.n_cubes
+    out = []
+    for base_xy, n_base, free_xy, absent in _SCRIPTED:
+        nb = min(n_base, n - 1)
+        out.append(layout(env, base_xy, nb, free_xy, absent=tuple(i for i in absent if nb < i < n)))
+    return out
+
+
+def tower_layout(env: Stacking, base_xy=(0.45, 0.0), eef=(0.3, -0.2, 0.15)) -> Layout:
+    """A constructed resting tower of all ``n_cubes`` at ``base_xy``, its top cube the
+    target (in place), the hand far away."""
+    n = env.n_cubes
+    a = layout(env, base_xy, n - 1, [(0.0, 0.0)], eef=eef)
+    top = jnp.array([base_xy[0], base_xy[1], float(tower_height(n - 1))], jnp.float32)
+    return a.replace(cube_pos=a.cube_pos.at[n - 1].set(top))
+
+
+def tile(layouts: list[Layout], batch: int) -> list[Layout]:
+    """``batch`` layouts, cycling through ``layouts``."""
+    return [layouts[i % len(layouts)] for i in range(batch)]
+
+
+def start_states(env: Stacking, layouts: list[Layout], key, reset_task=None):
+    """``(layout batch, reset states)`` of hand-made layouts (``reset_task``: a jitted
+    vmapped ``env.reset_task``, made here when not given)."""
+    lay = stack_layouts(layouts)
+    start, goal = jax.vmap(env.compose)(lay)
+    reset_task = reset_task or jax.jit(jax.vmap(env.reset_task))
+    return lay, reset_task(jax.random.split(key, len(layouts)), start, goal)
+
+
+# ------------------------------------------------------------------ metrics
+def cube_positions(env: Stacking, obs: jax.Array) -> jax.Array:
+    """Cube positions ``[..., n, 3]`` from observations ``[..., obs]``."""
+    n = env.n_cubes
+    cubes = obs[..., ROBOT_DIM : ROBOT_DIM + CUBE_DIM * n]
+    return cubes.reshape(cubes.shape[:-1] + (n, CUBE_DIM))[..., :3]
+
+
+def tower_drift(env: Stacking, obs: jax.Array) -> jax.Array:
+    """Per env, the largest displacement (m) of any cube over ``TOWER_WINDOW_S`` after
+    ``TOWER_SETTLE_S`` of settling; ``obs [t, ...]`` from the tower's first step on."""
+    settled = round(TOWER_SETTLE_S / env.dt)
+    end = settled + round(TOWER_WINDOW_S / env.dt)
+    pos = cube_positions(env, obs)
+    if obs.shape[0] <= end:
+        raise ValueError(f"tower_drift needs more than {end} steps, got {obs.shape[0]}")
+    return jnp.abs(pos[settled : end + 1] - pos[settled]).max(axis=(0, -2, -1))
+
+
+def tower_metrics(env: Stacking, out: dict) -> dict:
+    """Named metrics of held-still towers (``out`` from ``run``, every env a tower)."""
+    drift = tower_drift(env, out["obs"])
+    finite = bool(np.isfinite(out["obs"]).all())
+    worst = float(np.nan_to_num(np.max(drift), nan=np.inf))
+    return {
+        "tower_drift_m": worst,
+        "tower_pen_cubes_m": float(np.max(out["pen_cubes"])),
+        "tower_finite": finite,
+        "tower_ok": finite and worst < TOWER_DRIFT,
+    }
+
+
+def pick_place_metrics(env: Stacking, lay: Layout, final, out: dict) -> dict:
+    """Named metrics of a scripted pick-and-place batch (``out`` from ``run``): the
+    fraction of envs that succeeded, how many succeeded too early, misplaced at their
+    first success, the base towers' largest displacement, the deepest cube-cube
+    penetration; ``pick_place_ok`` when every env passes every bound."""
+    success = np.asarray(out["success"]) > 0.5  # [t, b]
+    b = success.shape[1]
+    rows = np.arange(b)
+    first = success.argmax(axis=0)
+    goal = np.asarray(final.info["goal"])
+    target = goal[:, 3:].argmax(-1)
+    obs_first = np.asarray(out["obs"])[first, rows]
+    at_goal = np.asarray(cube_positions(env, obs_first))[rows, target]
+    placed = (np.linalg.norm(at_goal - goal[:, :3], axis=-1) < env.config.goal_threshold) & (
+        np.linalg.norm(obs_first[:, :3] - goal[:, :3], axis=-1) > env.config.eef_clearance
+    )
+    r = env._robot_nq
+    qpos = np.asarray(final.pipeline_state.qpos)[:, r:].reshape(b, env.n_cubes, 7)[..., :3]
+    base = np.asarray(lay.base_mask) > 0.5
+    moved = np.abs(qpos[base] - np.asarray(lay.cube_pos)[base])
+    base_move = float(np.nan_to_num(moved.max(), nan=np.inf)) if moved.size else 0.0
+    finite = bool(np.isfinite(out["obs"]).all())
+    succeeded = success.any(axis=0)
+    pen = float(np.max(out["pen_cubes"]))
+    ok = (succeeded.all() and bool(np.all(first > PICK_PLACE_MIN_STEP)) and placed.all()
+          and base_move < PICK_PLACE_BASE_MOVE and pen < PICK_PLACE_PEN_CUBES and finite)
+    return {
+        "pick_place_success_rate": float(succeeded.mean()),
+        "pick_place_too_early": int(np.sum(succeeded & (first <= PICK_PLACE_MIN_STEP))),
+        "pick_place_misplaced": int(np.sum(succeeded & ~placed)),
+        "pick_place_base_move_m": base_move,
+        "pick_place_pen_cubes_m": pen,
+        "pick_place_finite": finite,
+        "pick_place_ok": bool(ok),
+    }
+
+
+def acceptance(env: Stacking, batch: int = 64, key=None, rollout=None) -> dict:
+    """Both checks on ``env`` at ``batch`` envs each (one compiled rollout program):
+    ``batch`` scripted pick-and-places (``scripted_layouts`` cycled) and ``batch``
+    resting towers (``tower_layout`` at 16 positions around (0.465, 0.015)). Returns
+    ``pick_place_metrics`` and ``tower_metrics`` merged, plus ``finite``."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    rollout = rollout or make_rollout(env, HORIZON)
+    reset_task = jax.jit(jax.vmap(env.reset_task))
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    lay, state = start_states(env, tile(scripted_layouts(env), batch), k1, reset_task)
+    final, out = run(rollout, state, [SCRIPTED] * batch, k2, PICK_PLACE_CHUNKS)
+    metrics = pick_place_metrics(env, lay, final, out)
+    spots = [(0.42 + 0.03 * i, -0.03 + 0.03 * j) for i in range(4) for j in range(4)]
+    towers = [tower_layout(env, xy) for xy in spots]
+    _, state = start_states(env, tile(towers, batch), k3, reset_task)
+    steps = round(TOWER_SETTLE_S / env.dt) + round(TOWER_WINDOW_S / env.dt) + 1
+    chunks = max(TOWER_CHUNKS, -(-steps // HORIZON))  # 5 at 80 ms, more at shorter steps
+    _, out = run(rollout, state, [HOLD] * batch, k4, chunks)
+    metrics.update(tower_metrics(env, out))
+    metrics["finite"] = metrics["pick_place_finite"] and metrics["tower_finite"]
+    return metrics
