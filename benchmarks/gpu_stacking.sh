@@ -14,18 +14,23 @@
 # after every point, so a cut part keeps what it measured):
 #   cubes_4096   --sweep cubes (1..6 cubes gripper, 1 and 6 arm) at 4096 envs, timing only
 #   cubes_16384  the same at 16384 envs
-#   levers       --sweep levers at 4096 envs: each LEVERS entry of stacking_physics.py
-#                (LEVERS="a;b" picks some), with --breakdown and the acceptance checks at
-#                64 envs (tower_ok, pick_place_ok)
-#   combo        one point combining the LEVERS entries named in COMBINE (';'-separated)
+#   levers       --sweep levers at 4096 envs: each LEVERS entry of stacking_physics.py in its
+#                order (LEVERS="a;b" picks some), with the acceptance checks at 64 envs
+#                (tower_ok, pick_place_ok)
+#   breakdown    default and 16 ms x 5 at 4096 envs: one physics step vs its mjx.collision
+#                and mjx.solve parts
+#   combo        one point combining the LEVERS entries named in COMBINE (';'-separated),
+#                at 4096 and 16384 envs, with checks and breakdown
 # Each part writes $OUT/<part>/stacking-physics-*.json and .csv; $OUT/log.txt has every
-# part's output. DRY_RUN=1 only writes the commands into log.txt (tests parse them).
-# All parts need more than one run of the budget on a fresh machine (each point
-# compiles its programs); run again with PARTS set to what was cut.
+# part's output. DRY_RUN=1 only writes the commands, shell-quoted, into log.txt (the tests
+# parse them with the benchmark's own parser).
+# Timed calls are 20 control steps, 2 repeats. Every point compiles its own programs
+# (timing, then the checks' rollout), so one run of the budget measures only part of the
+# levers; run again with PARTS=levers and LEVERS set to the names the log did not reach.
 set -u
 OUT=${OUT:-/tmp/stacking-out}
 BUDGET=${BUDGET:-540}
-PARTS=${PARTS:-"cubes_4096 cubes_16384 levers"}
+PARTS=${PARTS:-"cubes_4096 cubes_16384 levers breakdown"}
 mkdir -p "$OUT"
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
 LOG="$OUT/log.txt"
@@ -46,7 +51,7 @@ run() {
   (( limit > left )) && limit=$left
   echo "== $name (timeout ${limit}s, $(( $(date +%s) - START ))s into the budget)" | tee -a "$LOG"
   local t0=$(date +%s)
-  if [ -n "${DRY_RUN:-}" ]; then echo "CMD $*" >>"$LOG"; return 0; fi
+  if [ -n "${DRY_RUN:-}" ]; then { printf 'CMD'; printf ' %q' "$@"; echo; } >>"$LOG"; return 0; fi
   timeout --kill-after=5 "$limit" "$@" >>"$LOG" 2>&1
   echo "== $name: exit $? after $(( $(date +%s) - t0 ))s" | tee -a "$LOG"
 }
@@ -54,26 +59,31 @@ run() {
 SP="$PY $HERE/stacking_physics.py"
 IFS=';' read -ra LEVER_NAMES <<< "${LEVERS:-}"
 IFS=';' read -ra COMBINE_NAMES <<< "${COMBINE:-}"
+COMMON="--steps 20 --repeats 2"
 for part in $PARTS; do
   case $part in
     cubes_4096)
-      run cubes_4096 170 $SP --sweep cubes --num-envs 4096 --check-envs 0 --point-timeout 60 \
-          --out "$OUT/cubes_4096" --csv ;;
+      run cubes_4096 120 $SP --sweep cubes --num-envs 4096 $COMMON --check-envs 0 \
+          --point-timeout 60 --out "$OUT/cubes_4096" --csv ;;
     cubes_16384)
-      run cubes_16384 150 $SP --sweep cubes --num-envs 16384 --check-envs 0 --point-timeout 60 \
-          --out "$OUT/cubes_16384" --csv ;;
+      run cubes_16384 100 $SP --sweep cubes --num-envs 16384 $COMMON --check-envs 0 \
+          --point-timeout 60 --out "$OUT/cubes_16384" --csv ;;
     levers)
       if (( ${#LEVER_NAMES[@]} )); then
-        run levers 540 $SP --sweep levers --levers "${LEVER_NAMES[@]}" --num-envs 4096 \
-            --check-envs 64 --breakdown --point-timeout 150 --out "$OUT/levers" --csv
+        run levers 250 $SP --sweep levers --levers "${LEVER_NAMES[@]}" --num-envs 4096 $COMMON \
+            --check-envs 64 --point-timeout 150 --out "$OUT/levers" --csv
       else
-        run levers 540 $SP --sweep levers --num-envs 4096 --check-envs 64 --breakdown \
+        run levers 250 $SP --sweep levers --num-envs 4096 $COMMON --check-envs 64 \
             --point-timeout 150 --out "$OUT/levers" --csv
       fi ;;
+    breakdown)
+      run breakdown 120 $SP --sweep levers --levers default "16ms x 5 substeps" --num-envs 4096 \
+          $COMMON --check-envs 0 --breakdown --point-timeout 100 --out "$OUT/breakdown" --csv ;;
     combo)
-      run combo 200 $SP --combine "${COMBINE_NAMES[@]}" --num-envs 4096 16384 --check-envs 64 \
-          --breakdown --point-timeout 150 --out "$OUT/combo" --csv ;;
-    *) echo "== unknown part $part (known: cubes_4096 cubes_16384 levers combo)" | tee -a "$LOG" ;;
+      run combo 200 $SP --combine "${COMBINE_NAMES[@]}" --num-envs 4096 16384 $COMMON \
+          --check-envs 64 --breakdown --point-timeout 150 --out "$OUT/combo" --csv ;;
+    *) echo "== unknown part $part (known: cubes_4096 cubes_16384 levers breakdown combo)" \
+         | tee -a "$LOG" ;;
   esac
 done
 echo "== done after $(( $(date +%s) - START ))s; files:" | tee -a "$LOG"

@@ -45,23 +45,23 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 from throughput import _peak_bytes, _timed, _versions, parent_process, worker_env, write_record
 
 #: one lever at a time against the default 6-cube gripper scene (StackingConfig overrides)
-LEVERS: dict[str, dict] = {
+LEVERS: dict[str, dict] = {  # the likeliest gains first: a sweep cut short has measured them
     "default": {},
-    "solver_iterations=4": {"solver_iterations": 4},
-    "solver_iterations=16": {"solver_iterations": 16},
-    "ls_iterations=2": {"ls_iterations": 2},
-    "tolerance=1e-5": {"tolerance": 1e-5},
-    "12ms x 7 substeps": {"timestep": 0.012, "substeps": 7},
     "16ms x 5 substeps": {"timestep": 0.016, "substeps": 5},
-    "4ms x 20 substeps, 6 iterations": {"timestep": 0.004, "substeps": 20, "solver_iterations": 6},
+    "12ms x 7 substeps": {"timestep": 0.012, "substeps": 7},
+    "solver_iterations=4": {"solver_iterations": 4},
+    "tolerance=1e-5": {"tolerance": 1e-5},
+    "ls_iterations=2": {"ls_iterations": 2},
+    "palm_condim=1 (own group)": {"palm_condim": 1},
+    "cube_shape=capsules (max_geom_pairs=24)": {"cube_shape": "capsules", "max_geom_pairs": 24},
+    "cube_condim=4": {"cube_condim": 4},
+    "max_contact_points=64": {"max_contact_points": 64},
+    "integrator=euler (no eulerdamp)": {"integrator": "euler"},
     "cone=elliptic": {"cone": "elliptic"},
     "impratio=1": {"impratio": 1.0},
-    "cube_condim=4": {"cube_condim": 4},
-    "cube_shape=capsules (max_geom_pairs=24)": {"cube_shape": "capsules", "max_geom_pairs": 24},
-    "max_contact_points=64": {"max_contact_points": 64},
-    "palm_condim=1 (own group)": {"palm_condim": 1},
     "max_geom_pairs=-1 (no culling)": {"max_geom_pairs": -1},
-    "integrator=euler (no eulerdamp)": {"integrator": "euler"},
+    "solver_iterations=16": {"solver_iterations": 16},
+    "4ms x 20 substeps, 6 iterations": {"timestep": 0.004, "substeps": 20, "solver_iterations": 6},
     "rest_check=simulate": {"rest_check": "simulate"},
     "min_active=1 (parked cubes)": {"min_active": 1},
     "combo: 16ms x 5, tolerance=1e-5, palm_condim=1": {
@@ -274,7 +274,8 @@ def write_csv(rows: list[dict], path: str) -> None:
             w.writerow({k: r.get(k, "") for k in ROW_FIELDS})
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (also parsed by the tests on gpu_stacking.sh's commands)."""
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--sweep", choices=("cubes", "levers"), default="cubes")
@@ -297,7 +298,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"))
     p.add_argument("--csv", action="store_true", help="also write the rows as CSV under --out")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     if args.check_envs is None:
         levers = args.point is None and (args.combine or args.sweep == "levers")
         args.check_envs = 64 if levers else 0

@@ -7,6 +7,7 @@ broken setting is reported as failing."""
 from __future__ import annotations
 
 import os
+import shlex
 import subprocess
 import sys
 
@@ -125,12 +126,22 @@ def test_gpu_stacking_script_parses_and_dry_runs(tmp_path):
     env = {**os.environ, "OUT": str(tmp_path), "DRY_RUN": "1", "PYTHON": sys.executable}
     subprocess.run(["bash", script], check=True, env=env, capture_output=True, timeout=60)
     cmds = [ln[4:] for ln in open(tmp_path / "log.txt") if ln.startswith("CMD ")]
-    assert len(cmds) == 3, cmds
+    assert len(cmds) == 4, cmds
+    for c in cmds:  # each a valid command line of the benchmark, bounded per point
+        argv = shlex.split(c)
+        args = sp.build_parser().parse_args(argv[argv.index(os.path.join(
+            ROOT, "benchmarks", "stacking_physics.py")) + 1:])
+        assert args.point_timeout and args.out.startswith(str(tmp_path)) and args.csv
     assert all("stacking_physics.py" in c and "--point-timeout" in c for c in cmds)
     assert "--sweep cubes" in cmds[0] and "--num-envs 4096" in cmds[0]
     assert "--num-envs 16384" in cmds[1]
-    assert "--sweep levers" in cmds[2] and "--breakdown" in cmds[2]
-    # each parsed by the benchmark's own argument parser
-    for c in cmds:
-        argv = c.split("stacking_physics.py", 1)[1].split()
-        assert "--out" in argv
+    assert "--sweep levers" in cmds[2] and "--check-envs 64" in cmds[2]
+    assert "--breakdown" in cmds[3]
+    # a chosen subset of levers, names with spaces kept whole
+    env["LEVERS"], env["PARTS"] = "default;16ms x 5 substeps", "levers"
+    os.remove(tmp_path / "log.txt")
+    subprocess.run(["bash", script], check=True, env=env, capture_output=True, timeout=60)
+    (cmd,) = [ln[4:] for ln in open(tmp_path / "log.txt") if ln.startswith("CMD ")]
+    argv = shlex.split(cmd)
+    assert argv[argv.index("--levers") + 1 : argv.index("--num-envs")] == [
+        "default", "16ms x 5 substeps"]
