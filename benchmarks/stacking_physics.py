@@ -20,8 +20,10 @@ summed over the batch. After the timing the worker runs, with that point's confi
   the resting 6-cube tower, judged by the bounds the tests use; columns ``tower_ok``
   (drift over 10 s) and ``pick_place_ok`` (success rate), with their numbers;
 * ``--breakdown``: the time of one physics step over the batch and of its collision
-  (``mjx.collision``) and constraint-solver (``mjx.solve``) parts, so one can say
-  where the time goes.
+  (``mjx.collision``) and constraint-solver (``mjx.solve``) parts, each compiled
+  alone on the batch's state after the timing, beside the control step's time
+  (``substeps`` physics steps plus the env's own work), so one can say where the
+  time goes.
 
 The worker prints a ``RESULT`` row after each stage, so a point cut by
 ``--point-timeout`` keeps what it measured (``stage`` says how far it got). Prints a
@@ -75,7 +77,8 @@ ROW_FIELDS = (
     "palm_condim", "cube_shape", "integrator", "eulerdamp", "max_geom_pairs",
     "max_contact_points", "rest_check", "control_hz", "control_steps_per_s", "compile_s",
     "random_successes", "finite", "peak_gpu_bytes", "device",
-    "physics_step_ms", "collision_ms", "solve_ms", "collision_frac", "solve_frac",
+    "control_step_ms", "physics_step_ms", "collision_ms", "solve_ms", "collision_frac",
+    "solve_frac",
     "check_envs", "tower_ok", "tower_drift_m", "tower_pen_cubes_m", "pick_place_ok",
     "pick_place_success_rate", "pick_place_too_early", "pick_place_misplaced",
     "pick_place_base_move_m", "pick_place_pen_cubes_m", "checks_s",
@@ -186,7 +189,8 @@ def measure_point(overrides: dict, num_envs: int, steps: int, repeats: int, chec
     row, env, data = bench_point(overrides, num_envs, steps, repeats)
     emit(row)
     if with_breakdown:
-        row = {**row, **breakdown(env, data, repeats), "stage": "breakdown"}
+        row = {**row, **breakdown(env, data, repeats), "stage": "breakdown",
+               "control_step_ms": 1e3 * num_envs / row["control_steps_per_s"]}
         emit(row)
     if check_envs > 0:
         from envs_mjx.stacking import checks
