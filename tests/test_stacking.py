@@ -241,6 +241,27 @@ def test_physics_levers_reach_the_model():
             Stacking(**bad)
 
 
+def test_package_imports_point_down():
+    """envs_mjx/stacking/: each module imports only the modules listed after it in
+    LAYERS (so no cycles), and no module reaches above envs_mjx."""
+    import ast
+    import pathlib
+
+    layers = ["checks", "env", "tasks", "scene", "kinematics", "config", "geometry"]
+    root = pathlib.Path(envs_mjx.__file__).parent / "stacking"
+    assert sorted(p.stem for p in root.glob("*.py")) == sorted(layers + ["__init__"])
+    for name in layers:
+        tree = ast.parse((root / f"{name}.py").read_text())
+        for node in ast.walk(tree):
+            mods = ([node.module] if isinstance(node, ast.ImportFrom) and node.module
+                    else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            for mod in mods:
+                assert not mod.startswith("pair_jax"), (name, mod)
+                if mod.startswith("envs_mjx.stacking."):
+                    below = layers[layers.index(name) + 1:]
+                    assert mod.split(".")[2] in below, f"{name} imports {mod}"
+
+
 def test_time_limits():
     cfg = StackingConfig()
     assert [int(time_limit(n, cfg)) for n in range(1, 7)] == [100, 100, 150, 200, 250, 300]

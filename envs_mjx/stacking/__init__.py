@@ -21,10 +21,11 @@ identical, and the eef euler entries then hold the hand's small tilt.
 
 Modules, each importing only those below it:
 
-* ``env``: the ``Stacking`` GoalEnv (step, observation, success, goal operations);
 * ``checks``: the physics acceptance checks (scripted pick-and-place, resting
   tower, penetration) as batched rollouts over an env, shared by the tests and
-  ``benchmarks/stacking_physics.py``;
+  ``benchmarks/stacking_physics.py`` (not imported here: ``from envs_mjx.stacking
+  import checks``);
+* ``env``: the ``Stacking`` GoalEnv (step, observation, success, goal operations);
 * ``tasks``: task sampling (``Layout``, placement, time limits, tower heights);
 * ``scene``: the MJCF (``stacking_xml``);
 * ``kinematics``: Panda FK / DLS IK, quaternions, the cube's symmetries;
