@@ -1,6 +1,10 @@
 """The ``Stacking`` GoalEnv (its step, observation, success, goal operations for
 relabeling and task reduction).
 
+Over 500 lines on purpose: one class, whose GoalEnv methods (reset, step, success,
+relabeling, snapshots, sub-goals) read best together; its scene, kinematics and task
+sampling are the package's other modules.
+
 Action (4-D in ``[-1, 1]``, ``action_bins = 21`` per dimension): ``a[:3] * 0.05`` m
 is added to the end-effector target (clipped to the workspace, and to within
 ``target_lead`` of the hand so a blocked hand cannot wind its target up), and
