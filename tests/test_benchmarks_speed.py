@@ -165,6 +165,7 @@ def test_phase_split_without_reduction(tmp_path):
     assert row["reduction_env_steps"] == 0
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_search_and_execute_match_reduce_failures():
     """The split's search + execution are the phase's reduction cut in two: same keys,
     same sub-goal scores, successes and env steps."""

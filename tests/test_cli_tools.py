@@ -233,6 +233,7 @@ def test_goal_is_drawn_in_every_frame(gl, marker):
     assert tuple(frames[0][0, 0]) != (220, 40, 40)
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 @pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # imageio's ffmpeg reader
 def test_render_writes_videos_with_the_expected_frame_count(gl, run_dir, tmp_path, capsys):
     run, _ = run_dir

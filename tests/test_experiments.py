@@ -137,6 +137,7 @@ def test_unknown_names_are_refused(capsys):
     assert "['nope'] are not runs of push-fig5" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_tiny_cpu_run_end_to_end_and_resume(tmp_path):
     """The runner trains PPO on Push (CPU preset, one seed) in two stages, writes its
     CSV/JSON, and a second command with a larger budget continues the same run."""

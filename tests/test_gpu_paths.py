@@ -140,7 +140,7 @@ def level_cfg(tmp, algo: str) -> config.TrainConfig:
         "pair.dt.embed": 8, "pair.dt.layers": 1, "pair.dt.extractor_hidden": (8,)})
 
 
-@pytest.mark.parametrize("algo", ["phasic_awac", "phasic_dt"])
+@pytest.mark.parametrize("algo", ["phasic_awac", pytest.param("phasic_dt", marks=pytest.mark.slow)])
 def test_phasic_awac_and_dt_advance_the_curriculum(tmp_path, algo):
     """Every episode of level_line succeeds at once: two online rounds of 16 episodes
     each advance the level twice (phasic AWAC used to stay at level 1; phasic DT's

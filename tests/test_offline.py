@@ -379,6 +379,7 @@ def test_phasic_awac_phase_on_push(tmp_path):
     assert 0.0 <= float(trainer.evaluate(ps.params, jax.random.PRNGKey(0))["success"]) <= 1.0
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_phasic_dt_phase_warm_started_on_line(tmp_path):
     cfg = tiny_line(tmp_path, algo="phasic_dt",
                     **{**TINY_DT, "pair.warm_start.enabled": True,

@@ -80,6 +80,7 @@ def test_more_devices_than_visible_are_refused():
         make_trainer(tiny_pair(**{"parallel.num_devices": 64}))
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_four_host_devices():
     """``tests/test_multidevice.py`` on 4 CPU devices (a fresh process: XLA_FLAGS must
     be set before JAX starts)."""

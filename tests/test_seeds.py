@@ -101,6 +101,7 @@ def test_plot_averages_the_seeds_of_one_run(push_seeds, tmp_path):
     np.testing.assert_allclose(c["max"], by_seed.max(0))
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_pair_seeds_stop_where_their_own_runs_stop(tmp_path):
     # a phase spends 256 online steps plus what reduction spends, different for each seed
     steps = 700

@@ -32,6 +32,7 @@ def ppo_calls():
     return trainer, jax.device_get((ts0, ts1, m1, ts2, m2))
 
 
+@pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
 def test_ppo_iteration_with_tokens_on_stacking(ppo_calls):
     trainer, (ts0, ts1, m1, _, m2) = ppo_calls
     assert trainer.env.n_cubes == 2 and trainer.nets.tokenize is not None
@@ -45,6 +46,7 @@ def test_ppo_iteration_with_tokens_on_stacking(ppo_calls):
     assert max(jax.tree.leaves(moved)) > 0
 
 
+@pytest.mark.slow  # shares the 2-minute stacking compile above
 def test_stacking_curriculum_records_every_ended_episode(ppo_calls):
     trainer, (ts0, ts1, m1, ts2, m2) = ppo_calls
     cur1, cur2 = ts1.curriculum, ts2.curriculum
