@@ -181,6 +181,12 @@ class GoalEnv(Env, abc.ABC):
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
         return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)
 
+    def achieved_goal(self, obs: jax.Array) -> jax.Array | None:
+        """The achieved goal that observations ``obs [..., O]`` hold (``info['achieved_goal']``
+        of the state seen), any batch shape; ``None`` (the default) where they do not hold
+        it. A checkpoint then leaves the achieved goals of the episodes in progress out."""
+        return None
+
     def object_tokens(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """``obs [..., O]`` cut into ``(robot [..., R], objects [..., N, D], present [..., N])``.
 

@@ -48,6 +48,24 @@ RESUMABLE_FIELDS = {
 }
 
 
+#: the fields of an ``mjx.Data`` that ``mjx.step`` reads (MuJoCo's ``mjSTATE_INTEGRATION``):
+#: all a checkpoint holds of the envs' physics (``pair_jax.portable.strip``)
+PHYSICS_STATE = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state",
+                 "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
+                 "mocap_quat", "userdata")
+_PHYSICS = "env_state.pipeline_state."
+
+
+def derived_physics(name: str) -> bool:
+    """Whether leaf ``name`` (dotted, or a tree-path string), of a state whose envs'
+    physics is an ``mjx.Data``, is a field that the next step recomputes (not in
+    ``PHYSICS_STATE``): a checkpoint may lack it, and it restores as zeros."""
+    name = name.lstrip(".")
+    if not name.startswith(_PHYSICS):
+        return False
+    return name[len(_PHYSICS):].split(".")[0] not in PHYSICS_STATE
+
+
 class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used for the requested run."""
 
@@ -138,6 +156,17 @@ class Checkpointer:
             f"checkpoint {where} is damaged: {shown} (checked against the digests recorded "
             f"when it was saved); {hint}")
 
+    def saved_keys(self, step: int) -> set[str] | None:
+        """The names of the arrays checkpoint ``step`` holds (from its integrity record;
+        ``None`` if it has none or it cannot be read: ``restore`` then says why)."""
+        if not os.path.isdir(os.path.join(self.directory, str(step), "integrity")):
+            return None
+        try:
+            record = self._restore_item(step, integrity=ocp.args.JsonRestore())["integrity"]
+        except Exception:  # noqa: BLE001  (a damaged record: restore names it)
+            return None
+        return set(record.get("arrays", {}))
+
     def _restore_item(self, step: int, **items):
         return self._manager.restore(step, args=ocp.args.Composite(**items))
 
@@ -175,17 +204,24 @@ class Checkpointer:
                 + "\nUse another run name (run.name) to start a new run, or the same "
                 "settings to resume; the checkpoint was left untouched."
             )
+        want = _pack(abstract_state)
+        if record is not None:  # derived physics it left out comes back as zeros
+            lacking = [k for k in want if k not in record.get("arrays", {})]
+            needed = [k for k in lacking if not derived_physics(k)]
+            if needed:
+                raise CheckpointError(
+                    f"checkpoint {where} lacks arrays this run needs: {', '.join(needed[:5])}"
+                    + (f" and {len(needed) - 5} more" if len(needed) > 5 else ""))
+            want = {k: v for k, v in want.items() if k not in lacking}
         try:
             restored = self._manager.restore(
-                step,
-                args=ocp.args.Composite(state=ocp.args.StandardRestore(_pack(abstract_state))),
-            )
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(want)))
         except Exception as e:
             if record is not None:
                 raise self._corrupt(step, ["array data (unreadable)"]) from e
             raise CheckpointError(f"checkpoint {where} could not be read: {_short(e)}") from e
         packed = restored["state"]
-        _check_shapes(packed, _pack(abstract_state), where)
+        _check_shapes(packed, want, where)
         if record is not None:
             damaged = ckpt_integrity.damaged_arrays(packed, record)
             if damaged:
