@@ -54,11 +54,16 @@ def test_full_checkpoint_leaves_out_the_stores(tmp_path):
     cfg = tiny_line(tmp_path, **{"run.total_env_steps": 1})
     trainer = train.Trainer(cfg)
     abstract = trainer.abstract_state()
-    stripped = portable.strip(trainer, abstract)
+    stripped = portable.strip(trainer, abstract, pack=False)  # packed episodes: below
     assert _nbytes(stripped) == _nbytes(abstract) - _nbytes(abstract.demos.data) \
         - _nbytes(abstract.demos.valid) - _nbytes(abstract.failures.data) \
         - _nbytes(abstract.failures.valid)
     assert _nbytes(stripped.demos.added) == _nbytes(abstract.demos.added)  # counters kept
+    # the episodes in progress: without the goal slice, the rewards and the mask
+    packed, cur = portable.strip(trainer, abstract).assembler.packed, abstract.assembler.current
+    assert packed.obs.shape == cur.obs.shape[:-1] + (cur.obs.shape[-1] - trainer.env.goal_size,)
+    assert packed.reward.shape == packed.mask.shape == (0,)
+    assert packed.achieved_goal.shape == cur.achieved_goal.shape  # not in the line's obs
 
 
 # ------------------------------------------------- exact resume, every algorithm
@@ -103,11 +108,23 @@ def test_gpu_preset_sizes(gpu_shapes, env):
                          if not any(portable._under(portable._dotted(path), [p])
                                     for p in portable.NOT_PORTABLE))
     assert portable_bytes < 16e6, portable_bytes
-    full, stripped = _nbytes(abstract), _nbytes(portable.strip(trainer, abstract))
+    full, stripped = _nbytes(abstract), portable.strip(trainer, abstract)
     stores = _nbytes(abstract.demos) + _nbytes(abstract.failures)
-    assert stripped < full - stores + 1e5  # the stores are gone (their counters stay)
-    print(f"{env}: full checkpoint {full / 1e6:.1f} MB before, {stripped / 1e6:.1f} MB now; "
-          f"portable {portable_bytes / 1e6:.2f} MB")
+    assert _nbytes(portable.strip(trainer, abstract, pack=False)) < full - stores \
+        - 0.9 * _nbytes(abstract.env_state.pipeline_state) + 1e5  # no stores, 10% of physics
+    assert _nbytes(stripped) <= 0.10 * full  # the bound
+    physics = _nbytes(stripped.env_state.pipeline_state)
+    episodes = _nbytes(stripped.assembler)
+    assert physics < 0.05 * _nbytes(abstract.env_state.pipeline_state)
+    obs = abstract.assembler.current.obs.shape[-1]
+    left_out = {"stacking": 9 + 9 + 6, "antmaze": 2}[env]  # goal (+ achieved goal, flags)
+    assert stripped.assembler.packed.obs.shape[-1] == obs - left_out
+    assert (_nbytes(stripped.assembler.packed.achieved_goal) == 0) == (env == "stacking")
+    print(f"{env}: full checkpoint {full / 1e6:.1f} MB before, {_nbytes(stripped) / 1e6:.1f} "
+          f"MB now ({100 * _nbytes(stripped) / full:.1f}%: physics "
+          f"{_nbytes(abstract.env_state.pipeline_state) / 1e6:.1f} -> {physics / 1e6:.1f} MB, "
+          f"episodes in progress {_nbytes(abstract.assembler) / 1e6:.1f} -> "
+          f"{episodes / 1e6:.1f} MB); portable {portable_bytes / 1e6:.2f} MB")
 
 
 # ------------------------------------------------------------ refusals

@@ -76,11 +76,6 @@ def interrupted_and_whole(env: str, tmp_path, algo: str = "pair", calls: int = 4
     return trainer, whole, part, resumed, part_cfg
 
 
-def _differs(a, b) -> bool:
-    return any(not np.array_equal(np.asarray(x), np.asarray(y))
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
-
-
 # ------------------------------------------------------------ PAIR on each env
 @pytest.mark.parametrize("env", ["stacking", "antmaze"])
 def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
@@ -106,7 +101,8 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
     train.train(config.replace(cut, **{"run.total_env_steps": marks[1]}), out=io.StringIO(),
                 trainer=trainer)
     wrong = train.train(cut, out=io.StringIO(), trainer=trainer)["state"]
-    assert _differs(whole.env_state.pipeline_state.qpos, wrong.env_state.pipeline_state.qpos)
+    with pytest.raises(AssertionError):
+        assert_same_run_state(whole, wrong, trainer)
 
 
 # --------------------------------------------------- every other algorithm (slow)
