@@ -287,12 +287,14 @@ def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
     narrow = None if packed.action.dtype == like.action.dtype else packed.action.dtype
     if packed.obs.shape == like.obs.shape:
         codec = None
-    fn = jax.jit(lambda p, o: _unpack(trainer, codec, ag_of_obs, narrow, p, o, like))
-    if getattr(like.obs, "sharding", None) is not None:
-        fn = jax.jit(lambda p, o: _unpack(trainer, codec, ag_of_obs, narrow, p, o, like),
-                     out_shardings=jax.tree.map(lambda a: a.sharding, like))
-        return fn(packed, current_obs)
-    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), fn(packed, current_obs))
+    def fn(p, o):
+        return _unpack(trainer, codec, ag_of_obs, narrow, p, o, like)
+
+    if getattr(like.obs, "sharding", None) is not None:  # the run's mesh
+        return jax.jit(fn, out_shardings=jax.tree.map(lambda a: a.sharding, like))(
+            packed, current_obs)
+    # uncommitted, as ``checkpoint._unpack`` places leaves (else train_call compiles again)
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), jax.jit(fn)(packed, current_obs))
 
 
 def _place(value: np.ndarray, like: Any) -> jax.Array:
@@ -516,5 +518,6 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
     return written
 
 
-__all__ = ["PHYSICS_STATE", "PortableError", "dead_fields", "dumps", "export", "fill", "load", "restore_full",
+__all__ = ["PHYSICS_STATE", "PackedAssembler", "PortableError", "dead_fields", "dumps", "export",
+           "fill", "load", "pack_episodes", "restore_full", "unpack_episodes",
            "resume_state", "strip"]
