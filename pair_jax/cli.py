@@ -228,7 +228,7 @@ def _run_dir_config(run_dir: str):
 
 def _restore_latest(run_dir: str, trainer, cfg):
     """``(state, meta)`` of a run directory's latest checkpoint (CheckpointError if none)."""
-    from pair_jax.run import portable
+    from pair_jax.run import slim
     from pair_jax.run.checkpoint import CheckpointError, Checkpointer
 
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
@@ -236,7 +236,7 @@ def _restore_latest(run_dir: str, trainer, cfg):
         step = ckpt.latest_step()
         if step is None:
             raise CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
-        return portable.restore_full(ckpt, step, trainer, cfg)
+        return slim.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()  # before the interpreter exits (orbax's threads)
 

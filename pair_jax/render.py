@@ -337,7 +337,7 @@ def resolve(path: str) -> tuple[str, int | None]:
 def load_policy(path: str):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
     from pair_jax import config
-    from pair_jax.run import portable
+    from pair_jax.run import portable, slim
     from pair_jax.run.build import make_trainer
     from pair_jax.run.checkpoint import Checkpointer, read_run_config
 
@@ -356,7 +356,7 @@ def load_policy(path: str):
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise RenderError(f"no checkpoint in {run_dir}/checkpoints")
-        state, meta = portable.restore_full(ckpt, step, trainer, cfg)
+        state, meta = slim.restore_full(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()
     # a several-seed run (run.num_seeds) shows its first seed

@@ -1,32 +1,4 @@
-"""What a checkpoint needs to hold, and the portable checkpoint: one small file.
-
-Full checkpoints (``pair_jax.run.checkpoint``) resume a run bit for bit on the same kind of
-machine. Between two compiled calls some of the state is dead: every phase starts by
-clearing the failure buffer, and the demonstration dataset too unless the algorithm
-keeps it (``Algorithm.keep_dataset``). ``dead_fields`` names those leaves; ``strip``
-replaces them by empty arrays (which ``Checkpointer`` does not write) and ``fill``
-re-creates them as zeros, an empty store, on restore. The stores' ``added`` counters
-and ``next_index`` are kept.
-
-Two more parts are held in fewer bytes, exactly (``strip`` / ``fill`` again):
-
-* env physics: of each env's ``mjx.Data`` only MuJoCo's integration state
-  (``PHYSICS_STATE``: time, qpos, qvel, act, history, qacc_warmstart, plugin_state, ctrl,
-  applied forces, eq_active, mocap, userdata), which is all ``mjx.step`` reads; every
-  derived field (kinematics, inertia, contacts, constraint Jacobians, forces) is
-  recomputed by the next step from it, and comes back as zeros. The envs read no other
-  field of the state before stepping (``Stacking``, ``AntMaze`` and ``Push`` read qpos,
-  qvel and ctrl).
-* the episodes in progress (``pack_episodes``): the observation columns that the env's
-  ``relabel`` rewrites from the goal and the other columns (the desired goal, and for
-  stacking the achieved goal and the is-target flags) are left out and recomputed by
-  ``relabel`` under the episode's goal; the achieved goals are left out where the
-  observation holds them (``GoalEnv.achieved_goal``); the rewards (0 on every
-  recorded step of an episode still in progress: success ends an episode) and the
-  assembler's mask (never set) are left out; discrete actions are held as int8. Only
-  the recorded steps are kept exactly (the stale steps past each ``length`` are read by
-  nothing). ``strip`` checks on the data that the columns come back bit for bit and
-  writes the episodes whole where they would not.
+"""The portable checkpoint: one small file per run, to continue it anywhere.
 
 A portable checkpoint (``export`` / ``load``) is one file holding what a run learned:
 parameters, optimiser states, observation statistics, the curriculum, counters
@@ -56,19 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from pair_jax import config
 from pair_jax.blocks import sharding
 from pair_jax.blocks.sharding import dotted as _dotted
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
-from pair_jax.run.checkpoint import (
-    PHYSICS_STATE,
-    CheckpointError,
-    config_differences,
-    derived_physics,
-)
+from pair_jax.run.checkpoint import CheckpointError, config_differences
+from pair_jax.run.slim import _host, _place, _under
 from pair_jax.run.build import make_trainer
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
@@ -88,255 +55,6 @@ PORTABLE_RESUMABLE = {"run.name", "run.resume_from", "run.export_every"}
 
 class PortableError(CheckpointError):
     """A portable checkpoint that cannot be read or used for the requested run."""
-
-
-# ------------------------------------------------------------ dead state
-def _under(name: str, prefixes) -> bool:
-    return any(name == p or name.startswith(p + ".") for p in prefixes)
-
-
-def dead_fields(trainer) -> tuple[str, ...]:
-    """Dotted fields of ``trainer``'s state that the next compiled call does not read:
-    the failure buffer always, the dataset unless the algorithm keeps it (none for PPO)."""
-    algo = getattr(trainer, "algo", None)
-    if algo is None:
-        return ()
-    dead = ("failures.data", "failures.valid")
-    if not algo.keep_dataset:
-        dead += ("demos.data", "demos.valid")
-    return dead
-
-
-def _empty(x):
-    if isinstance(x, jax.ShapeDtypeStruct):
-        return jax.ShapeDtypeStruct((0,), x.dtype)
-    return np.zeros((0,), x.dtype)
-
-
-def strip(trainer, state: Any, pack: bool = True) -> Any:
-    """``state`` (arrays or ``ShapeDtypeStruct``s) as a checkpoint holds it: its dead
-    fields and derived physics as empty arrays, its episodes in progress packed
-    (``pack_episodes``; ``pack=False``: whole)."""
-    dead = dead_fields(trainer)
-    mjx_data = isinstance(getattr(getattr(state, "env_state", None), "pipeline_state", None),
-                          mjx.Data)
-
-    def one(path, x):
-        name = _dotted(path)
-        return _empty(x) if _under(name, dead) or (mjx_data and derived_physics(name)) else x
-
-    out = jax.tree_util.tree_map_with_path(one, state)
-    asm = getattr(out, "assembler", None)
-    if pack and asm is not None and hasattr(asm, "current"):
-        packed = pack_episodes(trainer, asm.current, state.env_state.obs)
-        if packed is not None:
-            out = out.replace(assembler=PackedAssembler(packed=packed))
-    return out
-
-
-def fill(trainer, state: Any, abstract: Any) -> Any:
-    """Inverse of ``strip`` on restore: every leaf held empty as zeros (an empty store,
-    derived physics) and the packed episodes unpacked, shaped and placed like
-    ``abstract`` (``Trainer.abstract_state``)."""
-    asm = getattr(state, "assembler", None)
-    if isinstance(asm, PackedAssembler):
-        cur = unpack_episodes(trainer, asm.packed, state.env_state.obs,
-                              abstract.assembler.current)
-        state = state.replace(assembler=abstract.assembler.replace(current=cur))
-
-    def one(x, a):
-        if x.shape == a.shape or int(np.prod(x.shape)):
-            return x
-        return _place(np.zeros(a.shape, a.dtype), a)  # held empty
-
-    return jax.tree_util.tree_map(one, state, abstract)
-
-
-# ------------------------------------------------------ episodes in progress
-@struct.dataclass
-class PackedAssembler:
-    """An ``EpisodeAssembler`` as a checkpoint holds it (``pack_episodes``)."""
-
-    packed: Any
-
-
-def _obs_codec(trainer):
-    """``(kept, fill)`` of the episodes' observations: the column indices a checkpoint
-    holds and the value the others take before ``relabel`` rewrites them; ``None`` when
-    ``relabel`` rewrites nothing. A column is left out when setting it to ``fill``
-    changes no entry of ``relabel``'s output (tried column by column and then all
-    together, on random observations and goals)."""
-    if hasattr(trainer, "_obs_codec"):
-        return trainer._obs_codec
-    env = trainer.env
-    obs_size, goal_size, fill_value = int(env.observation_size), int(env.goal_size), -1.0
-    rng = np.random.default_rng(0)
-    obs = jnp.asarray(rng.normal(size=(32, obs_size)), jnp.float32)
-    goal = jnp.asarray(rng.normal(size=(32, goal_size)), jnp.float32)
-    relabel = jax.jit(env.relabel)
-    want = np.asarray(relabel(obs, goal))
-
-    def same(cols):
-        return np.array_equal(np.asarray(relabel(obs.at[:, cols].set(fill_value), goal)), want)
-
-    dropped = [j for j in range(obs_size) if same([j])]
-    codec = None
-    if dropped and same(dropped):
-        kept = np.asarray([j for j in range(obs_size) if j not in set(dropped)], np.int32)
-        codec = (kept, fill_value)
-    trainer._obs_codec = codec
-    return codec
-
-
-def _bits(x: jax.Array) -> jax.Array:
-    """``x`` as integers of its width (bitwise comparison: -0.0 and NaNs distinct)."""
-    if jnp.issubdtype(x.dtype, jnp.floating):
-        return jax.lax.bitcast_convert_type(x, {2: jnp.int16, 4: jnp.int32, 8: jnp.int64}[
-            x.dtype.itemsize])
-    return x
-
-
-def _next_obs(obs: jax.Array, length: jax.Array, current_obs: jax.Array) -> jax.Array:
-    """The observation after each recorded step ``[..., L, O]``: the next step's, and
-    the env's current observation after the last one."""
-    steps = jnp.arange(obs.shape[-2])
-    last = (steps == length[..., None] - 1)[..., None]
-    ahead = jnp.concatenate([obs[..., 1:, :], obs[..., -1:, :]], axis=-2)
-    return jnp.where(last, current_obs[..., None, :], ahead)
-
-
-def _achieved_goal_fn(trainer):
-    """The env's ``achieved_goal(obs)`` where its observations hold the achieved goal."""
-    fn = getattr(trainer.env, "achieved_goal", None)
-    probe = jax.ShapeDtypeStruct((int(trainer.env.observation_size),), jnp.float32)
-    return fn if fn is not None and jax.eval_shape(fn, probe) is not None else None
-
-
-def _narrow_actions(trainer, action):
-    bins = getattr(trainer.env, "action_bins", None)
-    if bins and bins <= 127 and jnp.issubdtype(action.dtype, jnp.integer):
-        return jnp.int8
-    return None
-
-
-def pack_episodes(trainer, cur: Any, current_obs: Any) -> Any:
-    """The episodes in progress ``cur`` (``Episodes`` ``[..., B, L, ...]``, arrays or
-    ``ShapeDtypeStruct``s) as a checkpoint holds them (see the module docstring);
-    ``current_obs``: the envs' observations now ``[..., B, O]``. Returns ``None`` for
-    concrete episodes that would not come back bit for bit (kept whole then)."""
-    codec = _obs_codec(trainer)
-    ag_of_obs = _achieved_goal_fn(trainer)
-    narrow = _narrow_actions(trainer, cur.action)
-    if isinstance(cur.obs, jax.ShapeDtypeStruct):
-        def like(x, shape, dtype=None):
-            return jax.ShapeDtypeStruct(shape, dtype or x.dtype,
-                                        sharding=getattr(x, "sharding", None))
-        obs = cur.obs if codec is None else like(cur.obs, cur.obs.shape[:-1] + (len(codec[0]),))
-        action = cur.action if narrow is None else like(cur.action, cur.action.shape, narrow)
-        ag = _empty(cur.achieved_goal) if ag_of_obs is not None else cur.achieved_goal
-        return cur.replace(obs=obs, action=action, achieved_goal=ag, reward=_empty(cur.reward),
-                           mask=_empty(cur.mask))
-    packed = _pack_jit(trainer, codec, ag_of_obs, narrow)(cur, current_obs)
-    exact, packed = packed
-    if not bool(_host(exact)):
-        return None
-    return packed.replace(reward=_empty(cur.reward), mask=_empty(cur.mask),
-                          achieved_goal=_empty(cur.achieved_goal) if ag_of_obs is not None
-                          else packed.achieved_goal)
-
-
-def _pack_jit(trainer, codec, ag_of_obs, narrow):
-    key = ("_pack_episodes_fn", codec is None, ag_of_obs is None, narrow)
-    if getattr(trainer, "_pack_key", None) == key:
-        return trainer._pack_fn
-
-    def fn(cur, current_obs):
-        packed = cur.replace(
-            obs=cur.obs if codec is None else jnp.take(cur.obs, jnp.asarray(codec[0]), axis=-1),
-            action=cur.action if narrow is None else cur.action.astype(narrow))
-        back = _unpack(trainer, codec, ag_of_obs, narrow, packed, current_obs, cur)
-        steps = jnp.arange(cur.obs.shape[-2]) < cur.length[..., None]  # [..., B, L]
-
-        def agree(x, y):
-            same = _bits(x) == _bits(y)
-            return jnp.all(same | ~steps.reshape(steps.shape + (1,) * (x.ndim - steps.ndim)))
-
-        exact = (agree(back.obs, cur.obs) & agree(back.action, cur.action)
-                 & agree(back.achieved_goal, cur.achieved_goal)
-                 & agree(back.reward, cur.reward) & ~jnp.any(cur.mask))
-        return exact, packed
-
-    trainer._pack_key, trainer._pack_fn = key, jax.jit(fn)
-    return trainer._pack_fn
-
-
-def _unpack(trainer, codec, ag_of_obs, narrow, packed, current_obs, like):
-    """The episodes of ``packed`` whole (``like``: their shapes)."""
-    env = trainer.env
-    obs = packed.obs
-    if codec is not None:
-        kept, fill_value = codec
-        obs = jnp.full(like.obs.shape, fill_value, like.obs.dtype).at[..., kept].set(obs)
-        goal = jnp.broadcast_to(packed.goal[..., None, :], obs.shape[:-1] + packed.goal.shape[-1:])
-        obs = env.relabel(obs, goal)
-    action = packed.action.astype(like.action.dtype)
-    if ag_of_obs is not None:
-        ag = ag_of_obs(_next_obs(obs, packed.length, current_obs))
-    else:
-        ag = packed.achieved_goal
-    return packed.replace(obs=obs, action=action, achieved_goal=ag,
-                          reward=jnp.zeros(like.reward.shape, like.reward.dtype),
-                          mask=jnp.zeros(like.mask.shape, like.mask.dtype))
-
-
-def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
-    """Inverse of ``pack_episodes``, placed like ``like`` (the abstract episodes)."""
-    codec = _obs_codec(trainer)
-    ag_of_obs = _achieved_goal_fn(trainer)
-    narrow = None if packed.action.dtype == like.action.dtype else packed.action.dtype
-    if packed.obs.shape == like.obs.shape:
-        codec = None
-    def fn(p, o):
-        return _unpack(trainer, codec, ag_of_obs, narrow, p, o, like)
-
-    if getattr(like.obs, "sharding", None) is not None:  # the run's mesh
-        return jax.jit(fn, out_shardings=jax.tree.map(lambda a: a.sharding, like))(
-            packed, current_obs)
-    # uncommitted, as ``checkpoint._unpack`` places leaves (else train_call compiles again)
-    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), jax.jit(fn)(packed, current_obs))
-
-
-def _place(value: np.ndarray, like: Any) -> jax.Array:
-    sharding = getattr(like, "sharding", None)
-    if sharding is None:
-        return jnp.asarray(value)
-    return jax.device_put(value, sharding)
-
-
-def restore_full(ckpt, step: int, trainer, cfg: TrainConfig):
-    """``Checkpointer.restore`` of a checkpoint written with ``strip``: ``(state, meta)``."""
-    abstract = trainer.abstract_state()
-    saved = ckpt.saved_keys(step)  # None: a checkpoint without an integrity record
-    packed = saved is None or any(k.startswith(".assembler.packed.") for k in saved)
-    want = strip(trainer, abstract, pack=packed)
-    if saved is not None and not packed:  # an older pair-jax's: what it wrote, as it wrote it
-        want = jax.tree_util.tree_map_with_path(
-            lambda p, x, a: a if not int(np.prod(x.shape)) and jax.tree_util.keystr(p) in saved
-            else x, want, abstract)
-    try:
-        state, meta = ckpt.restore(step, want, cfg)
-    except CheckpointError as e:
-        if saved is not None or "could not be read" not in str(e):
-            raise
-        return ckpt.restore(step, abstract, cfg)  # written with the stores (older pair-jax)
-    return fill(trainer, state, abstract), meta
-
-
-# ------------------------------------------------------------ portable files
-def _host(x) -> np.ndarray:
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        return np.asarray(x.addressable_data(0))  # replicated over processes
-    return np.asarray(jax.device_get(x))
 
 
 def portable_leaves(state: Any) -> dict[str, np.ndarray]:
@@ -522,6 +240,4 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
     return written
 
 
-__all__ = ["PHYSICS_STATE", "PackedAssembler", "PortableError", "dead_fields", "dumps", "export",
-           "fill", "load", "pack_episodes", "restore_full", "unpack_episodes",
-           "resume_state", "strip"]
+__all__ = ["PortableError", "dumps", "export", "load", "load_policy", "resume_state"]
