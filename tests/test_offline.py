@@ -446,3 +446,29 @@ def test_variant_learns_line_reach(tmp_path, algo):
     far = float(trainer.evaluate(params, jax.random.PRNGKey(1), task="far")["success"])
     assert before < 0.6 and after > 0.9 and far == 1.0, (before, after, far)
 
+
+
+def test_awac_update_takes_the_token_policy_through_the_networks():
+    """AWAC's actor and critic targets call the policy as ``Networks.policy_out`` does
+    (normalised, then cut into tokens): on stacking's token networks the update traces
+    (shapes only, nothing compiled); it raised TypeError when it applied the policy
+    module to flat observations."""
+    cfg = config.replace(presets.preset("stacking", "cpu"), algo="phasic_awac",
+                         **{"pair.online_adaptive": False, **TINY_AWAC})
+    trainer = make_trainer(cfg)
+    ps = jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0))
+    n, obs = 8, trainer.env.observation_size
+    shape, dtype = trainer.nets.dist.action_shape_dtype()
+    batch = replay.TransitionBatch(
+        obs=jax.ShapeDtypeStruct((n, obs), jnp.float32),
+        action=jax.ShapeDtypeStruct((n,) + shape, dtype),
+        reward=jax.ShapeDtypeStruct((n,), jnp.float32),
+        next_obs=jax.ShapeDtypeStruct((n, obs), jnp.float32),
+        terminal=jax.ShapeDtypeStruct((n,), bool), mask=jax.ShapeDtypeStruct((n,), bool))
+    online = trainer.online
+    params, _, metrics = jax.eval_shape(
+        lambda p, o, b, k: awac_blocks.awac_update(online.model, online.optimizers, p, o, b, k,
+                                                   cfg.pair.awac, cfg.ppo.gamma),
+        ps.params, ps.opt_state, batch, jax.random.PRNGKey(1))
+    assert jax.tree.structure(params) == jax.tree.structure(ps.params)
+    assert metrics["loss/awac_actor"].shape == ()

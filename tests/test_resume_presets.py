@@ -108,12 +108,7 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
 
 
 # --------------------------------------------------- every other algorithm (slow)
-# phasic_awac's critic loss calls the policy on flat observations: stacking's token
-# policy takes (robot, objects, present) and raises (awac.py), a training matter
-AWAC_TOKENS = pytest.mark.xfail(raises=TypeError, strict=True,
-                                reason="phasic_awac does not run with the token network")
-OTHERS = [pytest.param(env, a, marks=AWAC_TOKENS) if (env, a) == ("stacking", "phasic_awac")
-          else (env, a) for env in ("stacking", "antmaze") for a in algorithms.ALGORITHMS
+OTHERS = [(env, a) for env in ("stacking", "antmaze") for a in algorithms.ALGORITHMS
           if a != "pair"]
 
 

@@ -55,9 +55,9 @@ def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: Trans
     n = jnp.maximum(jnp.sum(mask), 1.0)
     obs_n = model.norm(params, batch.obs)
     next_n = model.norm(params, batch.next_obs)
-    policy = model.nets.policy
+    nets = model.nets  # the actor through Networks: normalised, and tokenised for tokens
 
-    next_out = policy.apply(params["policy"], next_n)
+    next_out = nets.policy_out(params, batch.next_obs)
     v_next = model.expected_q(params["q_target"], next_n, next_out, k_next)
     target = jax.lax.stop_gradient(
         batch.reward + gamma * (1.0 - batch.terminal.astype(jnp.float32)) * v_next)
@@ -66,7 +66,7 @@ def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: Trans
         q = model.q_values(q_params, obs_n, batch.action)  # [2, N]
         return 0.5 * jnp.sum(mask * jnp.sum((q - target) ** 2, axis=0)) / n, q
 
-    out = policy.apply(params["policy"], obs_n)
+    out = nets.policy_out(params, batch.obs)
     q_data = model.q_values(params["q"], obs_n, batch.action).min(axis=0)
     v = model.expected_q(params["q"], obs_n, jax.lax.stop_gradient(out), k_v)
     adv = q_data - v
@@ -80,7 +80,8 @@ def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: Trans
     weights = jax.lax.stop_gradient(jnp.where(batch.mask, weights, 0.0))
 
     def actor_loss(policy_params):
-        log_prob = model.dist.log_prob(policy.apply(policy_params, obs_n), batch.action)
+        log_prob = model.dist.log_prob(nets.policy_out({**params, "policy": policy_params},
+                                                      batch.obs), batch.action)
         return -jnp.sum(weights * log_prob) / n, -jnp.sum(mask * log_prob) / n
 
     (l_critic, q), g_critic = jax.value_and_grad(critic_loss, has_aux=True)(params["q"])
