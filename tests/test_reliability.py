@@ -126,8 +126,12 @@ def test_array_digests_catch_what_the_file_record_would(run, tmp_path):
             got = restore_last(cfg, copy)
         except CheckpointError:
             refused += 1
-        else:  # a byte nothing reads: the data must be the saved data
-            jax.tree_util.tree_map(np.testing.assert_array_equal, got, state)
+        else:  # a byte nothing reads: the data must be the saved data (all a checkpoint
+            # holds: the physics fields the next step recomputes come back as zeros)
+            for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(got),
+                                    jax.tree_util.tree_leaves(state), strict=True):
+                if not checkpoint.derived_physics(jax.tree_util.keystr(path)):
+                    np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
     assert refused > 0
 
 

@@ -24,7 +24,7 @@ from flax import struct
 import envs_mjx
 from pair_jax import algorithms, config, presets
 from pair_jax.blocks.episodes import EpisodeAssembler, Episodes
-from pair_jax.run import checkpoint, loop, portable, slim
+from pair_jax.run import checkpoint, loop, slim
 from pair_jax.run.build import make_trainer
 from tests.test_offline import TINY_AWAC, TINY_DT
 from tests.test_phase import assert_same_run_state
@@ -79,6 +79,7 @@ def interrupted_and_whole(env: str, tmp_path, algo: str = "pair", calls: int = 4
 
 
 # ------------------------------------------------------------ PAIR on each env
+@pytest.mark.slow  # 2-3 minutes of MJX compiling each on 2 cores: make test-all
 @pytest.mark.parametrize("env", ["stacking", "antmaze"])
 def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
     trainer, whole, part, resumed, part_cfg = interrupted_and_whole(env, tmp_path)
@@ -157,7 +158,7 @@ def test_packed_episodes_come_back_exactly_on_their_recorded_steps():
     env = envs_mjx.make("stacking", n_cubes=2)
     trainer = types.SimpleNamespace(env=env)
     cur, current = _episodes(env, np.random.default_rng(0))
-    kept, fill = portable._obs_codec(trainer)
+    kept, fill = slim._obs_codec(trainer)
     n, g = env.n_cubes, env.goal_size
     flags = [11 + 16 * i + 15 for i in range(n)]
     assert sorted(set(range(env.observation_size)) - set(kept.tolist())) == \
