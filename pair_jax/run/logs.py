@@ -76,7 +76,8 @@ class TensorBoardLog:
 
     PREFIX = "events.out.tfevents."
 
-    def __init__(self, run_dir: str, resume_env_steps: int | None, out=sys.stderr):
+    def __init__(self, run_dir: str, resume_env_steps: int | None, out=None):
+        out = sys.stderr if out is None else out  # the stream at the call, not at import
         self.writer = None
         try:
             from tensorboardX import SummaryWriter

@@ -63,13 +63,16 @@ def check_finite(metrics: dict[str, Any], iteration: int, seed: int | None = Non
         )
 
 
-def train(cfg: TrainConfig, out=sys.stdout, trainer: Trainer | None = None) -> dict[str, Any]:
+def train(cfg: TrainConfig, out=None, trainer: Trainer | None = None) -> dict[str, Any]:
     """Runs (or resumes) ``cfg`` to ``run.total_env_steps``; returns the last metrics.
+
+    ``out``: where the progress lines go (default: ``sys.stdout`` as it is at the call).
 
     ``trainer``: an already built (and compiled) trainer of a config that differs
     from ``cfg`` at most in the resumable fields (``run.total_env_steps``, ...), so that
     a driver running one run in stages compiles once.
     """
+    out = sys.stdout if out is None else out
     clock = CompileClock()  # from here: building the trainer traces too
     try:
         return _train(cfg, out, trainer, clock)
