@@ -73,7 +73,7 @@ def test_rollout_part_is_the_traced_rollout(algo):
     cfg = tiny_pair(algo=algo, **({"pair.dt.embed": 8, "pair.dt.extractor_hidden": (8,),
                                    "pair.dt.layers": 1} if algo == "phasic_dt" else {}))
     trainer = make_trainer(cfg)
-    state = memory.abstract_state(trainer)
+    state = trainer.one_seed_abstract()
     key = jax.random.PRNGKey(0)
     if algo == "ppo":
         traced = jax.eval_shape(lambda s, k: rollout(trainer.auto_env, trainer.nets, s.params,

@@ -61,12 +61,6 @@ def _bytes(tree: Any) -> int:
                for x in jax.tree_util.tree_leaves(tree))
 
 
-def abstract_state(trainer) -> Any:
-    """``jax.eval_shape`` of ``trainer.init`` (one seed), shared with the trainer's
-    shardings (``Trainer.state_sharding``)."""
-    return trainer.one_seed_abstract()
-
-
 def rollout_shape(trainer, state) -> Any:
     """The abstract ``Transition [T, B]`` of one online round of ``trainer`` from ``state``
     (``T``: ``ppo.unroll_length``, phasic AWAC's ``pair.awac.unroll_length``), built from
@@ -156,7 +150,7 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
     """
     if trainer is None:
         trainer = build(cfg.validate(), make_env(cfg))
-    s = abstract_state(trainer)
+    s = trainer.one_seed_abstract()  # shared with the trainer's shardings
     p = cfg.ppo
     length = trainer.env.episode_length
     algo = getattr(trainer, "algo", None)

@@ -17,7 +17,9 @@ from typing import Any
 import jax
 
 from pair_jax import algorithms
+from pair_jax.blocks import sharding
 from pair_jax.config import ParallelConfig, TrainConfig, minibatch_size
+from pair_jax.errors import ConfigError
 
 
 # ------------------------------------------------------------------- processes
@@ -69,10 +71,10 @@ def divisibility(cfg: TrainConfig, n: int) -> list[tuple[str, int]]:
 def problems(cfg: TrainConfig) -> list[str]:
     """The device problems of ``cfg``: more devices asked for than visible, and every
     batch size that the run's devices do not divide (one line each, naming the field)."""
-    visible = len(jax.devices())
-    n = cfg.parallel.num_devices or visible
-    if n > visible:
-        return [f"parallel.num_devices: {n} devices asked for, {visible} visible"]
+    try:
+        n = len(sharding.devices(cfg))
+    except ConfigError as e:  # more devices asked for than visible
+        return [str(e)]
     if n == 1:
         return []
     return [f"{name}: {value} is not divisible by the {n} devices of the data axis "

@@ -251,6 +251,7 @@ def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
     narrow = None if packed.action.dtype == like.action.dtype else packed.action.dtype
     if packed.obs.shape == like.obs.shape:
         codec = None
+
     def fn(p, o):
         return _unpack(trainer, codec, ag_of_obs, narrow, p, o, like)
 
@@ -261,7 +262,7 @@ def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), jax.jit(fn)(packed, current_obs))
 
 
-# ------------------------------------------------------------ portable files
+# ------------------------------------------------------------ placing arrays
 def _host(x) -> np.ndarray:
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         return np.asarray(x.addressable_data(0))  # replicated over processes

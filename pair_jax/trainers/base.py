@@ -22,12 +22,13 @@ from flax import struct
 
 from envs_mjx.base import GoalEnv
 from envs_mjx.wrappers import AutoReset
+from pair_jax import algorithms
 from pair_jax.blocks import curriculum, ppo, sharding
 from pair_jax.blocks.curriculum import CurriculumState, curriculum_update
 from pair_jax.blocks.evaluate import make_evaluate
 from pair_jax.blocks.rollout import Transition
 from pair_jax.blocks.tree import strong_types
-from pair_jax.config import TrainConfig, batch_size
+from pair_jax.config import TrainConfig
 
 
 @struct.dataclass
@@ -57,7 +58,7 @@ class Trainer:
         self.nets = nets
         self.curriculum = cfg.curriculum if cfg.curriculum.enabled else None
         self.optimizer = ppo.make_optimizer(cfg.ppo)
-        self.steps_per_iteration = batch_size(cfg)
+        self.steps_per_iteration = algorithms.round_size(cfg)
         self.num_seeds = cfg.run.num_seeds
         # the data axis: batch fields of the state split over the devices, the rest
         # replicated; the jits are built on first use, once the state's shapes are known

@@ -23,11 +23,10 @@ from pair_jax.errors import ConfigError
 def make_env(cfg: TrainConfig) -> GoalEnv:
     """The env of ``cfg`` with its ``env_options``; ConfigError naming ``env_options``
     if the env refuses them."""
+    overrides = env_overrides(cfg)  # a ConfigError of its own for malformed options
     try:
-        return envs_mjx.make(cfg.env, **env_overrides(cfg))
+        return envs_mjx.make(cfg.env, **overrides)
     except (TypeError, ValueError) as e:
-        if isinstance(e, ConfigError):
-            raise
         raise ConfigError(f"env_options: {e}") from None
 
 

@@ -196,7 +196,6 @@ class PhaseTrainer(Trainer):
         self.algo = algorithms.resolve(cfg)
         self.alpha = algorithms.intrinsic_alpha(cfg)
         self.online_iterations = algorithms.online_iterations(cfg)
-        self.steps_per_iteration = algorithms.round_size(cfg)
         self.bc_optimizer = make_bc_optimizer(cfg.pair.bc)
         self._collect = collect
         self.online = online
