@@ -20,7 +20,8 @@
 #               for k, r in json.load(open(sys.argv[1])).items()]" speed-all.json )
 # so $OUT holds 3 files: speed-all.json, profile-push.tgz, log.txt (every part's output).
 # A part cut by its timeout leaves what its finished points wrote (the levers and seeds
-# records are written at the end of their part, brax's after ours already).
+# records are rewritten after every point, brax's after ours already). PARTS picks parts;
+# they always run in the order above (PARTS="seeds levers_push" runs levers_push first).
 # DRY_RUN=1 only writes the commands into log.txt (tests/test_benchmarks_speed.py parses them).
 # Estimates (H100, from the README's compile times and steps/s plus the CPU runs'
 # program counts): breakdown_push ~60 s, levers ~25 s per lever, breakdown_ant ~70 s,

@@ -314,11 +314,14 @@ def _record(kind: str, args, rows: list[dict], extra: dict | None = None) -> dic
             "env_options": list(args.env_option), "rows": rows, **(extra or {})}
 
 
-def _write(record: dict, args, stem: str) -> None:
+def _write(record: dict, args, stem: str, quiet: bool = False) -> None:
+    """Writes ``record`` (rewritten whole each time: the same stem, the same file)."""
     from benchmarks.throughput import write_record
 
     if args.out and record["rows"]:
-        print("wrote " + write_record(record, args.out, stem), flush=True)
+        path = write_record(record, args.out, stem)
+        if not quiet:
+            print("wrote " + path, flush=True)
 
 
 def main_breakdown(args) -> int:
@@ -364,13 +367,18 @@ def main_levers(args) -> int:
         print(f"{name:>24} | {row['steps_per_s']:>12,.0f} steps/s (x{gain:.2f}) | compile "
               f"{row['compile_s']:5.1f} s | peak {(row['peak_gpu_bytes'] or 0) / 2**30:.2f} GiB",
               flush=True)
+        _write_levers(args, rows, n, quiet=True)  # a part cut by its timeout keeps these
+    _write_levers(args, rows, n)
+    return 0 if all(not r.get("failed") for r in rows) else 1
+
+
+def _write_levers(args, rows: list[dict], n: int, quiet: bool = False) -> None:
     base = next((r for r in rows if r["lever"] == "default" and not r.get("failed")), None)
     for r in rows:
         if base and not r.get("failed"):
             r["over_default"] = r["steps_per_s"] / base["steps_per_s"]
     _write(_record("ppo_levers", args, rows, {"num_envs": n, "levers": LEVERS}), args,
-           f"levers-{args.env}")
-    return 0 if all(not r.get("failed") for r in rows) else 1
+           f"levers-{args.env}", quiet)
 
 
 def main_seeds(args) -> int:
@@ -385,13 +393,18 @@ def main_seeds(args) -> int:
         print(f"{k} seeds x {n} envs | {row['steps_per_s']:>12,.0f} steps/s in all, "
               f"{row['steps_per_s_per_seed']:>12,.0f} per seed | compile "
               f"{row['compile_s']:5.1f} s", flush=True)
+        _write_seeds(args, rows, n, quiet=True)  # a part cut by its timeout keeps these
+    _write_seeds(args, rows, n)
+    return 0 if len(rows) == len(args.seeds) else 1
+
+
+def _write_seeds(args, rows: list[dict], n: int, quiet: bool = False) -> None:
     one = next((r for r in rows if r["num_seeds"] == 1), None)
     for r in rows:
         if one:
             r["over_one_seed"] = r["steps_per_s"] / one["steps_per_s"]
     _write(_record("seeds_throughput", args, rows, {"num_envs_per_seed": n}), args,
-           f"seeds-{args.env}")
-    return 0 if len(rows) == len(args.seeds) else 1
+           f"seeds-{args.env}", quiet)
 
 
 def main(args) -> int:

@@ -132,6 +132,16 @@ EXPERIMENTS: dict[str, Experiment] = {
         stop_success=0.9, stop_after=3,
         note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
              "matters; phases must not switch too often"),
+    "antmaze-explore": Experiment(
+        "antmaze", (Run("pair-logstd-3.4", "pair", ("--network.init-log-std", "-3.4")),
+                    Run("pair-ent0", "pair", ("--ppo.entropy-coef", "0")),
+                    Run("pair-logstd-3.4-ent0", "pair",
+                        ("--network.init-log-std", "-3.4", "--ppo.entropy-coef", "0"))),
+        total_env_steps=30_000_000, stage_env_steps=10_000_000, seeds=1,
+        cpu_total_env_steps=8192,
+        note="diagnosis, not a paper figure: with the preset's exploration (log-std -0.5, "
+             "entropy 0.01) PAIR's entropy rose from 8.0 to 12.1 in 1e8 samples and success "
+             "stayed at 0.08 (H100, 2026-12-17); the paper's raw-torque noise is ~1 N m"),
     "stacking-table1": Experiment(
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),

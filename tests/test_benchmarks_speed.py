@@ -123,6 +123,31 @@ def test_levers_write_one_row_each(tmp_path):
         assert r["over_default"] > 0
 
 
+@pytest.mark.parametrize("mode", ["levers", "seeds"])
+def test_a_part_cut_short_keeps_its_finished_points(tmp_path, monkeypatch, mode):
+    """The GPU script kills a part at its timeout: the record on disk must already hold
+    every point measured before the kill (the H100 run of 2026-12-17 lost 9 levers)."""
+    calls = []
+
+    def fake_measure(args, spec, label, xla_flags=""):
+        if len(calls) == 2:
+            raise KeyboardInterrupt("killed by the part's timeout")
+        calls.append(label)
+        return {"lever": spec.get("lever"), "num_seeds": spec.get("num_seeds", 1),
+                "steps_per_s": 10.0 * len(calls), "steps_per_s_per_seed": 10.0,
+                "compile_s": 1.0, "peak_gpu_bytes": None}
+
+    monkeypatch.setattr(speed, "_measure", fake_measure)
+    flags = ("--levers", "bf16", "donate") if mode == "levers" else ("--seeds", "1", "2", "4")
+    with pytest.raises(KeyboardInterrupt):
+        speed.main(_args(tmp_path, *flags))
+    rec = _record(tmp_path, f"{mode}-chain")
+    assert len(rec["rows"]) == 2
+    if mode == "levers":
+        assert [r["lever"] for r in rec["rows"]] == ["default", "bf16"]
+        assert rec["rows"][1]["over_default"] == 2.0
+
+
 def test_unknown_lever_is_one_clear_error(tmp_path, capsys):
     assert speed.main(_args(tmp_path, "--levers", "warp_drive")) == 2
     assert "--levers: unknown ['warp_drive']" in capsys.readouterr().err
