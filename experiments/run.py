@@ -133,15 +133,18 @@ EXPERIMENTS: dict[str, Experiment] = {
         note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
              "matters; phases must not switch too often"),
     "antmaze-explore": Experiment(
-        "antmaze", (Run("pair-logstd-3.4", "pair", ("--network.init-log-std", "-3.4")),
-                    Run("pair-ent0", "pair", ("--ppo.entropy-coef", "0")),
-                    Run("pair-logstd-3.4-ent0", "pair",
-                        ("--network.init-log-std", "-3.4", "--ppo.entropy-coef", "0"))),
+        # log 30 = 3.40: the authors' MLP policy has log-std 0 clamped to [-5, 0] on raw
+        # torques in [-30, 30] (policies/mlp.py line 134); here actions are in [-1, 1] x 30
+        "antmaze", (Run("pair-authors-noise", "pair",
+                        ("--network.init-log-std", "-3.4",
+                         "--network.log-std-bounds", "-8.4", "-3.4")),
+                    Run("pair-noise-capped", "pair", ("--network.log-std-bounds", "-5", "-0.5")),
+                    Run("pair-ent0", "pair", ("--ppo.entropy-coef", "0"))),
         total_env_steps=30_000_000, stage_env_steps=10_000_000, seeds=1,
         cpu_total_env_steps=8192,
         note="diagnosis, not a paper figure: with the preset's exploration (log-std -0.5, "
-             "entropy 0.01) PAIR's entropy rose from 8.0 to 12.1 in 1e8 samples and success "
-             "stayed at 0.08 (H100, 2026-12-17); the paper's raw-torque noise is ~1 N m"),
+             "unclamped, entropy 0.01) PAIR's entropy rose from 8.0 to 12.1 in 1e8 samples "
+             "and success stayed at 0.08 (H100, 2026-12-17)"),
     "stacking-table1": Experiment(
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),

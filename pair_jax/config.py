@@ -93,6 +93,9 @@ class NetworkConfig:
     """standardise observations with running mean / std (brax running_statistics)"""
     init_log_std: float = -0.5
     """initial log standard deviation of a Gaussian policy (continuous envs)"""
+    log_std_bounds: tuple[float, float] | None = None
+    """(min, max) a Gaussian policy's log-std is clamped to wherever it is used (the
+    authors' MLP policy: clamp(-5, 0) in its action units); None: no clamp"""
     kind: Literal["mlp", "tokens"] = "mlp"
     """'mlp' on the flat observation, or 'tokens': the object-token transformer
     (pair_jax.nets.token_net) on the env's object_tokens (stacking)"""
@@ -114,6 +117,10 @@ class NetworkConfig:
     """mlp: dtype of the MLPs' matmuls (params, outputs and Adam stay float32)"""
 
     def validate(self, where: str = "network") -> None:
+        bounds = self.log_std_bounds
+        if bounds is not None and not (len(bounds) == 2 and bounds[0] < bounds[1]):
+            raise ConfigError(f"{where}.log_std_bounds: must be (min, max) with min < max, or "
+                              f"None, got {bounds!r}")
         if self.kind not in ("mlp", "tokens"):
             raise ConfigError(f"{where}.kind: must be 'mlp' or 'tokens', got {self.kind!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):

@@ -122,6 +122,38 @@ def test_gaussian_log_prob_and_entropy():
     np.testing.assert_allclose(d.to_env_action(jnp.array([2.0, -0.3])), [1.0, -0.3], rtol=1e-6)
 
 
+def test_gaussian_log_std_bounds_clamp_every_use():
+    """The authors' MLP policy clamps its log-std (torch.clamp(-5, 0)): sampling, log-prob
+    and entropy see the clamped value, and the entropy bonus cannot push it further."""
+    bounded, free = ActionDist(2, None, (-2.0, -1.0)), ActionDist(2, None)
+    mean, log_std = jnp.zeros(2), jnp.array([0.5, -3.0])  # above the max, below the min
+    clamped = jnp.array([-1.0, -2.0])
+    a = jnp.array([0.3, -0.1])
+    np.testing.assert_allclose(bounded.log_prob((mean, log_std), a),
+                               free.log_prob((mean, clamped), a), rtol=1e-6)
+    np.testing.assert_allclose(bounded.entropy((mean, log_std)),
+                               free.entropy((mean, clamped)), rtol=1e-6)
+    rng = jax.random.PRNGKey(0)
+    np.testing.assert_allclose(bounded.sample((mean, log_std), rng),
+                               free.sample((mean, clamped), rng), rtol=1e-6)
+    grad = jax.grad(lambda ls: bounded.entropy((mean, ls)))(log_std)
+    np.testing.assert_array_equal(grad, [0.0, 0.0])  # outside the bounds: no gradient
+    inside = jax.grad(lambda ls: bounded.entropy((mean, ls)))(jnp.array([-1.5, -1.5]))
+    np.testing.assert_array_equal(inside, [1.0, 1.0])
+
+
+def test_log_std_bounds_reach_the_networks_and_are_validated():
+    import pytest
+
+    from pair_jax.config import ConfigError
+
+    nets = make_networks(NetworkConfig(log_std_bounds=(-8.4, -3.4)), 3, None)
+    assert nets.dist.log_std_bounds == (-8.4, -3.4)
+    for bad in [(-1.0, -2.0), (0.0, 0.0)]:
+        with pytest.raises(ConfigError, match="network.log_std_bounds"):
+            NetworkConfig(log_std_bounds=bad).validate()
+
+
 def test_categorical_bins_to_env_actions():
     d = ActionDist(2, 3)
     np.testing.assert_array_equal(d.to_env_action(jnp.array([0, 2])), [-1.0, 1.0])

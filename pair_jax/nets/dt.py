@@ -308,5 +308,5 @@ def make_dt_networks(cfg: TrainConfig, action_size: int, action_bins: int | None
         policy, value = make(), None
     else:
         policy, value = make(value_head=False), make(policy_head=False)
-    return DTNetworks(policy, value, ActionDist(action_size, action_bins),
+    return DTNetworks(policy, value, ActionDist(action_size, action_bins, net.log_std_bounds),
                       net.normalize_observations, dt)

@@ -100,10 +100,19 @@ class ActionDist:
 
     action_size: int
     bins: int | None
+    log_std_bounds: tuple[float, float] | None = None
+    """a Gaussian's log-std is clamped to this (min, max) before every use (its gradient is
+    zero outside, as ``torch.clamp``'s in the authors' policy); None: no clamp"""
+
+    def _gaussian(self, out: Any) -> tuple[jax.Array, jax.Array]:
+        mean, log_std = out
+        if self.log_std_bounds is not None:
+            log_std = jnp.clip(log_std, *self.log_std_bounds)
+        return mean, log_std
 
     def sample(self, out: Any, rng: jax.Array) -> jax.Array:
         if self.bins is None:
-            mean, log_std = out
+            mean, log_std = self._gaussian(out)
             return mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         return jax.random.categorical(rng, out, axis=-1).astype(jnp.int32)
 
@@ -115,7 +124,7 @@ class ActionDist:
     def log_prob(self, out: Any, action: jax.Array) -> jax.Array:
         """Log-probability summed over action dimensions: ``[...]``."""
         if self.bins is None:
-            mean, log_std = out
+            mean, log_std = self._gaussian(out)
             z = (action - mean) * jnp.exp(-log_std)
             return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
         logp = jax.nn.log_softmax(out, axis=-1)
@@ -124,7 +133,7 @@ class ActionDist:
     def entropy(self, out: Any) -> jax.Array:
         """Entropy summed over action dimensions: ``[...]``."""
         if self.bins is None:
-            _, log_std = out
+            _, log_std = self._gaussian(out)
             return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
         logp = jax.nn.log_softmax(out, axis=-1)
         return -jnp.sum(jnp.exp(logp) * logp, axis=(-2, -1))
@@ -256,7 +265,8 @@ def make_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
         policy = CategoricalPolicy(cfg.policy_hidden, action_size, action_bins, cfg.activation,
                                    dtype)
     value = MLP(cfg.value_hidden, 2, cfg.activation, out_scale=1.0, dtype=dtype)
-    return Networks(policy, value, ActionDist(action_size, action_bins), cfg.normalize_observations)
+    return Networks(policy, value, ActionDist(action_size, action_bins, cfg.log_std_bounds),
+                    cfg.normalize_observations)
 
 
 def _token_networks(cfg: NetworkConfig, action_size: int, action_bins: int | None,
@@ -270,5 +280,5 @@ def _token_networks(cfg: NetworkConfig, action_size: int, action_bins: int | Non
     else:
         policy = token_net.TokenCategoricalPolicy(encoder(), action_size, action_bins)
     value = token_net.TokenValue(encoder())
-    return Networks(policy, value, ActionDist(action_size, action_bins),
+    return Networks(policy, value, ActionDist(action_size, action_bins, cfg.log_std_bounds),
                     cfg.normalize_observations, tokenize)
