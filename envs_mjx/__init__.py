@@ -21,10 +21,12 @@ use_hlo_cholesky_on_cpu()  # before anything is lowered: the CPU's Cholesky with
 
 from envs_mjx.antmaze import AntMaze  # noqa: E402
 from envs_mjx.base import GoalEnv, Snapshot, State  # noqa: E402
+from envs_mjx.pointmaze import PointMaze  # noqa: E402
 from envs_mjx.push import Push  # noqa: E402
 from envs_mjx.stacking import Stacking  # noqa: E402
 
-registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze, "stacking": Stacking}
+registry: dict[str, type[GoalEnv]] = {"push": Push, "antmaze": AntMaze, "stacking": Stacking,
+                                   "pointmaze": PointMaze}
 
 
 def make(name: str, **overrides) -> GoalEnv:
