@@ -122,6 +122,12 @@ EXPERIMENTS: dict[str, Experiment] = {
         stop_success=0.9, stop_after=3, cpu_total_env_steps=8192,
         note="Fig. 7: only methods with task reduction reach non-zero hard-task success, "
              "PAIR best; GCSL fails"),
+    "pointmaze-fig7": Experiment(
+        "pointmaze", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo")),
+        total_env_steps=20_000_000, stage_env_steps=2_000_000, seeds=2,
+        cpu_total_env_steps=150_000,
+        note="Fig. 7 on a point mass (not in the paper): the paper's AntMaze finding is that "
+             "only methods with task reduction reach non-zero hard-task success, PAIR best"),
     "antmaze-fig8": Experiment(
         "antmaze", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                     Run("pair_no_reduction", "pair_no_reduction"),

@@ -117,7 +117,35 @@ def _stacking(scale: str) -> TrainConfig:
                        network=net, run=run, pair=pair, curriculum=cur)
 
 
-PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking}
+def _pointmaze(scale: str) -> TrainConfig:
+    # Not in the paper: AntMaze's maze, tasks and PAIR settings (relabeling, task
+    # reduction with sub-goal = the point's xy, r_int alpha 0.5) for a point mass, whose
+    # 60-step episodes are short and whose physics is cheap; the CPU preset is a real
+    # run (experiments/results/pointmaze.md), not a pipeline check.
+    if scale == "gpu":
+        net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
+        ppo = PPOConfig(num_envs=2048, unroll_length=32, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=20_000_000, iterations_per_call=4, eval_episodes=1024)
+        # 10 PPO iterations a phase: >= 655,360 / 60 = 10923 episodes
+        pair = PAIRConfig(online_steps=10 * 2**16,
+                          stores=StoreConfig(demo_capacity=32768, failure_capacity=12288),
+                          reduction=ReductionConfig(chunk=4096))
+    else:
+        net = NetworkConfig(policy_hidden=(64, 64), value_hidden=(64, 64))
+        ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=4, num_epochs=4,
+                        learning_rate=1e-3, intrinsic_alpha=0.5)
+        run = RunConfig(total_env_steps=300_000, iterations_per_call=4, eval_every=2,
+                        eval_episodes=64)
+        # 8 PPO iterations a phase: >= 16,384 / 60 = 273 episodes
+        pair = PAIRConfig(online_steps=8 * 2048,
+                          stores=StoreConfig(demo_capacity=2048, failure_capacity=512),
+                          reduction=ReductionConfig(cem=CEMConfig(population=256)))
+    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
+    return TrainConfig(env="pointmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
+
+
+PRESETS = {"push": _push, "antmaze": _antmaze, "stacking": _stacking,
+           "pointmaze": _pointmaze}
 """the preset builder ``fn(scale) -> TrainConfig`` of each env"""
 
 CPU_SMOKE_PRESETS = frozenset({"antmaze", "stacking"})
