@@ -314,7 +314,68 @@ def test_point_cannot_cross_a_wall(env, fns):
     assert np.all(np.median(dist[-40:], 0) >= RADIUS - MAX_SINK)  # pushed on: at the surface
 
 
+# ---------------------------------------------- task reduction on the maze, tiny
+def _greedy_act(obs, rng):
+    """A scripted policy that runs at the goal in the observation (1 m a step at most),
+    sliding along any wall in its way; it is stuck where the goal is straight behind one."""
+    del rng
+    action = jnp.clip(obs[..., -2:] - obs[..., :2], -1.0, 1.0)
+    return action, action
+
+
+def _exact_value(env, gamma=0.97):
+    """The greedy policy's true value: V(obs) = gamma^t, t the steps it takes from the
+    observed point (and velocity) to the observed goal, 0 if it fails within the limit."""
+    def value_fn(obs):
+        snap = Snapshot(qpos=obs[..., :2], qvel=obs[..., 2:4])
+
+        def one(snapshot, goal):
+            def body(carry, _):
+                state, t = carry
+                done = state.info["success"] > 0.5
+                nxt = env.step(state, _greedy_act(state.obs, None)[1])
+                return (jax.tree.map(lambda a, b: jnp.where(done, a, b), state, nxt),
+                        t + (1 - done.astype(jnp.int32))), None
+
+            (state, t), _ = jax.lax.scan(body, (env.restore(snapshot, goal), 0), None,
+                                         length=env.episode_length)
+            return jnp.where(state.info["success"] > 0.5, gamma ** t, 0.0)
+
+        flat = jax.tree.map(lambda x: x.reshape(-1, x.shape[-1]), (snap, obs[..., -2:]))
+        return jax.vmap(one)(*flat).reshape(obs.shape[:-1])
+
+    return value_fn
+
+
+def test_reduction_solves_the_hard_task_for_a_greedy_policy(env):
+    """Task reduction on the maze itself: a policy that runs at the goal fails the hard
+    task (pressed against the inner wall), and with its exact value the sub-goal search
+    picks a point in the east arm that splits the task into two runs it can do."""
+    from pair_jax.blocks import reduction
+
+    cfg = config.ReductionConfig(cem=config.CEMConfig(population=64))
+    starts = jnp.array([[0.0, 0.0], [16.0, 0.0]])
+    goals = jnp.array([[0.0, 16.0], [16.0, 16.0]])  # the hard task; one it already solves
+    snaps = Snapshot(qpos=starts, qvel=jnp.zeros_like(starts))
+    value_fn = _exact_value(env)
+    start_obs = jax.vmap(env.restore)(snaps, goals).obs
+    np.testing.assert_allclose(jax.jit(value_fn)(start_obs), [0.0, 0.97 ** 15], rtol=1e-5)  # 15 steps up the east arm
+    run = jax.jit(reduction.reduce_tasks, static_argnums=(0, 1, 2, 6))
+    res, subgoals, scores = jax.device_get(run(env, _greedy_act, value_fn, snaps, goals,
+                                               jax.random.PRNGKey(0), cfg, None))
+    np.testing.assert_array_equal(res.success, [True, True])
+    assert subgoals[0, 0] > 12.0 and 0.0 < scores[0] < 0.97 ** 20  # the east arm, the long way
+    ep = res.episode
+    n = int(ep.length[0])
+    assert n == int(res.env_steps[0]) <= env.episode_length and ep.reward[0].sum() == 1
+    assert float(env.reward(ep.achieved_goal[0, n - 1], goals[0])) == 1.0
+    np.testing.assert_array_equal(ep.obs[0, :n, -2:], np.broadcast_to(goals[0], (n, 2)))
+    assert _wall_distance(ep.achieved_goal[0, :n]).min() > RADIUS - MAX_TRANSIENT
+    assert bool(res.reached_subgoal[0])
+
+
 # ------------------------------------------------- PAIR with task reduction, tiny
+@pytest.mark.slow
 def test_one_pair_phase_reduces_failed_tasks(tmp_path):
     cfg = config.replace(presets.preset("pointmaze", "cpu"), **{
         "ppo.num_envs": 8, "ppo.unroll_length": 25, "ppo.num_minibatches": 2,
@@ -344,3 +405,33 @@ def test_one_pair_phase_reduces_failed_tasks(tmp_path):
         same = (fails.data.start.qpos == d.start.qpos[i]).all(-1) & \
             (fails.data.goal == d.goal[i]).all(-1)
         assert (same & fails.valid).any()
+
+
+# ------------------------------------------ PAIR on the CPU preset: the hard task
+# pointmaze-fig7's PAIR run at CPU scale (2 seeds in one program), measured on this
+# project's 2-core CPU: see experiments/results/pointmaze.md for the seeds' curves.
+HARD_SAMPLES = 150_000  # samples per seed of the run
+FIRST_PHASES = 2  # phases before reduction must succeed in every phase
+
+
+@pytest.mark.slow
+def test_pair_cpu_preset_reaches_the_hard_task(tmp_path):
+    import csv
+    import io
+
+    from pair_jax.run import loop
+
+    cfg = config.replace(presets.preset("pointmaze", "cpu"), **{
+        "run.num_seeds": 2, "run.total_env_steps": HARD_SAMPLES,
+        "run.runs_dir": str(tmp_path), "run.name": "hard"})
+    loop.train(cfg, out=io.StringIO())
+    with open(tmp_path / "hard" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    for seed in ("0", "1"):
+        mine = [r for r in rows if (r.get("seed") or "0") == seed]
+        hard = [float(r["eval_success_hard"]) for r in mine if r.get("eval_success_hard")]
+        assert max(hard) > 0.0, f"seed {seed}: hard-task success stayed 0: {hard}"
+        # every phase after the first few that had failed tasks to reduce solved some
+        for r in mine:
+            if int(float(r["phase"])) > FIRST_PHASES and float(r["reduction/tasks"]) > 0:
+                assert float(r["reduction/successes"]) > 0, f"seed {seed}, phase {r['phase']}"
