@@ -314,6 +314,23 @@ def test_point_cannot_cross_a_wall(env, fns):
     assert np.all(np.median(dist[-40:], 0) >= RADIUS - MAX_SINK)  # pushed on: at the surface
 
 
+# ------------------------------------------------------------------ presets
+def test_presets_validate_and_the_cli_takes_the_env():
+    from pair_jax import algorithms, cli
+
+    for scale in ("cpu", "gpu"):
+        c = presets.preset("pointmaze", scale)
+        assert c.env == "pointmaze" and c.algo == "pair" and c.ppo.intrinsic_alpha == 0.5
+        assert algorithms.resolve(c).reduction and algorithms.resolve(c).relabel
+        for name in algorithms.ALGORITHMS:
+            config.replace(c, algo=name).validate()
+    assert "pointmaze" not in presets.CPU_SMOKE_PRESETS  # the CPU preset is a real run
+    cfg = cli.parse_train_args(["--env", "pointmaze", "--scale", "cpu"])
+    assert cfg == presets.preset("pointmaze", "cpu")
+    assert cli.scale_line(cfg, "cpu", gpu_found=False).startswith(
+        "[pointmaze] pair | no GPU found: the CPU preset (64 envs x 32 steps")
+
+
 # ---------------------------------------------- task reduction on the maze, tiny
 def _greedy_act(obs, rng):
     """A scripted policy that runs at the goal in the observation (1 m a step at most),
@@ -410,8 +427,8 @@ def test_one_pair_phase_reduces_failed_tasks(tmp_path):
 # ------------------------------------------ PAIR on the CPU preset: the hard task
 # pointmaze-fig7's PAIR run at CPU scale (2 seeds in one program), measured on this
 # project's 2-core CPU: see experiments/results/pointmaze.md for the seeds' curves.
-HARD_SAMPLES = 150_000  # samples per seed of the run
-FIRST_PHASES = 2  # phases before reduction must succeed in every phase
+HARD_SAMPLES = 100_000  # samples per seed: both seeds solved the hard task by 92k
+FIRST_PHASES = 1  # phases before reduction must succeed in every phase
 
 
 @pytest.mark.slow
