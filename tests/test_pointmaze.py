@@ -426,7 +426,9 @@ def test_one_pair_phase_reduces_failed_tasks(tmp_path):
 
 # ------------------------------------------ PAIR on the CPU preset: the hard task
 # pointmaze-fig7's PAIR run at CPU scale (2 seeds in one program), measured on this
-# project's 2-core CPU: see experiments/results/pointmaze.md for the seeds' curves.
+# project's 2-core CPU: see experiments/results/pointmaze.md for the seeds' curves (hard
+# task 0 at 52k / 54k samples, solved at 90k / 92k; reduction succeeded on 63-100% of the
+# failed tasks of phases 2-4). This test passed in 333 s (nice 10, warm compile cache).
 HARD_SAMPLES = 100_000  # samples per seed: both seeds solved the hard task by 92k
 FIRST_PHASES = 1  # phases before reduction must succeed in every phase
 
