@@ -434,8 +434,9 @@ class PAIRConfig:
     sl_value_coef: float = 0.01
     """weight of SIL's value loss 0.5 max(R - V_s, 0)^2 on demonstrations (sil, sir)"""
     self_success_ratio: float | None = None
-    """keep round(this x reduction episodes) online successes in the dataset, drawn without
-    replacement (authors' stacking: 0.1; algorithms that reduce); None keeps all"""
+    """keep floor(this x reduction episodes) online successes in the dataset (all when it
+    holds no reduction episode), drawn without replacement (authors' stacking: 0.1;
+    algorithms that reduce); None keeps all"""
     stores: StoreConfig = field(default_factory=StoreConfig)
     """dataset and failure buffer capacities"""
     relabel: RelabelConfig = field(default_factory=RelabelConfig)

@@ -88,8 +88,11 @@ def dataset(online: int, relabeled: int, reduction: int, capacity: int = 40):
     return store_add(s, eps, jnp.asarray(keep))
 
 
+# (0.1, 0, 13): every online success is kept when there is no reduction episode, and
+# (0.1, 19, 1): floor, not round (the authors, onpolicy/ppo/pair.py lines 296-302)
 @pytest.mark.parametrize("ratio, reduction, kept", [(0.3, 10, 3), (0.1, 14, 1), (0.0, 10, 0),
-                                                     (2.0, 10, 13), (0.1, 0, 0)])
+                                                     (2.0, 10, 13), (0.1, 0, 13), (0.0, 0, 13),
+                                                     (0.1, 19, 1), (0.1, 4, 0)])
 def test_online_successes_are_subsampled(ratio, reduction, kept):
     demos = dataset(13, 4, reduction)
     out, dropped = jax.jit(augment.subsample_online, static_argnums=2)(

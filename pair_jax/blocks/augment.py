@@ -84,12 +84,22 @@ def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: Ep
 
 def subsample_online(demos: EpisodeStore, rng: jax.Array, ratio: float
                      ) -> tuple[EpisodeStore, jax.Array]:
-    """Keeps ``round(ratio x reduction episodes)`` of the dataset's online successes (all
-    when fewer), drawn uniformly without replacement; the others' slots are marked empty
-    (``added`` still counts them: it counts additions). Static shapes: a random
-    permutation rank per slot. Returns ``(demos, number dropped)``."""
+    """Keeps ``floor(ratio x reduction episodes)`` of the dataset's online successes (all
+    when fewer, and all when the dataset holds no reduction episode), drawn uniformly
+    without replacement; the others' slots are marked empty (``added`` still counts them:
+    it counts additions). Static shapes: a random permutation rank per slot. Returns
+    ``(demos, number dropped)``.
+
+    As the authors (IrisLi17/onpolicy_algorithm, ``onpolicy/ppo/pair.py`` lines 296-302):
+    ``_ratio = 1.0`` without reduction episodes, else ``min(1, keep_success_ratio x
+    reduction / self)``, and ``floor(len(self) x _ratio)`` kept, i.e. ``floor(ratio x
+    reduction)`` capped at the online count. They draw with replacement
+    (``np.random.choice``'s default), so their kept episodes may repeat; here they are
+    distinct."""
     counts = provenance_counts(demos)
-    target = jnp.round(ratio * counts[REDUCTION].astype(jnp.float32)).astype(jnp.int32)
+    reduced = counts[REDUCTION]
+    target = jnp.floor(ratio * reduced.astype(jnp.float32)).astype(jnp.int32)
+    target = jnp.where(reduced > 0, target, demos.capacity)
     online = demos.valid & (demos.data.provenance == ONLINE)
     order = jnp.where(online, jax.random.uniform(rng, online.shape), 2.0)
     rank = jnp.argsort(jnp.argsort(order))  # online slots first, in random order
