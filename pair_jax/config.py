@@ -279,8 +279,9 @@ class BCConfig:
     """upper bound on the weight; None = no clip (the authors' code)"""
     ent_coef: float = 0.01
     """entropy bonus coefficient in the BC loss"""
-    log_prob_floor: float = -14.0
-    """log pi(a|s,g) is floored here before weighting (the authors' code)"""
+    log_prob_floor: float | None = -14.0
+    """log pi(a|s,g) is floored here before weighting (the authors' stacking config:
+    -4 x 3.5, for 4 heads of 21 bins); None: no floor (their PAIR's default, -inf)"""
     epochs: int = 10
     """passes over the dataset per offline phase (M_epoch)"""
     batch_size: int = 64
@@ -289,16 +290,18 @@ class BCConfig:
     """Adam learning rate of the offline phase"""
     adam_eps: float = 1e-5
     """Adam epsilon of the offline phase"""
-    max_grad_norm: float = 0.5
-    """global-norm gradient clipping of the offline phase"""
+    max_grad_norm: float | None = 0.5
+    """global-norm gradient clipping of the offline phase; None: no clipping (the
+    authors' train_from_dataset only measures the norm)"""
 
     def validate(self, where: str = "bc") -> None:
         _positive(self, "batch_size", where=where)
         if not isinstance(self.epochs, int) or self.epochs < 0:
             raise ConfigError(f"{where}.epochs: must be an integer >= 0, got {self.epochs!r}")
         for name in ("beta", "learning_rate", "max_grad_norm"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{where}.{name}: must be > 0, got {getattr(self, name)}")
+            value = getattr(self, name)
+            if not (value is None and name == "max_grad_norm") and not value > 0:
+                raise ConfigError(f"{where}.{name}: must be > 0, got {value}")
         if self.weight_clip is not None and not self.weight_clip > 0:
             raise ConfigError(f"{where}.weight_clip: must be > 0 or None, got {self.weight_clip}")
         if self.ent_coef < 0:
@@ -429,6 +432,10 @@ class PAIRConfig:
     adaptive N_online on stacking; needs curriculum.enabled; phasic algorithms only)"""
     keep_dataset: bool = False
     """keep the dataset across phases (a ring buffer) instead of rebuilding it each phase"""
+    offline_start_level: int = 1
+    """no augmentation (relabeling, reduction) and no offline phase until the curriculum's
+    level is at least this (authors' stacking: 2, their pair.py lines 123-128 and 150-154);
+    1, or an env without a curriculum: from the first phase"""
     sl_coef: float = 0.1
     """c_SL: weight of the SL loss joined to PPO's loss (sil, sir)"""
     sl_value_coef: float = 0.01
@@ -457,6 +464,9 @@ class PAIRConfig:
         for name in ("sl_coef", "sl_value_coef"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{where}.{name}: must be >= 0, got {getattr(self, name)}")
+        if not (isinstance(self.offline_start_level, int) and self.offline_start_level >= 1):
+            raise ConfigError(f"{where}.offline_start_level: must be an integer >= 1, "
+                              f"got {self.offline_start_level!r}")
         ratio = self.self_success_ratio
         if ratio is not None and not (isinstance(ratio, (int, float)) and ratio >= 0):
             raise ConfigError(f"{where}.self_success_ratio: must be >= 0 or None, got {ratio!r}")

@@ -18,6 +18,7 @@ from pair_jax.config import (
     CEMConfig,
     CurriculumConfig,
     NetworkConfig,
+    RelabelConfig,
     PAIRConfig,
     PPOConfig,
     ReductionConfig,
@@ -46,16 +47,19 @@ def _push(scale: str) -> TrainConfig:
     # N_online = 10 * 2^14 (10 PPO iterations per phase). PAIR on Push uses goal
     # relabeling only (Sec. 6.1): task reduction is off unless asked for.
     no_reduction = ReductionConfig(enabled=False, chunk=1024 if scale == "gpu" else 0)
+    # BC's log-prob floor -14 (the authors' stacking value; their Push config is not
+    # public): the floor the Push figure of experiments/results/push.md ran with
+    bc = BCConfig(log_prob_floor=-14.0)
     if scale == "gpu":
         ppo = PPOConfig(num_envs=1024, unroll_length=16, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=20_000_000, iterations_per_call=10, eval_episodes=1024)
-        pair = PAIRConfig(online_steps=10 * 2**14, reduction=no_reduction,
+        pair = PAIRConfig(online_steps=10 * 2**14, reduction=no_reduction, bc=bc,
                           stores=StoreConfig(demo_capacity=16384, failure_capacity=4096))
     else:
         ppo = PPOConfig(num_envs=64, unroll_length=32, num_minibatches=8, num_epochs=4,
                         learning_rate=1e-3, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=200_000, iterations_per_call=4, eval_every=5)
-        pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction,
+        pair = PAIRConfig(online_steps=10 * 2048, reduction=no_reduction, bc=bc,
                           stores=StoreConfig(demo_capacity=2048, failure_capacity=512))
     return TrainConfig(env="push", algo="pair", ppo=ppo, network=NetworkConfig(), run=run, pair=pair)
 
@@ -80,8 +84,12 @@ def _antmaze(scale: str) -> TrainConfig:
         pair = PAIRConfig(online_steps=4 * 1024,
                           stores=StoreConfig(demo_capacity=64, failure_capacity=16),
                           reduction=ReductionConfig(cem=CEMConfig(population=256)))
+    # The authors' AntMaze code is not public; where their PAIR class has a default, it is
+    # followed: no BC log-prob floor (pair.py line 23, log_prob_clip_min=-inf; the -14 of
+    # their stacking config is 4 heads x -3.5 and does not carry to an 8-D Gaussian).
     # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
-    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps))
+    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps),
+                               bc=dataclasses.replace(pair.bc, log_prob_floor=None))
     return TrainConfig(env="antmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
 
 
@@ -91,27 +99,36 @@ def _stacking(scale: str) -> TrainConfig:
     # policy and critic; curriculum on the cubes to stack (70% current level, advance
     # at mean success 0.6) with an adaptive N_online: the online phase ends when the
     # curriculum advances while success at the new level is below 0.5. The paper gives
-    # no upper bound; 20 PPO iterations (as AntMaze; the authors' code reduces and
-    # clones every 10-20 iterations) is the most a phase runs.
-    # As the authors' code: only tasks of >= 2 cubes are reduced, and the dataset keeps
-    # about 0.1 online successes per reduction episode.
+    # no upper bound; 20 PPO iterations, the authors' fixed interval (config/stacking_pair.py
+    # data_interval=20, reduction_strategy="fixed_interval"), is the most a phase runs.
+    # The authors' settings this follows (IrisLi17/onpolicy_algorithm):
+    #   reduction.min_level=2     only failures of >= 2 cubes reduced (task_reduction.py 181-182)
+    #   offline_start_level=2     no reduction, no BC below 2 cubes (pair.py 123-128, 150-154)
+    #   self_success_ratio=0.1    keep_success_ratio (pair.py 22, 296-302)
+    #   relabel off               config/stacking_pair.py train.relabel=False
+    #   bc.log_prob_floor=-14     config/stacking_pair.py log_prob_clip_min=-4 * 3.5
+    #   bc.ent_coef 0.01, intrinsic_alpha 0.5: bc_ent_coef, pred_rew_coef of that config
+    # and where it differs: the adaptive N_online (the paper's; --pair.no-online-adaptive
+    # gives the fixed 20 iterations), BC's own Adam with clipping (README, Departures).
     net = NetworkConfig(kind="tokens")
+    stacking_pair = dict(self_success_ratio=0.1, offline_start_level=2,
+                         relabel=RelabelConfig(enabled=False))
     if scale == "gpu":
         ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
         run = RunConfig(total_env_steps=150_000_000, eval_episodes=512, eval_every=5)
-        pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True,
-                          self_success_ratio=0.1,
+        pair = PAIRConfig(online_steps=20 * 2**18, online_adaptive=True, **stacking_pair,
                           stores=StoreConfig(demo_capacity=16384, failure_capacity=8192),
-                          reduction=ReductionConfig(chunk=512, min_level=2))
+                          reduction=ReductionConfig(chunk=512, min_level=2),
+                          bc=BCConfig(log_prob_floor=-14.0))
         return TrainConfig(env="stacking", algo="pair", ppo=ppo, network=net, run=run,
                            pair=pair, curriculum=CurriculumConfig(enabled=True, n_levels=6))
     ppo = PPOConfig(num_envs=16, unroll_length=32, num_minibatches=4, num_epochs=2,
                     intrinsic_alpha=0.5)
     run = RunConfig(total_env_steps=16 * 2048, eval_every=4, eval_episodes=8)
-    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True, self_success_ratio=0.1,
+    pair = PAIRConfig(online_steps=4 * 512, online_adaptive=True, **stacking_pair,
                       stores=StoreConfig(demo_capacity=64, failure_capacity=16),
                       reduction=ReductionConfig(cem=CEMConfig(population=64), min_level=2),
-                      bc=BCConfig(epochs=2))
+                      bc=BCConfig(epochs=2, log_prob_floor=-14.0))
     cur = CurriculumConfig(enabled=True, n_levels=2, window=100, min_episodes=20)
     return TrainConfig(env="stacking", env_options=("n_cubes=2",), algo="pair", ppo=ppo,
                        network=net, run=run, pair=pair, curriculum=cur)

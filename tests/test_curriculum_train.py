@@ -94,6 +94,25 @@ def test_adaptive_online_phase_ends_on_switch_offline():
     assert bool(m1["finite_params"]) and bool(adaptive[1][1]["finite_params"])
 
 
+def test_no_augmentation_or_offline_phase_below_the_start_level():
+    """The authors' stacking: reduction and BC start at 2 cubes (pair.offline_start_level).
+    Only level 1 succeeds, so the level reaches 2 in the first phase and never 3."""
+    def calls(start):
+        cfg = level_cfg(easy=1, algo="pair", **{"pair.online_adaptive": True,
+                                                "pair.offline_start_level": start})
+        return _calls(make_trainer(cfg), 2)
+
+    for start, active in ((3, [0.0, 0.0]), (2, [1.0, 1.0])):
+        out = calls(start)
+        assert [int(ts.curriculum.level) for ts, _ in out] == [2, 2]
+        assert [float(m["offline/active"]) for _, m in out] == active
+        assert [int(m["bc/steps"]) > 0 for _, m in out] == [a > 0 for a in active]
+        assert [int(m["data/failures"]) > 0 for _, m in out] == [a > 0 for a in active]
+        assert all(bool(m["finite_params"]) for _, m in out)
+    with pytest.raises(config.ConfigError, match="pair.offline_start_level"):
+        level_cfg(algo="pair", **{"pair.offline_start_level": 0}).validate()
+
+
 def test_pair_resume_with_curriculum_equals_uninterrupted_run(tmp_path):
     def cfg(root, steps):
         return level_cfg(root, easy=1, algo="pair", **{"pair.online_adaptive": True,

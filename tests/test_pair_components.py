@@ -683,6 +683,11 @@ def test_bc_weights_and_loss_hand_computed():
     )(log_prob, entropy)
     np.testing.assert_allclose(g_lp, [-1 / 3, 0.0, -np.exp(-0.5) / 3, 0.0], rtol=1e-6)
     np.testing.assert_allclose(g_ent, [-0.01 / 3] * 3 + [0.0], rtol=1e-5)
+    # no floor (None, the authors' PAIR default): nothing floored, -20 weighs in
+    _, m_none = loss_fn(log_prob, entropy, w, mask, 0.01, None)
+    nll_none = -(1.0 * -1.0 + np.exp(0.5) * -20.0 + np.exp(-0.5) * -0.5) / 3
+    np.testing.assert_allclose(m_none["bc_nll"], nll_none, rtol=1e-6)
+    assert float(m_none["bc_floored_frac"]) == 0.0
 
 
 def test_shuffled_valid_indices_puts_valid_first():

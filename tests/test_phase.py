@@ -5,6 +5,7 @@ run resumed from a checkpoint equal to an uninterrupted one."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import math
 import typing
@@ -12,6 +13,7 @@ import typing
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from envs_mjx.antmaze import AntMaze
@@ -181,6 +183,36 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
         assert float(m["bc/weight_max"]) > float(m["bc/weight_mean"]) > 0
     else:
         assert float(m["bc/weight_mean"]) == float(m["bc/weight_max"]) == 1.0
+
+
+def test_offline_bc_logs_the_floored_fraction_and_may_leave_gradients_unclipped(line_nets):
+    nets, params = line_nets
+    store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3)], 4, 6)
+    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9))
+    fracs = {}
+    for floor in (0.0, None):  # every log-prob of 3 bins is below 0; none is below -inf
+        cfg = config.BCConfig(epochs=1, batch_size=4, log_prob_floor=floor)
+        opt = bc.make_bc_optimizer(cfg)
+        _, _, m = run(nets, opt, params, opt.init(params["policy"]), store,
+                      jax.random.PRNGKey(1), cfg, 0.99, 0.95, True)
+        fracs[floor] = float(m["bc/floored_frac"])
+    assert fracs == {0.0: 1.0, None: 0.0}
+    # no clipping (the authors' train_from_dataset): same optimiser state, larger steps
+    clipped = config.BCConfig(max_grad_norm=1e-6, learning_rate=1e-2)
+    free = dataclasses.replace(clipped, max_grad_norm=None)
+    free.validate()
+    states = [bc.make_bc_optimizer(c).init(params["policy"]) for c in (clipped, free)]
+    assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
+    moved = []
+    for c in (clipped, free):
+        opt = bc.make_bc_optimizer(c)
+        new, _, _ = run(nets, opt, params, opt.init(params["policy"]), store,
+                        jax.random.PRNGKey(1), dataclasses.replace(c, epochs=1), 0.99, 0.95, True)
+        moved.append(float(optax.tree.norm(jax.tree.map(jnp.subtract, new["policy"],
+                                                        params["policy"]))))
+    assert moved[1] > 10 * moved[0] > 0
+    with pytest.raises(config.ConfigError, match="bc.max_grad_norm"):
+        config.BCConfig(max_grad_norm=0.0).validate()
 
 
 def test_sample_sl_batch_and_joint_loss(line_nets):

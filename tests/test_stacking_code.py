@@ -135,6 +135,13 @@ def test_stacking_preset_and_validation():
     for scale in ("cpu", "gpu"):
         cfg = presets.preset("stacking", scale)
         assert cfg.pair.reduction.min_level == 2 and cfg.pair.self_success_ratio == 0.1
+        # the authors' config/stacking_pair.py: relabel=False, log_prob_clip_min=-4 x 3.5;
+        # pair.py: no reduction or offline phase below 2 cubes
+        assert not cfg.pair.relabel.enabled and cfg.pair.bc.log_prob_floor == -14.0
+        assert cfg.pair.offline_start_level == 2
+        # AntMaze: the authors' PAIR default (no floor); Push keeps its figure's -14
+        assert presets.preset("antmaze", scale).pair.bc.log_prob_floor is None
+        assert presets.preset("push", scale).pair.bc.log_prob_floor == -14.0
     base = presets.preset("push", "cpu")
     with pytest.raises(config.ConfigError, match="pair.reduction.min_level"):
         config.replace(base, **{"algo": "pair", "pair.reduction.min_level": 0}).validate()

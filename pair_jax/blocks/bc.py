@@ -95,7 +95,7 @@ def bc_loss(
     weights: jax.Array,
     mask: jax.Array,
     ent_coef: float | jax.Array = 0.01,
-    log_prob_floor: float = -14.0,
+    log_prob_floor: float | None = -14.0,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Advantage-weighted BC loss over a batch of transitions.
 
@@ -105,7 +105,7 @@ def bc_loss(
       weights: ``bc_weights`` of the same transitions, same shape.
       mask: bool/0-1 validity, same shape; the means run over valid entries.
       ent_coef: entropy bonus coefficient.
-      log_prob_floor: ``log_prob`` is floored here before weighting.
+      log_prob_floor: ``log_prob`` is floored here before weighting (None: no floor).
 
     Returns:
       ``(loss, metrics)``: scalar loss and a dict of scalars (``bc_loss``,
@@ -115,7 +115,8 @@ def bc_loss(
     m = mask.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(m), 1.0)
     weights = jax.lax.stop_gradient(weights)
-    floored = jnp.maximum(log_prob, log_prob_floor)
+    floor = -jnp.inf if log_prob_floor is None else log_prob_floor
+    floored = jnp.maximum(log_prob, floor)
     nll = -jnp.sum(m * weights * floored) / n
     ent = jnp.sum(m * entropy) / n
     loss = nll - ent_coef * ent
@@ -125,7 +126,7 @@ def bc_loss(
         "bc_entropy": ent,
         "bc_weight_mean": jnp.sum(m * weights) / n,
         "bc_weight_max": jnp.max(jnp.where(m > 0, weights, -jnp.inf)),
-        "bc_floored_frac": jnp.sum(m * (log_prob < log_prob_floor)) / n,
+        "bc_floored_frac": jnp.sum(m * (log_prob < floor)) / n,
         "bc_num_valid": jnp.sum(m),
     }
     return loss, metrics
@@ -156,7 +157,7 @@ InputFn = Callable[[jax.Array], Any]
 _VALUE_CHUNK = 65536
 """observations per critic call when valuing a whole dataset (bounds memory)"""
 
-_BC_STEP_METRICS = ("loss/bc", "bc/nll", "bc/entropy", "bc/grad_norm")
+_BC_STEP_METRICS = ("loss/bc", "bc/nll", "bc/entropy", "bc/grad_norm", "bc/floored_frac")
 """what ``bc_step`` reports (averaged over the offline phase)"""
 
 
@@ -182,9 +183,12 @@ def dataset_weights(nets: Networks, params, demos: EpisodeStore, cfg: BCConfig, 
 
 
 def make_bc_optimizer(cfg: BCConfig) -> optax.GradientTransformation:
-    """The offline phase's Adam (after global-norm clipping), over policy parameters."""
-    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm),
-                       optax.adam(cfg.learning_rate, eps=cfg.adam_eps))
+    """The offline phase's Adam (after global-norm clipping unless ``max_grad_norm`` is
+    None), over policy parameters."""
+    adam = optax.adam(cfg.learning_rate, eps=cfg.adam_eps)
+    if cfg.max_grad_norm is None:
+        return optax.chain(optax.identity(), adam)  # the same state structure either way
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), adam)
 
 
 def bc_step(nets: Networks, optimizer, params, opt_state, obs, action, weight, mask,
@@ -204,7 +208,7 @@ def bc_step(nets: Networks, optimizer, params, opt_state, obs, action, weight, m
     updates, opt_state = optimizer.update(grads, opt_state, params["policy"])
     policy = optax.apply_updates(params["policy"], updates)
     metrics = {"loss/bc": m["bc_loss"], "bc/nll": m["bc_nll"], "bc/entropy": m["bc_entropy"],
-               "bc/grad_norm": optax.tree.norm(grads)}
+               "bc/grad_norm": optax.tree.norm(grads), "bc/floored_frac": m["bc_floored_frac"]}
     assert tuple(metrics) == _BC_STEP_METRICS
     return {**params, "policy": policy}, opt_state, metrics
 

@@ -69,7 +69,8 @@ def sample_sl_batch(rng: jax.Array, demos: EpisodeStore, num: int, gamma: float)
     )
 
 
-def sil_loss(params, nets: Networks, sl: SLBatch, value_coef: float, log_prob_floor: float):
+def sil_loss(params, nets: Networks, sl: SLBatch, value_coef: float,
+             log_prob_floor: float | None):
     """Self-imitation loss (Oh et al., 2018) on demonstrations, ``[N]``.
 
     ``-mean(max(R - V_s, 0) * log pi) + value_coef * mean(0.5 * max(R - V_s, 0)^2)``
@@ -89,7 +90,7 @@ def sil_loss(params, nets: Networks, sl: SLBatch, value_coef: float, log_prob_fl
 
 
 def joint_loss(params, nets: Networks, mb: JointBatch, cfg: PPOConfig, sl_coef: float,
-               sl_value_coef: float, log_prob_floor: float):
+               sl_value_coef: float, log_prob_floor: float | None):
     """PPO's loss plus ``sl_coef`` times ``sil_loss`` (``ppo.update``'s ``loss_fn``)."""
     rl, metrics = ppo.ppo_loss(params, nets, mb.rl, cfg)
     sl, sl_metrics = sil_loss(params, nets, mb.sl, sl_value_coef, log_prob_floor)

@@ -27,7 +27,9 @@ demonstrations and the policy after one offline step on them
 (``pair_jax.blocks.warm_start``).
 
 The dataset is rebuilt every phase (only the latest phase's data) unless the
-algorithm or ``pair.keep_dataset`` keeps it. The algorithms of ``pair_jax.algorithms``
+algorithm or ``pair.keep_dataset`` keeps it. With a curriculum and
+``pair.offline_start_level`` > 1, augmentation and the offline phase are skipped
+(``lax.cond``; metric ``offline/active``) while the level is below it. The algorithms of ``pair_jax.algorithms``
 switch these blocks on and off: GCSL collects without PPO updates and clones
 without weights; SIL / SIR have no offline phase but join an SL loss on the dataset
 to PPO's, and their "phase" is a single PPO iteration followed by augmentation.
@@ -288,14 +290,30 @@ class PhaseTrainer(Trainer):
         )
         ps, metrics = self.online_phase(ps)
         rng, k_augment, k_bc = jax.random.split(ps.rng, 3)
-        demos, aug_metrics, steps = augment(
-            self.env, self.act_fn(ps.params), self.value_fn(ps.params), ps.demos, ps.failures,
-            k_augment, algo, pcfg,
-        )
+
+        def augment_and_offline(ps):
+            demos, out, steps = augment(
+                self.env, self.act_fn(ps.params), self.value_fn(ps.params), ps.demos,
+                ps.failures, k_augment, algo, pcfg,
+            )
+            if algo.offline_bc:
+                ps, offline_metrics = self.offline_step(ps, demos, k_bc)
+                out = {**out, **offline_metrics}
+            return ps, demos, out, steps
+
+        if self.curriculum is not None and pcfg.offline_start_level > 1:
+            # the authors' stacking: nothing but PPO below the start level
+            on = ps.curriculum.level >= pcfg.offline_start_level
+            shapes = jax.eval_shape(augment_and_offline, ps)[2]
+            zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+            ps, demos, aug_metrics, steps = jax.lax.cond(
+                on, augment_and_offline,
+                lambda ps: (ps, ps.demos, zeros, jnp.zeros((), jnp.int32)), ps)
+            metrics["offline/active"] = on.astype(jnp.float32)
+        else:
+            ps, demos, aug_metrics, steps = augment_and_offline(ps)
         metrics.update(aug_metrics)
         if algo.offline_bc:
-            ps, offline_metrics = self.offline_step(ps, demos, k_bc)
-            metrics.update(offline_metrics)
             metrics["finite_params"] = metrics["finite_params"] & all_finite(ps.params)
         ps = ps.replace(
             demos=demos,
