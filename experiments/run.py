@@ -31,11 +31,14 @@ After every stage the runner rewrites, under ``--out`` (``experiments/results``)
   env_steps, wall_s (training wall-clock of that run so far, compilation included),
   samples_per_s (of that seed; its seeds train together, so the program's throughput is
   the sum over seeds), eval_success, ``eval_success_<task>`` for each named task, and the
-  curriculum's columns where the env has one;
+  curriculum's columns where the env has one: per level n, ``eval_success_level_<n>``
+  (deterministic policy, fresh tasks of level n) beside ``train_success_level_<n>`` (the
+  stochastic policy's success over its last 500 training episodes at level n, the
+  authors' ``eval_stack_<n>``: the number Table 1 reports);
 - ``<experiment>.png``: success against samples, one panel per success column, one curve
   per run (mean over seeds, min-max band);
 - ``<experiment>.json``: per run its final samples, wall-clock, samples/s, final success
-  (mean, min, max over seeds) and samples to reach 0.5 / 0.9 mean success, with the
+  (mean, min, max over seeds; per level both kinds on curriculum envs) and samples to reach 0.5 / 0.9 mean success, with the
   device, versions and date.
 """
 
@@ -64,6 +67,8 @@ class Run:
     """``--algo`` of pair-jax train"""
     flags: tuple[str, ...] = ()
     """further ``pair-jax train`` flags"""
+    env_options: tuple[str, ...] = ()
+    """``KEY=VALUE`` env options added to the preset's at either scale (``variant=arm``)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,7 +140,9 @@ EXPERIMENTS: dict[str, Experiment] = {
     "stacking-table1": Experiment(
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),
-                     Run("sil", "sil")),
+                     Run("sil", "sil"),
+                     # the paper's Panda arm under end-effector control (README, Departures)
+                     Run("pair-arm", "pair", env_options=("variant=arm",))),
         total_env_steps=150_000_000, stage_env_steps=10_000_000, cpu_total_env_steps=4096,
         note="Table 1 (6 cubes, 7.5e7 / 1.5e8 samples): PAIR 0.693 / 0.955, PAIR w/o r_int "
              "0.493 / 0.952, SIR 0.026 / 0.815, SIR w/o r_int 0.003 / 0.688, SIL 0 / 0"),
@@ -148,12 +155,15 @@ BASE_FIELDS = ("experiment", "run", "algo", "seed", "env_steps", "wall_s", "samp
 
 def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
     """The ``TrainConfig`` of one run of the experiment."""
-    from pair_jax import cli
+    from pair_jax import cli, presets
 
     total = args.total_env_steps or (exp.total_env_steps if args.scale == "gpu"
                                      else exp.cpu_total_env_steps)
+    options = (("--env-options", *presets.preset(exp.env, args.scale).env_options,
+                *run.env_options) if run.env_options else ())
     return cli.parse_train_args([
         "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *exp.flags, *run.flags,
+        *options,
         "--run.name", run.label, "--run.runs-dir", os.path.join(args.runs_dir, name),
         "--run.num-seeds", str(args.seeds or exp.seeds), "--run.seed", str(args.seed),
         "--run.total-env-steps", str(total), *extra,
@@ -205,6 +215,11 @@ def evaluate_levels(trainer, ts, run_dir: str) -> None:
                         **{c: float(v[k]) for c, v in success.items()}})
 
 
+CURRICULUM_LEVEL, TRAIN_LEVEL = "curriculum/success_level_", "train_success_level_"
+"""metrics.csv's per-level training success (the curriculum's windows) and its name in
+the experiment's CSV and summary"""
+
+
 def evaluation_rows(name: str, run: Run, rows: list[dict]) -> list[dict]:
     """The experiment CSV's rows of one run: its evaluations, with the run's training
     wall-clock summed over the commands (``wall_s`` restarts with each resume)."""
@@ -224,6 +239,11 @@ def evaluation_rows(name: str, run: Run, rows: list[dict]) -> list[dict]:
                "samples_per_s": round(env_steps / max(total_wall, 1e-9))}
         row.update({k: v for k, v in r.items()
                     if k.startswith("eval_success") or k.startswith("curriculum/")})
+        # the authors' eval_stack_<n> (pair.py detailed_stats): success of the last 500
+        # training episodes of the stochastic policy at level n, beside the deterministic
+        # evaluation eval_success_level_<n>
+        row.update({TRAIN_LEVEL + k[len(CURRICULUM_LEVEL):]: v for k, v in r.items()
+                    if k.startswith(CURRICULUM_LEVEL)})
         out.append(row)
     return out
 
@@ -283,6 +303,7 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
         w.writerows(rows)
     png_path = None
     success_columns = [c for c in columns if c.startswith("eval_success")]
+    train_columns = [c for c in columns if c.startswith(TRAIN_LEVEL)]
     dirs = [os.path.join(runs_dir, label) for label in per_run]
     if dirs:
         try:
@@ -292,7 +313,7 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
             print(f"[{name}] no plot: {e}", file=sys.stderr)
     json_path = os.path.join(args.out, f"{name}.json")
     with open(json_path, "w") as f:
-        json.dump(summary(name, exp, per_run, success_columns), f, indent=2)
+        json.dump(summary(name, exp, per_run, success_columns + train_columns), f, indent=2)
     return csv_path, png_path, json_path
 
 

@@ -199,3 +199,41 @@ def test_per_level_evaluation_joins_the_metrics_rows(tmp_path):
     assert "eval_success_level_1" not in rows[1]
     out = runner.evaluation_rows("x", runner.Run("pair", "pair"), rows)
     assert out[0]["eval_success_level_3"] == "0.0"
+
+
+def test_per_level_training_success_beside_the_evaluation(tmp_path):
+    """Table 1's number (the authors' eval_stack_n: the last 500 stochastic training
+    episodes of level n) reaches the experiment's CSV and summary as
+    train_success_level_<n>, beside the deterministic eval_success_level_<n>."""
+    exp_dir = tmp_path / "runs" / "stacking-table1"
+    _write_metrics(str(exp_dir / "pair"), [
+        {"env_steps": 100 * (i + 1), "seed": s, "wall_s": 10.0 * (i + 1), "eval_success": y,
+         "curriculum/success_level_1": 0.9, "curriculum/success_level_2": y / 2}
+        for i, y in enumerate((0.5, 1.0)) for s in (0, 1)])
+    with open(exp_dir / "pair" / runner.LEVELS, "w", newline="") as f:
+        w = csv.DictWriter(f, ["seed", "env_steps", "eval_success_level_1",
+                               "eval_success_level_2"])
+        w.writeheader()
+        w.writerows([{"seed": s, "env_steps": 200, "eval_success_level_1": 1.0,
+                      "eval_success_level_2": 0.25} for s in (0, 1)])
+    args = _args(runs_dir=str(tmp_path / "runs"), out=str(tmp_path / "out"))
+    csv_path, _, json_path = runner.write_report(
+        "stacking-table1", runner.EXPERIMENTS["stacking-table1"], args)
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["train_success_level_2"] for r in rows] == ["0.25", "0.25", "0.5", "0.5"]
+    final = json.load(open(json_path))["runs"]["pair"]
+    assert final["train_success_level_1"]["mean"] == pytest.approx(0.9)
+    assert final["train_success_level_2"]["mean"] == pytest.approx(0.5)
+    assert final["eval_success_level_2"]["mean"] == pytest.approx(0.25)
+
+
+def test_stacking_experiment_runs_the_arm_beside_the_gripper(tmp_path):
+    exp = runner.EXPERIMENTS["stacking-table1"]
+    by_label = {r.label: r for r in exp.runs}
+    for scale, cubes in (("cpu", ("n_cubes=2",)), ("gpu", ())):
+        args = _args(scale=scale, runs_dir=str(tmp_path))
+        arm = runner.run_config("stacking-table1", exp, by_label["pair-arm"], args, [])
+        gripper = runner.run_config("stacking-table1", exp, by_label["pair"], args, [])
+        assert arm.env_options == (*cubes, "variant=arm") and gripper.env_options == cubes
+        assert arm.algo == gripper.algo == "pair"
