@@ -64,8 +64,11 @@ def test_stacking_curriculum_records_every_ended_episode(ppo_calls):
 
 @pytest.mark.slow
 def test_pair_phase_on_stacking():
+    # augmentation and BC from level 1, relabeling on (the preset follows the authors:
+    # neither below 2 cubes, no relabeling; see the next test)
     cfg = tiny_stacking(**{
         "algo": "pair", "pair.online_steps": 2 * 16, "pair.online_adaptive": True,
+        "pair.offline_start_level": 1, "pair.relabel.enabled": True,
         "pair.stores.demo_capacity": 16, "pair.stores.failure_capacity": 8,
         "pair.reduction.cem.population": 16, "pair.bc.epochs": 1, "pair.bc.batch_size": 8,
     })
@@ -80,6 +83,43 @@ def test_pair_phase_on_stacking():
     assert int(ps.demos.valid.sum()) > 0  # relabeled failures at least
     assert np.isfinite(m["loss/bc"]) and np.isfinite(m["reduction/score"])
     assert m["curriculum/level"] == int(ps.curriculum.level)
+
+
+@pytest.mark.slow  # 873 s on the 2 shared cores (the stacking PAIR compile); the fast suite's
+# tests/test_curriculum_train.py::test_no_augmentation_or_offline_phase_below_the_start_level
+# covers the gate on the level probe
+def test_stacking_curriculum_advances_past_level_2_with_reduction_running():
+    """The preset's PAIR (the authors' settings: reduction and BC from 2 cubes, no
+    relabeling) at 3 cubes with episodes of 2-3 steps and a curriculum that advances at
+    every PPO iteration (threshold 0): the level passes 2 while real stacking failures
+    of >= 2 cubes are reduced and BC trains."""
+    cfg = tiny_stacking(**{
+        "env_options": ("n_cubes=3", "horizon_short=2", "horizon_per_cube=1"),
+        "curriculum.n_levels": 3, "curriculum.advance_threshold": 0.0,
+        "pair.online_steps": 2 * 16, "pair.stores.demo_capacity": 16,
+        "pair.stores.failure_capacity": 8, "pair.reduction.cem.population": 16,
+        "pair.bc.epochs": 1, "pair.bc.batch_size": 8,
+    })
+    assert cfg.algo == "pair" and cfg.pair.offline_start_level == 2
+    assert not cfg.pair.relabel.enabled and cfg.pair.online_adaptive
+    trainer = make_trainer(cfg)
+    ps = trainer.init(jax.random.PRNGKey(0))
+    levels, ms = [], []
+    for _ in range(3):
+        ps, m = trainer.train_call(ps)
+        m = jax.device_get(m)
+        levels.append(int(ps.curriculum.level))
+        ms.append(m)
+        assert bool(m["finite_obs"]) and bool(m["finite_params"])
+    # one iteration per phase while advancing (switch_offline), then the top level
+    assert levels == [2, 3, 3]
+    assert [float(m["offline/active"]) for m in ms] == [1.0, 1.0, 1.0]
+    assert sum(int(m["reduction/tasks"]) for m in ms) > 0  # failures of >= 2 cubes
+    assert int(ps.reduction_steps) > 0
+    assert all(int(m["data/relabeled"]) == 0 for m in ms)
+    for m in ms:  # BC ran on whatever the dataset held (no demonstration: no step)
+        demos = int(m["data/online"]) + int(m["data/reduction"])
+        assert (int(m["bc/steps"]) > 0) == (demos > 0) and np.isfinite(m["loss/bc"])
 
 
 def test_bench_takes_env_options(capsys):
