@@ -88,8 +88,11 @@ def dataset(online: int, relabeled: int, reduction: int, capacity: int = 40):
     return store_add(s, eps, jnp.asarray(keep))
 
 
+# (0.1, 0, 13): every online success is kept when there is no reduction episode, and
+# (0.1, 19, 1): floor, not round (the authors, onpolicy/ppo/pair.py lines 296-302)
 @pytest.mark.parametrize("ratio, reduction, kept", [(0.3, 10, 3), (0.1, 14, 1), (0.0, 10, 0),
-                                                     (2.0, 10, 13), (0.1, 0, 0)])
+                                                     (2.0, 10, 13), (0.1, 0, 13), (0.0, 0, 13),
+                                                     (0.1, 19, 1), (0.1, 4, 0)])
 def test_online_successes_are_subsampled(ratio, reduction, kept):
     demos = dataset(13, 4, reduction)
     out, dropped = jax.jit(augment.subsample_online, static_argnums=2)(
@@ -132,6 +135,13 @@ def test_stacking_preset_and_validation():
     for scale in ("cpu", "gpu"):
         cfg = presets.preset("stacking", scale)
         assert cfg.pair.reduction.min_level == 2 and cfg.pair.self_success_ratio == 0.1
+        # the authors' config/stacking_pair.py: relabel=False, log_prob_clip_min=-4 x 3.5;
+        # pair.py: no reduction or offline phase below 2 cubes
+        assert not cfg.pair.relabel.enabled and cfg.pair.bc.log_prob_floor == -14.0
+        assert cfg.pair.offline_start_level == 2
+        # AntMaze: the authors' PAIR default (no floor); Push keeps its figure's -14
+        assert presets.preset("antmaze", scale).pair.bc.log_prob_floor is None
+        assert presets.preset("push", scale).pair.bc.log_prob_floor == -14.0
     base = presets.preset("push", "cpu")
     with pytest.raises(config.ConfigError, match="pair.reduction.min_level"):
         config.replace(base, **{"algo": "pair", "pair.reduction.min_level": 0}).validate()
