@@ -29,8 +29,8 @@ demonstrations and the policy after one offline step on them
 The dataset is rebuilt every phase (only the latest phase's data) unless the
 algorithm or ``pair.keep_dataset`` keeps it. With a curriculum and
 ``pair.offline_start_level`` > 1, augmentation and the offline phase are skipped
-(``lax.cond``; metric ``offline/active``) while the level is below it. The algorithms of ``pair_jax.algorithms``
-switch these blocks on and off: GCSL collects without PPO updates and clones
+(``lax.cond``; metric ``offline/active``) while the level is below it. The
+algorithms of ``pair_jax.algorithms`` switch these blocks on and off: GCSL collects without PPO updates and clones
 without weights; SIL / SIR have no offline phase but join an SL loss on the dataset
 to PPO's, and their "phase" is a single PPO iteration followed by augmentation.
 
