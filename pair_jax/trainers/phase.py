@@ -30,9 +30,10 @@ The dataset is rebuilt every phase (only the latest phase's data) unless the
 algorithm or ``pair.keep_dataset`` keeps it. With a curriculum and
 ``pair.offline_start_level`` > 1, augmentation and the offline phase are skipped
 (``lax.cond``; metric ``offline/active``) while the level is below it. The
-algorithms of ``pair_jax.algorithms`` switch these blocks on and off: GCSL collects without PPO updates and clones
-without weights; SIL / SIR have no offline phase but join an SL loss on the dataset
-to PPO's, and their "phase" is a single PPO iteration followed by augmentation.
+algorithms of ``pair_jax.algorithms`` switch these blocks on and off: GCSL collects
+without PPO updates and clones without weights; SIL / SIR have no offline phase but
+join an SL loss on the dataset to PPO's, and their "phase" is a single PPO iteration
+followed by augmentation.
 
 Everything that evolves lives in ``PhaseState`` (parameters, both optimisers, env
 states, the episodes in progress, both stores, RNG, counters), so the run resumes
