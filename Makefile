@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 ENV ?= push
 ARGS ?=
 
-.PHONY: setup train evaluate test test-all bench clean
+.PHONY: setup train evaluate test test-slow test-all bench clean
 
 STAMP := $(VENV)/.installed
 
@@ -25,6 +25,9 @@ evaluate: setup  ## evaluate RUN=runs/<name>
 
 test: setup  ## the CI test suite (fast CPU tests)
 	$(PY) -m pytest -q
+
+test-slow: setup  ## only the tests marked slow (long MJX compiles, learning runs)
+	$(PY) -m pytest -q -m slow
 
 test-all: setup  ## every test, the slow ones too
 	$(PY) -m pytest -q -m ''

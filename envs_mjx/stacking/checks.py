@@ -44,10 +44,29 @@ TOWER_WINDOW_S = 10.0
 """simulated time (s) over which a settled tower's drift is measured"""
 TOWER_DRIFT = 1e-3
 """largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``"""
-RANDOM_PEN_CUBES = 5e-3
-"""deepest cube-cube penetration (m) allowed in random play (tests only)"""
-RANDOM_PEN_TABLE = 3e-2
-"""deepest cube-into-table sink (m) allowed in random play (tests only)"""
+RANDOM_BATCHES = 8
+"""random play judged by the tests: this many batches of 4 sampled tasks (2 uniform
+random, 2 noisy-scripted), 64 control steps each (32 episodes, 2048 steps)"""
+WEDGE = 1e-2
+"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md)"""
+# Where the random-play bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
+# physics, batches of 4 as the tests run them, tasks 4g..4g+3 of the tests' 512 samples,
+# keys PRNGKey(1) then PRNGKey(1000 + g)): the statistic of each 32-episode block (the
+# tests' sample size) over 8 blocks with the HLO Cholesky and 2 with LAPACK's. The
+# maxima they replace are chaotic: the deepest sink of the tests' first 4 episodes is
+# 3.4 cm with LAPACK and 1.0 cm with HLO; over 256 episodes it reaches 5.2 cm.
+RANDOM_PEN_TABLE_P99 = 5e-3
+"""99th percentile over the random-play steps of the deepest cube-into-table sink (m);
+blocks 1.3-3.3 mm (HLO), margin 1.5x the worst block"""
+RANDOM_WEDGE_FRAC = 1e-2
+"""fraction of the random-play steps with a sink deeper than ``WEDGE``; blocks 0-0.24%
+(0-5 steps of 2048, HLO), margin 4x the worst block"""
+RANDOM_PEN_CUBES_P99 = 1e-3
+"""99th percentile over the random-play steps of the deepest cube-cube penetration (m);
+blocks 0.09-0.42 mm (HLO), margin 2.4x the worst block"""
+RANDOM_PEN_CUBES_FRAC = 5e-3
+"""fraction of the random-play steps with a cube-cube penetration deeper than 5 mm;
+blocks 0-0.1% (0-2 steps of 2048, HLO), margin 5x the worst block"""
 
 HORIZON = 32
 """control steps per call of the rollout program (``make_rollout``)"""
@@ -341,6 +360,26 @@ def tower_metrics(env: Stacking, out: dict) -> dict:
         "tower_finite": finite,
         "tower_ok": finite and worst < TOWER_DRIFT,
     }
+
+
+def random_play_metrics(out: dict) -> dict:
+    """Robust statistics of random play (``out`` from ``run``, any batch): per-step
+    99th percentiles and the fractions of steps over a depth, never the maximum (a
+    chaotic quantity: one wedge in a few episodes sets it, and which one differs between
+    CPUs and Cholesky lowerings); ``random_play_ok`` when all are within the bounds."""
+    table, cubes = np.asarray(out["pen_table"]), np.asarray(out["pen_cubes"])
+    m = {
+        "random_pen_table_p99_m": float(np.percentile(table, 99)),
+        "random_wedge_frac": float(np.mean(table > WEDGE)),
+        "random_pen_cubes_p99_m": float(np.percentile(cubes, 99)),
+        "random_pen_cubes_frac": float(np.mean(cubes > 5e-3)),
+        "random_finite": bool(np.isfinite(out["obs"]).all()),
+    }
+    m["random_play_ok"] = (m["random_finite"] and m["random_pen_table_p99_m"] < RANDOM_PEN_TABLE_P99
+                           and m["random_wedge_frac"] < RANDOM_WEDGE_FRAC
+                           and m["random_pen_cubes_p99_m"] < RANDOM_PEN_CUBES_P99
+                           and m["random_pen_cubes_frac"] < RANDOM_PEN_CUBES_FRAC)
+    return m
 
 
 def pick_place_metrics(env: Stacking, lay: Layout, final, out: dict) -> dict:
