@@ -52,21 +52,22 @@ WEDGE = 1e-2
 # Where the random-play bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
 # physics, batches of 4 as the tests run them, tasks 4g..4g+3 of the tests' 512 samples,
 # keys PRNGKey(1) then PRNGKey(1000 + g)): the statistic of each 32-episode block (the
-# tests' sample size) over 8 blocks with the HLO Cholesky and 2 with LAPACK's. The
-# maxima they replace are chaotic: the deepest sink of the tests' first 4 episodes is
-# 3.4 cm with LAPACK and 1.0 cm with HLO; over 256 episodes it reaches 5.2 cm.
+# tests' sample size), 8 blocks (256 episodes) with each Cholesky lowering (HLO, as
+# envs_mjx runs; LAPACK, as tests/test_stacking.py runs). The maxima they replace are
+# chaotic: the deepest sink of the tests' first 4 episodes is 3.4 cm with LAPACK and
+# 1.0 cm with HLO; over 256 episodes it reaches 5.2 cm (HLO) and 6.7 cm (LAPACK).
 RANDOM_PEN_TABLE_P99 = 5e-3
 """99th percentile over the random-play steps of the deepest cube-into-table sink (m);
-blocks 1.3-3.3 mm (HLO), margin 1.5x the worst block"""
+blocks 1.3-3.3 mm (HLO), 1.1-3.5 mm (LAPACK): 1.4x the worst block"""
 RANDOM_WEDGE_FRAC = 1e-2
 """fraction of the random-play steps with a sink deeper than ``WEDGE``; blocks 0-0.24%
-(0-5 steps of 2048, HLO), margin 4x the worst block"""
+(HLO), 0-0.29% (LAPACK; at most 6 steps of 2048): 3.4x the worst block"""
 RANDOM_PEN_CUBES_P99 = 1e-3
 """99th percentile over the random-play steps of the deepest cube-cube penetration (m);
-blocks 0.09-0.42 mm (HLO), margin 2.4x the worst block"""
+blocks 0.09-0.42 mm (HLO), 0.06-0.24 mm (LAPACK): 2.4x the worst block"""
 RANDOM_PEN_CUBES_FRAC = 5e-3
 """fraction of the random-play steps with a cube-cube penetration deeper than 5 mm;
-blocks 0-0.1% (0-2 steps of 2048, HLO), margin 5x the worst block"""
+blocks 0-0.1% with either lowering (at most 2 steps of 2048): 5x the worst block"""
 
 HORIZON = 32
 """control steps per call of the rollout program (``make_rollout``)"""
