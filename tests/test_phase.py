@@ -411,6 +411,8 @@ def test_pair_learns_line_reach(tmp_path):
     params = result["state"].params
     after = float(trainer.evaluate(params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(params, jax.random.PRNGKey(1), task="far")["success"])
+    # run seeds 0-3 (AMD EPYC, 2026-12-17): before 0.13-0.42, after 1.0, far 1.0, 1747-2472
+    # reduction steps each; the bounds leave 0.18 and 0.1 of margin, as test_train's
     assert before < 0.6 and after > 0.9 and far == 1.0, (before, after, far)
     assert int(result["state"].reduction_steps) > 0
 

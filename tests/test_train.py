@@ -161,7 +161,7 @@ def test_ppo_learns_line_reach(tmp_path):
     result = loop.train(cfg, out=io.StringIO())
     after = float(trainer.evaluate(result["state"].params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(result["state"].params, jax.random.PRNGKey(1), task="far")["success"])
-    # run seeds 0-3 (AMD EPYC, 2026-12-17): before 0.13-0.42, after 1.0, far 1.0 each; the
+    # run seeds 0-4 (AMD EPYC, 2026-12-17): before 0.13-0.42, after 1.0, far 1.0 each; the
     # bounds leave 0.18 above the worst untrained and 0.1 below the worst trained success
     assert before < 0.6
     assert after > 0.9 and far == 1.0, (before, after, far)

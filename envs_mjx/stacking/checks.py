@@ -32,18 +32,26 @@ from envs_mjx.stacking.geometry import CUBE_DIM, HALF, ROBOT_DIM, WORKSPACE_HIGH
 from envs_mjx.stacking.tasks import Layout, tower_height
 
 # ------------------------------------------------------------------ bounds
+# Where the acceptance bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
+# physics, ``acceptance(env, 4)``): the scripted controller is deterministic, so the
+# spread is that of 4 runs with every layout shifted by up to 2 cm (the first unshifted),
+# with each Cholesky lowering (8 runs of 4 pick-and-places, 4 towers each).
 PICK_PLACE_MIN_STEP = 10
 """a scripted success must come after this many control steps (pick, carry, release)"""
 PICK_PLACE_PEN_CUBES = 2e-3
-"""deepest cube-cube penetration (m) allowed during the scripted pick-and-place"""
+"""deepest cube-cube penetration (m) allowed during the scripted pick-and-place: 0.50
+(HLO) and 0.51 mm (LAPACK) on the unshifted layouts the tests run (4x margin); 0.42-1.78
+mm over the shifted runs (the worst, LAPACK: a placement's transient)"""
 PICK_PLACE_BASE_MOVE = 3e-3
-"""largest displacement (m) of a base-tower cube by the scripted pick-and-place"""
+"""largest displacement (m) of a base-tower cube by the scripted pick-and-place: 0.08
+mm in all 8 runs (36x margin; a base knocked aside moves centimetres)"""
 TOWER_SETTLE_S = 0.56
 """simulated time (s) a constructed tower may take to settle (its soft contacts bounce)"""
 TOWER_WINDOW_S = 10.0
 """simulated time (s) over which a settled tower's drift is measured"""
 TOWER_DRIFT = 1e-3
-"""largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``"""
+"""largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``: 0.018 (HLO)
+and 0.020 mm (LAPACK) in all runs (50x margin; solref 0.02 creeps 1 mm, PHYSICS.md)"""
 RANDOM_BATCHES = 8
 """random play judged by the tests: this many batches of 4 sampled tasks (2 uniform
 random, 2 noisy-scripted), 64 control steps each (32 episodes, 2048 steps)"""
