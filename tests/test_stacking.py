@@ -413,7 +413,7 @@ def test_random_play_is_finite_and_cubes_do_not_interpenetrate(env, random_play,
     are in checks.py). Never the maximum: random play is chaotic and the deepest event
     of a few episodes differs between CPUs and Cholesky lowerings (the first 4 of these
     episodes, 2026-12-17, AMD EPYC: 3.4 cm with LAPACK's Cholesky, 1.0 cm with the HLO
-    op; 4.3 cm on the HLO path of another CPU, 2026-12-15)."""
+    op; 4.3 cm on the HLO path in a run of 2026-12-15)."""
     _, final, _ = random_play
     out = random_play_batches
     assert np.all(np.isfinite(np.asarray(final.pipeline_state.qpos)))
