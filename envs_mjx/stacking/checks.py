@@ -32,22 +32,50 @@ from envs_mjx.stacking.geometry import CUBE_DIM, HALF, ROBOT_DIM, WORKSPACE_HIGH
 from envs_mjx.stacking.tasks import Layout, tower_height
 
 # ------------------------------------------------------------------ bounds
+# Where the acceptance bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
+# physics, ``acceptance(env, 4)``): the scripted controller is deterministic, so the
+# spread is that of 4 runs with every layout shifted by up to 2 cm (the first unshifted),
+# with each Cholesky lowering (8 runs of 4 pick-and-places, 4 towers each).
 PICK_PLACE_MIN_STEP = 10
 """a scripted success must come after this many control steps (pick, carry, release)"""
 PICK_PLACE_PEN_CUBES = 2e-3
-"""deepest cube-cube penetration (m) allowed during the scripted pick-and-place"""
+"""deepest cube-cube penetration (m) allowed during the scripted pick-and-place: 0.50
+(HLO) and 0.51 mm (LAPACK) on the unshifted layouts the tests run (4x margin); 0.42-1.78
+mm over the shifted runs (the worst, LAPACK: a placement's transient)"""
 PICK_PLACE_BASE_MOVE = 3e-3
-"""largest displacement (m) of a base-tower cube by the scripted pick-and-place"""
+"""largest displacement (m) of a base-tower cube by the scripted pick-and-place: 0.08
+mm in all 8 runs (36x margin; a base knocked aside moves centimetres)"""
 TOWER_SETTLE_S = 0.56
 """simulated time (s) a constructed tower may take to settle (its soft contacts bounce)"""
 TOWER_WINDOW_S = 10.0
 """simulated time (s) over which a settled tower's drift is measured"""
 TOWER_DRIFT = 1e-3
-"""largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``"""
-RANDOM_PEN_CUBES = 5e-3
-"""deepest cube-cube penetration (m) allowed in random play (tests only)"""
-RANDOM_PEN_TABLE = 3e-2
-"""deepest cube-into-table sink (m) allowed in random play (tests only)"""
+"""largest drift (m) of any cube of a settled tower over ``TOWER_WINDOW_S``: 0.018 (HLO)
+and 0.020 mm (LAPACK) in all runs (50x margin; solref 0.02 creeps 1 mm, PHYSICS.md)"""
+RANDOM_BATCHES = 8
+"""random play judged by the tests: this many batches of 4 sampled tasks (2 uniform
+random, 2 noisy-scripted), 64 control steps each (32 episodes, 2048 steps)"""
+WEDGE = 1e-2
+"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md)"""
+# Where the random-play bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
+# physics, batches of 4 as the tests run them, tasks 4g..4g+3 of the tests' 512 samples,
+# keys PRNGKey(1) then PRNGKey(1000 + g)): the statistic of each 32-episode block (the
+# tests' sample size), 8 blocks (256 episodes) with each Cholesky lowering (HLO, as
+# envs_mjx runs; LAPACK, as tests/test_stacking.py runs). The maxima they replace are
+# chaotic: the deepest sink of the tests' first 4 episodes is 3.4 cm with LAPACK and
+# 1.0 cm with HLO; over 256 episodes it reaches 5.2 cm (HLO) and 6.7 cm (LAPACK).
+RANDOM_PEN_TABLE_P99 = 5e-3
+"""99th percentile over the random-play steps of the deepest cube-into-table sink (m);
+blocks 1.3-3.3 mm (HLO), 1.1-3.5 mm (LAPACK): 1.4x the worst block"""
+RANDOM_WEDGE_FRAC = 1e-2
+"""fraction of the random-play steps with a sink deeper than ``WEDGE``; blocks 0-0.24%
+(HLO), 0-0.29% (LAPACK; at most 6 steps of 2048): 3.4x the worst block"""
+RANDOM_PEN_CUBES_P99 = 1e-3
+"""99th percentile over the random-play steps of the deepest cube-cube penetration (m);
+blocks 0.09-0.42 mm (HLO), 0.06-0.24 mm (LAPACK): 2.4x the worst block"""
+RANDOM_PEN_CUBES_FRAC = 5e-3
+"""fraction of the random-play steps with a cube-cube penetration deeper than 5 mm;
+blocks 0-0.1% with either lowering (at most 2 steps of 2048): 5x the worst block"""
 
 HORIZON = 32
 """control steps per call of the rollout program (``make_rollout``)"""
@@ -341,6 +369,26 @@ def tower_metrics(env: Stacking, out: dict) -> dict:
         "tower_finite": finite,
         "tower_ok": finite and worst < TOWER_DRIFT,
     }
+
+
+def random_play_metrics(out: dict) -> dict:
+    """Robust statistics of random play (``out`` from ``run``, any batch): per-step
+    99th percentiles and the fractions of steps over a depth, never the maximum (a
+    chaotic quantity: one wedge in a few episodes sets it, and which one differs between
+    CPUs and Cholesky lowerings); ``random_play_ok`` when all are within the bounds."""
+    table, cubes = np.asarray(out["pen_table"]), np.asarray(out["pen_cubes"])
+    m = {
+        "random_pen_table_p99_m": float(np.percentile(table, 99)),
+        "random_wedge_frac": float(np.mean(table > WEDGE)),
+        "random_pen_cubes_p99_m": float(np.percentile(cubes, 99)),
+        "random_pen_cubes_frac": float(np.mean(cubes > 5e-3)),
+        "random_finite": bool(np.isfinite(out["obs"]).all()),
+    }
+    m["random_play_ok"] = (m["random_finite"] and m["random_pen_table_p99_m"] < RANDOM_PEN_TABLE_P99
+                           and m["random_wedge_frac"] < RANDOM_WEDGE_FRAC
+                           and m["random_pen_cubes_p99_m"] < RANDOM_PEN_CUBES_P99
+                           and m["random_pen_cubes_frac"] < RANDOM_PEN_CUBES_FRAC)
+    return m
 
 
 def pick_place_metrics(env: Stacking, lay: Layout, final, out: dict) -> dict:
