@@ -23,6 +23,9 @@ driven by 8 torque motors.
 
 The ant may fall over; nothing rights it (it is physics, and a policy must learn
 to stay up).
+
+``MazeEnv`` holds what any body in this maze shares (the task sampler, stepping,
+snapshots, sub-goal bounds and projection); ``envs_mjx.pointmaze`` is the other one.
 """
 
 from __future__ import annotations
@@ -160,62 +163,32 @@ def project_to_rectangles(xy: jax.Array, rects: jax.Array) -> jax.Array:
     return jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
 
 
-@dataclass(frozen=True)
-class AntMazeConfig:
-    """Ant Maze task parameters (defaults follow the paper and Nachum et al.'s env)."""
+class MazeEnv(GoalEnv):
+    """What every body in the U maze shares: the task sampler over the free space, the
+    named hard task, MJX stepping at ``config.substeps`` physics steps per control
+    step, observations ``[qpos, qvel, goal]`` whose first two entries are the body's xy
+    (the achieved goal), snapshots with the solver's warm start, and sub-goals in the
+    goal region. A subclass loads its model, calls ``_setup`` and defines
+    ``reset_task``, ``imagine`` and ``action_size``."""
 
-    episode_length: int = 500
-    """time limit in control steps"""
-    success_threshold: float = 2.0
-    """torso-goal distance (m) under which the episode succeeds"""
-    action_scale: float = 30.0
-    """joint torque (N m) commanded by action +-1; the paper clips raw outputs to [-30, 30]"""
-    substeps: int = 5
-    """physics steps per control step (20 ms each: a 0.1 s control period)"""
-    start_margin: float = 1.0
-    """least L-inf distance (m) of the ant's initial xy to any wall (legs reach ~0.95 m)"""
-    goal_margin: float = 0.5
-    """least L-inf distance (m) of goals and projected sub-goals to any wall"""
-    joint_noise: float = 0.1
-    """half width (rad) of the uniform noise on the 8 initial joint angles"""
-    velocity_noise: float = 0.1
-    """standard deviation of the Gaussian noise on the 14 initial velocities"""
-
-
-class AntMaze(GoalEnv):
-    """Ant navigation in the U maze; see the module docstring."""
-
-    name = "antmaze"
     goal_size = 2
     start_size = 2
     action_bins = None
 
-    def __init__(self, config: AntMazeConfig | None = None, **overrides):
-        config = config or AntMazeConfig()
-        if overrides:
-            config = AntMazeConfig(**{**config.__dict__, **overrides})
-        if config.substeps < 1 or config.episode_length < 1:
-            raise ValueError("AntMazeConfig.substeps and episode_length must be >= 1")
-        if config.action_scale <= 0:
-            raise ValueError("AntMazeConfig.action_scale must be > 0")
+    def _setup(self, config, mj_model) -> None:
+        """Keeps ``config`` (``episode_length``, ``success_threshold``, ``action_scale``,
+        ``substeps``, ``start_margin``, ``goal_margin``) and builds the MJX model; the
+        actuators' ctrlrange follows ``action_scale``."""
         self.config = config
         self.episode_length = config.episode_length
         self.success_threshold = config.success_threshold
-        self.mj_model = mujoco.MjModel.from_xml_path(_ASSET)
-        if self.mj_model.nu != 8 or self.mj_model.nq != 15:
-            raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
-        # the motors' ctrlrange (the XML's [-30, 30]) follows action_scale
+        self.mj_model = mj_model
         self.mj_model.actuator_ctrlrange[:] = [-config.action_scale, config.action_scale]
         self.sys = mjx.put_model(self.mj_model, impl="jax", device=local_device())
         self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
-        self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
         self._start_rects = jnp.asarray(free_rectangles(config.start_margin))
         self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin))
         self.tasks = {"hard": ((0.0, 0.0), (0.0, 16.0))}
-
-    @property
-    def action_size(self) -> int:
-        return 8
 
     @property
     def dt(self) -> float:
@@ -229,18 +202,6 @@ class AntMaze(GoalEnv):
         start = sample_in_rectangles(k_start, self._start_rects)
         goal = sample_in_rectangles(k_goal, self._goal_rects)
         return start, goal
-
-    def reset_task(self, rng, start, goal):
-        """Stands the ant upright at xy ``start`` with small joint and velocity noise."""
-        c = self.config
-        k_joint, k_vel = jax.random.split(rng)
-        joints = self._home_qpos[7:] + jax.random.uniform(
-            k_joint, (8,), minval=-c.joint_noise, maxval=c.joint_noise
-        )
-        start = jnp.asarray(start, jnp.float32)
-        qpos = jnp.concatenate([start, self._home_qpos[2:7], joints])
-        qvel = c.velocity_noise * jax.random.normal(k_vel, (self.sys.nv,))
-        return self._start(qpos, qvel, goal)
 
     def _start(self, qpos, qvel, goal) -> State:
         # no mjx.forward: mjx.step recomputes every derived quantity from qpos/qvel
@@ -281,12 +242,6 @@ class AntMaze(GoalEnv):
         data = state.pipeline_state.replace(qacc_warmstart=warmstart)
         return state.replace(pipeline_state=data)
 
-    def imagine(self, state: State, subgoal):
-        """The observation with the torso's xy moved to ``subgoal`` (pose unchanged)."""
-        d = state.pipeline_state
-        qpos = jnp.concatenate([jnp.asarray(subgoal, d.qpos.dtype), d.qpos[2:]])
-        return self._obs(qpos, d.qvel, state.info["goal"])
-
     def subgoal_bounds(self, state: State):
         """Bounding box of the goal region (free space ``goal_margin`` from walls)."""
         del state
@@ -300,3 +255,67 @@ class AntMaze(GoalEnv):
         """
         del state
         return project_to_rectangles(jnp.asarray(subgoal, jnp.float32), self._goal_rects)
+
+
+@dataclass(frozen=True)
+class AntMazeConfig:
+    """Ant Maze task parameters (defaults follow the paper and Nachum et al.'s env)."""
+
+    episode_length: int = 500
+    """time limit in control steps"""
+    success_threshold: float = 2.0
+    """torso-goal distance (m) under which the episode succeeds"""
+    action_scale: float = 30.0
+    """joint torque (N m) commanded by action +-1; the paper clips raw outputs to [-30, 30]"""
+    substeps: int = 5
+    """physics steps per control step (20 ms each: a 0.1 s control period)"""
+    start_margin: float = 1.0
+    """least L-inf distance (m) of the ant's initial xy to any wall (legs reach ~0.95 m)"""
+    goal_margin: float = 0.5
+    """least L-inf distance (m) of goals and projected sub-goals to any wall"""
+    joint_noise: float = 0.1
+    """half width (rad) of the uniform noise on the 8 initial joint angles"""
+    velocity_noise: float = 0.1
+    """standard deviation of the Gaussian noise on the 14 initial velocities"""
+
+
+class AntMaze(MazeEnv):
+    """Ant navigation in the U maze; see the module docstring."""
+
+    name = "antmaze"
+
+    def __init__(self, config: AntMazeConfig | None = None, **overrides):
+        config = config or AntMazeConfig()
+        if overrides:
+            config = AntMazeConfig(**{**config.__dict__, **overrides})
+        if config.substeps < 1 or config.episode_length < 1:
+            raise ValueError("AntMazeConfig.substeps and episode_length must be >= 1")
+        if config.action_scale <= 0:
+            raise ValueError("AntMazeConfig.action_scale must be > 0")
+        mj_model = mujoco.MjModel.from_xml_path(_ASSET)
+        if mj_model.nu != 8 or mj_model.nq != 15:
+            raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
+        self._setup(config, mj_model)  # the motors' ctrlrange (the XML's [-30, 30])
+        self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
+
+    @property
+    def action_size(self) -> int:
+        return 8
+
+    def reset_task(self, rng, start, goal):
+        """Stands the ant upright at xy ``start`` with small joint and velocity noise."""
+        c = self.config
+        k_joint, k_vel = jax.random.split(rng)
+        joints = self._home_qpos[7:] + jax.random.uniform(
+            k_joint, (8,), minval=-c.joint_noise, maxval=c.joint_noise
+        )
+        start = jnp.asarray(start, jnp.float32)
+        qpos = jnp.concatenate([start, self._home_qpos[2:7], joints])
+        qvel = c.velocity_noise * jax.random.normal(k_vel, (self.sys.nv,))
+        return self._start(qpos, qvel, goal)
+
+    def imagine(self, state: State, subgoal):
+        """The observation with the torso's xy moved to ``subgoal`` (pose unchanged)."""
+        d = state.pipeline_state
+        qpos = jnp.concatenate([jnp.asarray(subgoal, d.qpos.dtype), d.qpos[2:]])
+        return self._obs(qpos, d.qvel, state.info["goal"])
