@@ -57,54 +57,26 @@ def constructed_layouts(env):
 
 def make_program(env, horizon: int):
     """``(state, script, mode [B], key) -> (state, script, out)`` jitted: each env acts by
-    its mode (``checks``' SCRIPTED, RANDOM, HOLD, NOISY), then both rest checks are taken
-    on the state reached. ``out [horizon, B]``: ``vel``, ``sim`` (target cube),
-    ``vel_all``, ``sim_all`` ``[.., n]`` and ``present [.., n]``, ``decisive`` (target in
-    place and hand clear: rest decides success)."""
-    import jax
+    its mode (``checks.make_rollout``'s SCRIPTED, RANDOM, HOLD, NOISY), then both rest
+    checks are taken on the state reached. ``out [horizon, B]``: ``vel``, ``sim`` (target
+    cube), ``vel_all``, ``sim_all`` ``[.., n]`` and ``present [.., n]``, ``decisive``
+    (target in place and hand clear: rest decides success)."""
     import jax.numpy as jnp
 
-    from envs_mjx.base import bins_to_action
     from envs_mjx.stacking import checks
 
-    nb = env.action_bins
-
-    def one(state, script, mode, key):
-        k1, k2 = jax.random.split(key)
-        bins_s, script = checks.script_step(env, state.obs, script)
-        bins_r = jax.random.randint(k1, (4,), 0, nb)
-        finger_now = state.pipeline_state.ctrl[-1] / env.config.finger_max * (nb - 1)
-        bins_h = jnp.array([(nb - 1) // 2] * 3 + [0]).at[3].set(
-            jnp.round(finger_now).astype(jnp.int32))
-        noisy = jnp.where(jax.random.bernoulli(k2, 0.3), bins_r, bins_s)
-        bins = jnp.select([mode == checks.SCRIPTED, mode == checks.RANDOM,
-                           mode == checks.HOLD], [bins_s, bins_r, bins_h], noisy)
-        state = env.step(state, bins_to_action(bins, nb))
+    def observe(state):
         target = env.goal_id(state.info["goal"])
         vel_all = state.info["cube_rest"] > 0.5
         sim_all = env.rests_by_simulation_all(state.pipeline_state)
         goal = state.info["goal"]
         in_place = env.reward(state.info["achieved_goal"], goal) > 0.5
         clear = jnp.linalg.norm(state.obs[:3] - goal[:3]) > env.config.eef_clearance
-        out = {"vel": vel_all[target], "sim": sim_all[target], "vel_all": vel_all,
-               "sim_all": sim_all, "present": state.info["cube_mask"] > 0.5,
-               "decisive": in_place & clear}
-        return state, script, out
+        return {"vel": vel_all[target], "sim": sim_all[target], "vel_all": vel_all,
+                "sim_all": sim_all, "present": state.info["cube_mask"] > 0.5,
+                "decisive": in_place & clear}
 
-    batched = jax.vmap(one)
-
-    @jax.jit
-    def rollout(state, script, mode, key):
-        def body(carry, k):
-            st, sc = carry
-            st, sc, out = batched(st, sc, mode, jax.random.split(k, mode.shape[0]))
-            return (st, sc), out
-
-        (state, script), out = jax.lax.scan(body, (state, script),
-                                            jax.random.split(key, horizon))
-        return state, script, out
-
-    return rollout
+    return checks.make_rollout(env, horizon, observe)
 
 
 def counts(vel, sim, mask) -> dict:

@@ -38,8 +38,8 @@ After every stage the runner rewrites, under ``--out`` (``experiments/results``)
 - ``<experiment>.png``: success against samples, one panel per success column, one curve
   per run (mean over seeds, min-max band);
 - ``<experiment>.json``: per run its final samples, wall-clock, samples/s, final success
-  (mean, min, max over seeds; per level both kinds on curriculum envs) and samples to reach 0.5 / 0.9 mean success, with the
-  device, versions and date.
+  (mean, min, max over seeds; per level both kinds on curriculum envs) and samples to
+  reach 0.5 / 0.9 mean success, with the device, versions and date.
 """
 
 from __future__ import annotations

@@ -182,18 +182,19 @@ def penetration_fn(env: Stacking):
     return penetration
 
 
-def make_rollout(env: Stacking, horizon: int = HORIZON):
+def make_rollout(env: Stacking, horizon: int = HORIZON, observe=None):
     """A jitted batched rollout ``(state, script, mode [B], key) -> (state, script, out)``.
 
     Each env acts by its mode: the scripted controller, uniform random bins, hold
     (no movement, the finger target kept on its bin) or the script with 30% random
-    actions. ``out`` holds per step ``[horizon, B]``: ``obs``, ``success``,
-    ``at_rest``, ``success_under_goal``, ``truncation``, ``done`` and the deepest
-    penetrations of the step's last physics step (``pen_cubes``, ``pen_table``,
-    ``pen_hand``).
+    actions. ``out`` holds per step ``[horizon, B]`` what ``observe(state)`` returns of
+    the state each step reached (one env's, unbatched); by default (``default_observe``)
+    ``obs``, ``success``, ``at_rest``, ``success_under_goal``, ``truncation``, ``done``
+    and the deepest penetrations of the step's last physics step (``pen_cubes``,
+    ``pen_table``, ``pen_hand``).
     """
     nb = env.action_bins
-    penetration = penetration_fn(env)
+    observe = observe or default_observe(env)
 
     def one(state, script, mode, key):
         k1, k2 = jax.random.split(key)
@@ -208,19 +209,7 @@ def make_rollout(env: Stacking, horizon: int = HORIZON):
             [mode == SCRIPTED, mode == RANDOM, mode == HOLD], [bins_s, bins_r, bins_h], noisy
         )
         state = env.step(state, bins_to_action(bins, nb))
-        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
-        out = {
-            "obs": state.obs,
-            "success": state.info["success"],
-            "at_rest": state.info["at_rest"],
-            "success_under_goal": env.success(state, state.info["goal"]),
-            "truncation": state.info["truncation"],
-            "done": state.done,
-            "pen_cubes": pen_cubes,
-            "pen_table": pen_table,
-            "pen_hand": pen_hand,
-        }
-        return state, script, out
+        return state, script, observe(state)
 
     batched = jax.vmap(one)
 
@@ -235,6 +224,27 @@ def make_rollout(env: Stacking, horizon: int = HORIZON):
         return state, script, out
 
     return rollout
+
+
+def default_observe(env: Stacking):
+    """``make_rollout``'s default per-step outputs of one env's state (see there)."""
+    penetration = penetration_fn(env)
+
+    def observe(state):
+        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
+        return {
+            "obs": state.obs,
+            "success": state.info["success"],
+            "at_rest": state.info["at_rest"],
+            "success_under_goal": env.success(state, state.info["goal"]),
+            "truncation": state.info["truncation"],
+            "done": state.done,
+            "pen_cubes": pen_cubes,
+            "pen_table": pen_table,
+            "pen_hand": pen_hand,
+        }
+
+    return observe
 
 
 def _concat(chunks):
