@@ -2,8 +2,33 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import jax
 import numpy as np
+
+
+def batched_fns(env) -> SimpleNamespace:
+    """Jitted, vmapped env functions (reset, reset_task, step, restore, sample, project),
+    built once per test module."""
+    return SimpleNamespace(
+        reset=jax.jit(jax.vmap(env.reset)),
+        reset_task=jax.jit(jax.vmap(env.reset_task)),
+        step=jax.jit(jax.vmap(env.step)),
+        restore=jax.jit(jax.vmap(env.restore)),
+        sample=jax.jit(jax.vmap(env.sample_task)),
+        project=jax.jit(lambda sub: env.project_subgoal(None, sub)),
+    )
+
+
+def random_rollout(fns, actions) -> list:
+    """A reset batch (``PRNGKey(0)``) and one state per action of ``actions [n, B, A]``."""
+    state = fns.reset(jax.random.split(jax.random.PRNGKey(0), actions.shape[1]))
+    states = [state]
+    for a in actions:
+        state = fns.step(state, a)
+        states.append(state)
+    return states
 
 
 def assert_success_is_reward(env, states) -> None:

@@ -9,7 +9,6 @@ snapshot and step it with that same program.
 from __future__ import annotations
 
 from collections import deque
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -30,7 +29,7 @@ from envs_mjx.antmaze import (
     xy_to_cell,
 )
 from envs_mjx.base import Snapshot
-from tests.goal_contract import assert_success_is_reward
+from tests.goal_contract import assert_success_is_reward, batched_fns, random_rollout
 
 B = 8  # every jitted physics call in this file runs at this batch size
 OBS_SIZE = 15 + 14 + 2
@@ -126,25 +125,13 @@ def env() -> AntMaze:
 @pytest.fixture(scope="module")
 def fns(env):
     """Jitted, vmapped env functions, built once for the whole module."""
-    return SimpleNamespace(
-        reset=jax.jit(jax.vmap(env.reset)),
-        reset_task=jax.jit(jax.vmap(env.reset_task)),
-        step=jax.jit(jax.vmap(env.step)),
-        restore=jax.jit(jax.vmap(env.restore)),
-        sample=jax.jit(jax.vmap(env.sample_task)),
-        project=jax.jit(lambda sub: env.project_subgoal(None, sub)),
-    )
+    return batched_fns(env)
 
 
 @pytest.fixture(scope="module")
 def rollout(fns):
     """A reset batch and 60 random-action steps from it (shared by several tests)."""
-    state = fns.reset(jax.random.split(jax.random.PRNGKey(0), B))
-    states = [state]
-    for a in _random_actions(jax.random.PRNGKey(1), 60):
-        state = fns.step(state, a)
-        states.append(state)
-    return states
+    return random_rollout(fns, _random_actions(jax.random.PRNGKey(1), 60))
 
 
 # ------------------------------------------------------------ maze geometry

@@ -8,7 +8,6 @@ particular physical state build it with ``restore`` from a hand-made snapshot.
 
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,7 @@ from envs_mjx.pointmaze import PointMaze
 from pair_jax import config, presets
 from pair_jax.blocks.episodes import ONLINE, REDUCTION
 from pair_jax.run.build import make_trainer
-from tests.goal_contract import assert_success_is_reward
+from tests.goal_contract import assert_success_is_reward, batched_fns, random_rollout
 
 B = 8  # every jitted physics call in this file runs at this batch size
 OBS_SIZE = 6
@@ -80,25 +79,14 @@ def env() -> PointMaze:
 
 @pytest.fixture(scope="module")
 def fns(env):
-    return SimpleNamespace(
-        reset=jax.jit(jax.vmap(env.reset)),
-        reset_task=jax.jit(jax.vmap(env.reset_task)),
-        step=jax.jit(jax.vmap(env.step)),
-        restore=jax.jit(jax.vmap(env.restore)),
-        sample=jax.jit(jax.vmap(env.sample_task)),
-        project=jax.jit(lambda sub: env.project_subgoal(None, sub)),
-    )
+    """Jitted, vmapped env functions, built once for the whole module."""
+    return batched_fns(env)
 
 
 @pytest.fixture(scope="module")
 def rollout(fns):
     """A reset batch and 60 random-action steps from it."""
-    state = fns.reset(jax.random.split(jax.random.PRNGKey(0), B))
-    states = [state]
-    for a in _random_actions(jax.random.PRNGKey(1), 60):
-        state = fns.step(state, a)
-        states.append(state)
-    return states
+    return random_rollout(fns, _random_actions(jax.random.PRNGKey(1), 60))
 
 
 # ------------------------------------------------------------ the model
