@@ -160,7 +160,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),
                      Run("sil", "sil"),
-                     # the paper's Panda arm under end-effector control (README, Departures)
+                     # the paper's Panda arm under end-effector control (docs/departures.md)
                      Run("pair-arm", "pair", env_options=("variant=arm",))),
         total_env_steps=150_000_000, stage_env_steps=10_000_000, cpu_total_env_steps=4096,
         note="Table 1 (6 cubes, 7.5e7 / 1.5e8 samples): PAIR 0.693 / 0.955, PAIR w/o r_int "

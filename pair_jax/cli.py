@@ -143,27 +143,34 @@ def _pre_args(argv: list[str]):
     return pre.parse_known_args(argv)
 
 
-def parse_train_args(argv: list[str]):
-    """``(TrainConfig, rest)`` from ``--env`` / ``--scale`` and the generated flags."""
+def train_config(argv: list[str]):
+    """The ``TrainConfig`` that ``pair-jax train ARGV`` would run: ``--env`` / ``--scale``
+    and the generated flags, parsed without starting JAX's multi-process runtime."""
     from pair_jax import config, presets
-    from pair_jax.run import parallel
 
     known, rest = _pre_args(argv)
-    # JAX's multi-process runtime starts before anything touches a backend (--scale auto)
-
-    if any(a.startswith("--parallel.") for a in rest) and "--help" not in rest:
-        provisional = _tyro_cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
-        parallel.initialize(provisional.parallel)
-    parallel.initialize()  # from $JAX_COORDINATOR_ADDRESS, if set
     scale = _default_scale() if known.scale == "auto" else known.scale
     default = presets.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (
         f"Train on {known.env!r} from its paper preset at scale {scale!r} "
         f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale {{{','.join(_SCALES)}}})."
     )
-    cfg = _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
-                    description=description)
-    return cfg
+    return _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
+                     description=description)
+
+
+def parse_train_args(argv: list[str]):
+    """``train_config(argv)``, after JAX's multi-process runtime has started (from the
+    ``--parallel.*`` flags or the environment), since ``--scale auto`` touches a backend."""
+    from pair_jax import config
+    from pair_jax.run import parallel
+
+    _, rest = _pre_args(argv)
+    if any(a.startswith("--parallel.") for a in rest) and "--help" not in rest:
+        provisional = _tyro_cli(config.TrainConfig, default=config.TrainConfig(), args=rest)
+        parallel.initialize(provisional.parallel)
+    parallel.initialize()  # from $JAX_COORDINATOR_ADDRESS, if set
+    return train_config(argv)
 
 
 def cmd_train(argv: list[str]) -> int:

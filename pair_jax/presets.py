@@ -109,7 +109,7 @@ def _stacking(scale: str) -> TrainConfig:
     #   bc.log_prob_floor=-14     config/stacking_pair.py log_prob_clip_min=-4 * 3.5
     #   bc.ent_coef 0.01, intrinsic_alpha 0.5: bc_ent_coef, pred_rew_coef of that config
     # and where it differs: the adaptive N_online (the paper's; --pair.no-online-adaptive
-    # gives the fixed 20 iterations), BC's own Adam with clipping (README, Departures).
+    # gives the fixed 20 iterations), BC's own Adam with clipping (docs/departures.md).
     net = NetworkConfig(kind="tokens")
     stacking_pair = dict(self_success_ratio=0.1, offline_start_level=2,
                          relabel=RelabelConfig(enabled=False))
