@@ -11,8 +11,8 @@ driven by 8 torque motors.
 * Action 8-D, continuous, in ``[-1, 1]``; the env sends the torque command
   ``action_scale * action`` (N m, gear 1). The paper clips raw policy outputs to
   ``[-30, 30]``: the same torque range, but not the same exploration (a Gaussian
-  over ``[-1, 1]`` with log-std -0.5 explores with about 18 N m; see the README's
-  departures).
+  over ``[-1, 1]`` with log-std -0.5 explores with about 18 N m; see
+  docs/departures.md).
 * Goal: a 2-D xy position; achieved goal: the torso's xy (its centre of mass).
   Reward 1 and episode end when the two are less than 2 m apart; at most 500 steps
   (0.1 s each, 50 s of simulated time).

@@ -5,7 +5,7 @@ cho_factor``. On the CPU, JAX lowers that to LAPACK's ``potrf`` through an FFI c
 that spreads a batch over XLA's intra-op thread pool (``ParallelBatchMap``); with
 2 CPU threads, one jitted vmapped ``Stacking.step`` (6 cubes, batch >= 12) then
 never returns: both threads wait inside ``lapack_spotrf_ffi`` (jax/jaxlib 0.10.2,
-mujoco-mjx 3.17.0; README, "Troubleshooting"). Lowering ``cholesky`` on the CPU to
+mujoco-mjx 3.17.0; docs/troubleshooting.md). Lowering ``cholesky`` on the CPU to
 the plain HLO ``cholesky`` op (the lowering JAX uses where no LAPACK call exists;
 XLA expands it into ordinary loops) has no such call. It is registered for the CPU
 platform only: GPU programs keep cuSOLVER. ``ENVS_MJX_LAPACK_CHOLESKY=1`` keeps
