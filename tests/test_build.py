@@ -61,6 +61,6 @@ def test_every_algorithm_is_composed_from_its_named_parts(algo):
         return
     assert type(trainer) is PhaseTrainer
     assert type(trainer.online) is {"ppo": PPOOnline, "awac": AWACOnline}[a.online]
-    assert trainer._offline_step is parts.OFFLINE[a.offline]
-    assert trainer._collect is parts.NETWORKS[a.networks].collect
+    assert trainer.offline == parts.OFFLINE[a.offline](cfg, trainer.nets, trainer.online)
+    assert trainer.collect_fn is parts.NETWORKS[a.networks].collect
     assert isinstance(trainer.nets, DTNetworks) == (a.networks == "dt")

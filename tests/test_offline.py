@@ -77,11 +77,11 @@ def test_variants_in_the_algorithm_table():
     base = tiny_line("/tmp/unused")
     awac_t = make_trainer(config.replace(base, algo="phasic_awac"))
     assert isinstance(awac_t, phase.PhaseTrainer) and isinstance(awac_t.online, awac.AWACOnline)
-    assert awac_t._offline_step is awac.awac_offline
+    assert isinstance(awac_t.offline, awac.AWACOffline) and awac_t.offline.model is awac_t.online.model
     dt_t = make_trainer(config.replace(base, algo="phasic_dt"))
-    assert isinstance(dt_t.nets, dt_nets.DTNetworks) and dt_t._offline_step is dt.dt_offline
+    assert isinstance(dt_t.nets, dt_nets.DTNetworks) and dt_t.offline.inputs is not None
     pair_t = make_trainer(config.replace(base, algo="pair"))
-    assert isinstance(pair_t.online, phase.PPOOnline) and pair_t._offline_step is phase.awbc_offline
+    assert isinstance(pair_t.online, phase.PPOOnline) and pair_t.offline.inputs is None
     assert isinstance(make_trainer(config.replace(base, algo="ppo")), PPOTrainer)
     assert config.TrainConfig.from_dict(awac_cfg.to_dict()) == awac_cfg
 
@@ -175,7 +175,7 @@ def test_dt_rollout_contexts_equal_a_reference_loop(line_dt):
     trainer, ps = line_dt
     k = trainer.cfg.pair.dt.context
     length = trainer.cfg.ppo.unroll_length
-    _, _, _, _, tr = jax.device_get(jax.jit(lambda s, key: trainer.collect(s, key, length))(
+    _, tr = jax.device_get(jax.jit(lambda s, key: trainer.collect(s, key, length))(
         ps, jax.random.PRNGKey(1)))
     steps, envs = tr.done.shape
     assert tr.done.any(axis=0).all()  # every env ended an episode

@@ -32,9 +32,9 @@ from pair_jax.config import AWACConfig
 from pair_jax.nets.q import AWACNetworks
 
 
-_STEP_METRICS = ("loss/awac_critic", "loss/awac_actor", "awac/nll", "awac/q", "awac/target",
-                 "awac/advantage", "awac/weight_max", "awac/actor_grad_norm",
-                 "awac/critic_grad_norm")
+STEP_METRICS = ("loss/awac_critic", "loss/awac_actor", "awac/nll", "awac/q", "awac/target",
+                "awac/advantage", "awac/weight_max", "awac/actor_grad_norm",
+                "awac/critic_grad_norm")
 """what ``awac_update`` reports"""
 
 
@@ -103,7 +103,7 @@ def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: Trans
         "awac/actor_grad_norm": optax.tree.norm(g_actor),
         "awac/critic_grad_norm": optax.tree.norm(g_critic),
     }
-    assert tuple(metrics) == _STEP_METRICS
+    assert tuple(metrics) == STEP_METRICS
     return params, {"actor": st_a, "critic": st_c}, metrics
 
 

@@ -61,6 +61,12 @@ class Batch:
     value_total: jax.Array
     value_sparse: jax.Array
 
+    def with_normalized_advantages(self) -> "Batch":
+        """The batch with its advantages standardised over the whole batch (a batch that
+        joins other data to a PPO batch, like ``sil.JointBatch``, has this method too)."""
+        adv = self.advantage
+        return self.replace(advantage=(adv - adv.mean()) / (adv.std() + 1e-8))
+
 
 def ppo_batch(nets: Networks, params, tr: Transition, cfg, alpha: float | None = None
               ) -> tuple[Batch, dict]:
@@ -165,12 +171,9 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 def normalize_batch_advantages(batch):
-    """``batch`` with its advantages standardised over the whole batch (for a batch
-    that joins a PPO batch with other data, e.g. ``phase.JointBatch``: its ``rl`` part)."""
-    if hasattr(batch, "rl"):
-        return batch.replace(rl=normalize_batch_advantages(batch.rl))
-    adv = batch.advantage
-    return batch.replace(advantage=(adv - adv.mean()) / (adv.std() + 1e-8))
+    """``batch`` with its advantages standardised over the whole batch: its own
+    ``with_normalized_advantages`` (``Batch``'s, or ``sil.JointBatch``'s on its PPO part)."""
+    return batch.with_normalized_advantages()
 
 
 def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg: PPOConfig,
@@ -181,7 +184,9 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
     are standardised once over the whole batch (the authors'), else per minibatch in
     ``ppo_loss``.
 
-    ``batch`` leaves are ``[N, ...]`` with ``N`` divisible by ``num_minibatches``.
+    ``batch`` is a ``Batch`` or another struct with ``obs`` and
+    ``with_normalized_advantages`` (``sil.JointBatch``); its leaves are ``[N, ...]`` with
+    ``N`` divisible by ``num_minibatches``.
     ``loss_fn(params, nets, minibatch, cfg) -> (loss, metrics)``.
     Returns ``(params, opt_state, metrics)`` with metrics averaged over all steps.
     """

@@ -47,6 +47,10 @@ class JointBatch:
     def obs(self) -> jax.Array:
         return self.rl.obs
 
+    def with_normalized_advantages(self) -> "JointBatch":
+        """The PPO part's advantages standardised (the demonstrations have none)."""
+        return self.replace(rl=self.rl.with_normalized_advantages())
+
 
 def sample_sl_batch(rng: jax.Array, demos: EpisodeStore, num: int, gamma: float) -> SLBatch:
     """``num`` transitions drawn uniformly (with replacement) from the valid steps.

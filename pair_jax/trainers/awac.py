@@ -8,7 +8,7 @@ actor; the updates are ``pair_jax.blocks.awac`` (see its docstring), the critics
 Following the phasic framework of PAIR, we alternate between offline and online
 AWAC updates": a phase here is
 
-1. online (``AWACOnline.iteration``, ``pair.awac.online_steps / (num_envs x
+1. online (``AWACLearner`` in the shared ``Iteration``, ``pair.awac.online_steps / (num_envs x
    unroll)`` rounds; B.2.1: "switches from online to offline training after
    collecting 200k online samples"): collect with the stochastic actor, every step
    into a replay buffer of ``replay_capacity`` transitions (a ring), ended
@@ -25,13 +25,14 @@ replay buffer holds online transitions only (the dataset is not copied into it).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from pair_jax.blocks.awac import _STEP_METRICS, awac_update, make_optimizer
-from pair_jax.blocks.collect import collect
+from pair_jax.blocks.awac import STEP_METRICS, awac_update, make_optimizer
 from pair_jax.blocks.episodes import EpisodeStore
 from pair_jax.blocks.replay import (
     TransitionBatch,
@@ -40,57 +41,33 @@ from pair_jax.blocks.replay import (
     replay_init,
     replay_sample,
 )
-from pair_jax.blocks.rollout import episode_stats
-from pair_jax.blocks.tree import all_finite
-from pair_jax.config import TrainConfig
+from pair_jax.config import AWACConfig, TrainConfig
 from pair_jax.nets.q import make_awac_networks
-from pair_jax.trainers.phase import PhaseState, PhaseTrainer
+from pair_jax.trainers.phase import PhaseState
 
 
-class AWACOnline:
-    """Phasic AWAC's online learner: AWAC steps on a replay buffer of online transitions.
+@dataclass(frozen=True)
+class AWACLearner:
+    """Phasic AWAC's online update (an ``Iteration``'s learner): the iteration's steps
+    into the replay buffer, then ``updates_per_iteration`` AWAC steps on uniform replay
+    minibatches (after the observation statistics moved)."""
 
-    Holds AWAC's networks (the actor's ``Networks`` with twin Q critics) and its two
-    Adam optimisers, shared with the offline step (``awac_offline``)."""
+    model: Any
+    """AWAC's networks (``nets.q.make_awac_networks``)"""
+    optimizers: dict
+    """``{'actor', 'critic'}`` Adam optimisers"""
+    cfg: AWACConfig
+    gamma: float
+    keys: int = 1
+    stats_first: bool = True
 
-    def __init__(self, cfg: TrainConfig, nets):
-        a = cfg.pair.awac
-        self.model = make_awac_networks(nets, cfg)
-        self.optimizers = {"actor": make_optimizer(a.actor_lr, a.max_grad_norm),
-                           "critic": make_optimizer(a.critic_lr, a.max_grad_norm)}
-
-    def init(self, trainer: PhaseTrainer, ps: PhaseState, rng: jax.Array) -> PhaseState:
-        """The actor of a fresh ``PhaseState``, new twin critics (targets equal), empty
-        replay buffer; ``opt_state`` is ``{'actor', 'critic'}`` (shared by online and
-        offline updates) and ``bc_opt_state`` is empty."""
-        env = trainer.env
-        q_params = self.model.q.init(jax.random.fold_in(rng, 1), jnp.zeros((1, env.observation_size)),
-                                     jnp.zeros((1, env.action_size)))
-        params = {"policy": ps.params["policy"], "q": q_params, "q_target": q_params,
-                  "obs_stats": ps.params["obs_stats"]}
-        opt_state = {"actor": self.optimizers["actor"].init(params["policy"]),
-                     "critic": self.optimizers["critic"].init(q_params)}
-        shape, dtype = trainer.nets.dist.action_shape_dtype()
-        replay = replay_init(trainer.cfg.pair.awac.replay_capacity, ps.env_state.obs[0],
-                             jnp.zeros(shape, dtype))
-        return ps.replace(params=params, opt_state=opt_state, bc_opt_state=(), replay=replay)
-
-    def iteration(self, trainer: PhaseTrainer, ps: PhaseState) -> tuple[PhaseState, dict]:
-        """One online round: collect ``num_envs x pair.awac.unroll_length`` (episodes to
-        the stores, steps to the replay buffer), then ``updates_per_iteration`` AWAC
-        steps on replay minibatches, then the curriculum's update (if there is one)."""
-        cfg = trainer.cfg.pair.awac
-        rng, k_roll, k_update = jax.random.split(ps.rng, 3)
-        env_state, asm, demos, failures, tr = collect(
-            trainer.auto_env, trainer.nets, ps.params, ps.env_state, ps.assembler, ps.demos,
-            ps.failures, k_roll, cfg.unroll_length)
+    def __call__(self, ps: PhaseState, tr, k_update: jax.Array) -> tuple[PhaseState, dict]:
+        cfg = self.cfg
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
         replay = replay_add(ps.replay, TransitionBatch(
             obs=flat.obs, action=flat.action, reward=flat.reward, next_obs=flat.next_obs,
             terminal=flat.success > 0.5, mask=jnp.ones_like(flat.reward, bool)))
-        params = trainer.nets.update_obs_stats(ps.params, tr.obs)
-        update = partial(awac_update, self.model, self.optimizers, cfg=cfg,
-                         gamma=trainer.cfg.ppo.gamma)
+        update = partial(awac_update, self.model, self.optimizers, cfg=cfg, gamma=self.gamma)
 
         def step(carry, key):
             params, opt_state = carry
@@ -101,53 +78,95 @@ class AWACOnline:
             return (params, opt_state), m
 
         (params, opt_state), m = jax.lax.scan(
-            step, (params, ps.opt_state), jax.random.split(k_update, cfg.updates_per_iteration))
-        metrics = {**episode_stats(tr), **jax.tree.map(jnp.mean, m),
-                   "replay/size": replay.size, "finite_params": all_finite(params)}
-        cur_state, env_state = trainer.advance_curriculum(ps.curriculum, env_state, tr)
-        ps = ps.replace(params=params, opt_state=opt_state, env_state=env_state, assembler=asm,
-                        curriculum=cur_state,
-                        demos=demos, failures=failures, replay=replay, rng=rng,
-                        env_steps=ps.env_steps + trainer.steps_per_iteration,
-                        iteration=ps.iteration + 1)
-        return ps, metrics
+            step, (ps.params, ps.opt_state),
+            jax.random.split(k_update, cfg.updates_per_iteration))
+        metrics = {**jax.tree.map(jnp.mean, m), "replay/size": replay.size}
+        return ps.replace(params=params, opt_state=opt_state, replay=replay), metrics
+
+
+class AWACOnline:
+    """Phasic AWAC's online learner: AWAC steps on a replay buffer of online transitions.
+
+    Holds AWAC's networks (the actor's ``Networks`` with twin Q critics) and its two
+    Adam optimisers, shared with the offline step (``awac_offline``)."""
+
+    def __init__(self, cfg: TrainConfig, env, nets, optimizer: Any = None):
+        del optimizer  # PPO's: AWAC has its own two
+        a = cfg.pair.awac
+        self.env, self.nets, self.replay_capacity = env, nets, a.replay_capacity
+        self.unroll_length = a.unroll_length
+        self.model = make_awac_networks(nets, cfg)
+        self.optimizers = {"actor": make_optimizer(a.actor_lr, a.max_grad_norm),
+                           "critic": make_optimizer(a.critic_lr, a.max_grad_norm)}
+        self.learner = AWACLearner(self.model, self.optimizers, a, cfg.ppo.gamma)
+
+    def init(self, ps: PhaseState, rng: jax.Array) -> PhaseState:
+        """The actor of a fresh ``PhaseState``, new twin critics (targets equal), empty
+        replay buffer; ``opt_state`` is ``{'actor', 'critic'}`` (shared by online and
+        offline updates)."""
+        env = self.env
+        q_params = self.model.q.init(jax.random.fold_in(rng, 1), jnp.zeros((1, env.observation_size)),
+                                     jnp.zeros((1, env.action_size)))
+        params = {"policy": ps.params["policy"], "q": q_params, "q_target": q_params,
+                  "obs_stats": ps.params["obs_stats"]}
+        opt_state = {"actor": self.optimizers["actor"].init(params["policy"]),
+                     "critic": self.optimizers["critic"].init(q_params)}
+        shape, dtype = self.nets.dist.action_shape_dtype()
+        replay = replay_init(self.replay_capacity, ps.env_state.obs[0], jnp.zeros(shape, dtype))
+        return ps.replace(params=params, opt_state=opt_state, replay=replay)
 
 
 # ------------------------------------------------------------- offline step
-# ------------------------------------------------------------- offline step
-def awac_offline(trainer: PhaseTrainer, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
+@dataclass(frozen=True)
+class AWACOffline:
+    """AWAC's offline step: ``offline_updates`` AWAC steps on minibatches drawn
+    uniformly from the dataset's transitions (skipped when the dataset is empty), with
+    the online learner's networks and optimisers (its state has no ``bc_opt_state``)."""
+
+    model: Any
+    optimizers: dict
+    cfg: AWACConfig
+    gamma: float
+
+    def init(self, params) -> tuple:
+        return ()  # it trains with the online learner's optimisers
+
+    def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
                  ) -> tuple[PhaseState, dict]:
-    """AWAC's offline step: ``pair.awac.offline_updates`` AWAC steps on minibatches drawn
-    uniformly from the dataset's transitions (skipped when the dataset is empty)."""
-    cfg = trainer.cfg.pair.awac
-    if cfg.offline_updates == 0:
-        return ps, {}
-    data = dataset_transitions(demos)
-    valid = data.mask
-    count = jnp.sum(valid.astype(jnp.int32))
-    (index,) = jnp.nonzero(valid, size=valid.shape[0], fill_value=0)
-    update = partial(awac_update, trainer.online.model, trainer.online.optimizers, cfg=cfg,
-                     gamma=trainer.cfg.ppo.gamma)
+        cfg = self.cfg
+        if cfg.offline_updates == 0:
+            return ps, {}
+        data = dataset_transitions(demos)
+        valid = data.mask
+        count = jnp.sum(valid.astype(jnp.int32))
+        (index,) = jnp.nonzero(valid, size=valid.shape[0], fill_value=0)
+        update = partial(awac_update, self.model, self.optimizers, cfg=cfg, gamma=self.gamma)
 
-    def step(carry, key):
-        params, opt_state = carry
-        k_idx, k_update = jax.random.split(key)
-        i = index[jax.random.randint(k_idx, (cfg.batch_size,), 0, jnp.maximum(count, 1))]
-        batch = jax.tree.map(lambda x: x[i], data)
-        params, opt_state, m = update(params=params, opt_state=opt_state, batch=batch,
-                                      rng=k_update)
-        return (params, opt_state), m
+        def step(carry, key):
+            params, opt_state = carry
+            k_idx, k_update = jax.random.split(key)
+            i = index[jax.random.randint(k_idx, (cfg.batch_size,), 0, jnp.maximum(count, 1))]
+            batch = jax.tree.map(lambda x: x[i], data)
+            params, opt_state, m = update(params=params, opt_state=opt_state, batch=batch,
+                                          rng=k_update)
+            return (params, opt_state), m
 
-    def run(carry):
-        carry, m = jax.lax.scan(step, carry, jax.random.split(rng, cfg.offline_updates))
-        return carry, jax.tree.map(jnp.mean, m)
+        def run(carry):
+            carry, m = jax.lax.scan(step, carry, jax.random.split(rng, cfg.offline_updates))
+            return carry, jax.tree.map(jnp.mean, m)
 
-    def skip(carry):
-        return carry, {k: jnp.zeros((), jnp.float32) for k in _STEP_METRICS}
+        def skip(carry):
+            return carry, {k: jnp.zeros((), jnp.float32) for k in STEP_METRICS}
 
-    (params, opt_state), metrics = jax.lax.cond(count > 0, run, skip,
-                                                (ps.params, ps.opt_state))
-    metrics = {k.replace("awac/", "awac_offline/").replace("loss/awac_", "loss/awac_offline_"): v
-               for k, v in metrics.items()}
-    metrics["awac_offline/transitions"] = count
-    return ps.replace(params=params, opt_state=opt_state), metrics
+        (params, opt_state), metrics = jax.lax.cond(count > 0, run, skip,
+                                                    (ps.params, ps.opt_state))
+        metrics = {k.replace("awac/", "awac_offline/").replace("loss/awac_", "loss/awac_offline_"): v
+                   for k, v in metrics.items()}
+        metrics["awac_offline/transitions"] = count
+        return ps.replace(params=params, opt_state=opt_state), metrics
+
+
+def awac_offline(cfg: TrainConfig, nets: Any, online: AWACOnline) -> AWACOffline:
+    """Phasic AWAC's offline step, on the online learner's networks and optimisers."""
+    del nets  # AWAC's networks are the online learner's model
+    return AWACOffline(online.model, online.optimizers, cfg.pair.awac, cfg.ppo.gamma)

@@ -24,9 +24,8 @@ from envs_mjx.base import GoalEnv
 from envs_mjx.wrappers import AutoReset
 from pair_jax import algorithms
 from pair_jax.blocks import curriculum, ppo, sharding
-from pair_jax.blocks.curriculum import CurriculumState, curriculum_update
+from pair_jax.blocks.curriculum import CurriculumState
 from pair_jax.blocks.evaluate import make_evaluate
-from pair_jax.blocks.rollout import Transition
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
 
@@ -51,13 +50,14 @@ class Trainer:
     sharded_fields: tuple[str, ...] = ("env_state",)
     """fields of the state split on the data axis (their leading axis is a batch)"""
 
-    def __init__(self, cfg: TrainConfig, env: GoalEnv, nets: Any):
+    def __init__(self, cfg: TrainConfig, env: GoalEnv, nets: Any, optimizer: Any = None):
         self.cfg = cfg
         self.env = env
         self.auto_env = AutoReset(env)
         self.nets = nets
         self.curriculum = cfg.curriculum if cfg.curriculum.enabled else None
-        self.optimizer = ppo.make_optimizer(cfg.ppo)
+        self.optimizer = ppo.make_optimizer(cfg.ppo) if optimizer is None else optimizer
+        """PPO's optimiser (``ppo.make_optimizer``; given: the one the online learner uses)"""
         self.steps_per_iteration = algorithms.round_size(cfg)
         self.num_seeds = cfg.run.num_seeds
         # the data axis: batch fields of the state split over the devices, the rest
@@ -119,13 +119,6 @@ class Trainer:
             iteration=jnp.zeros((), jnp.int32),
             curriculum=cur_state,
         ))
-
-    def advance_curriculum(self, state, env_state, tr: Transition):
-        """``(curriculum state, env_state)`` after the episodes of ``tr`` (unchanged
-        without a curriculum)."""
-        if self.curriculum is None:
-            return state, env_state
-        return curriculum_update(self.curriculum, state, env_state, tr)
 
     def _seeds_call(self, ts, total_env_steps: jax.Array):
         """``train_call`` of every seed at once (``vmap``); a seed that has already spent

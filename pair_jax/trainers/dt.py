@@ -6,13 +6,15 @@ docstring for how the paper's sentences are implemented.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 
-from pair_jax.blocks.bc import offline_bc
+from pair_jax.blocks.bc import make_bc_optimizer
 from pair_jax.blocks.episodes import EpisodeStore
 from pair_jax.config import DTConfig, TrainConfig
 from pair_jax.nets.dt import Context, DTNetworks, batch_context, make_dt_networks
-from pair_jax.trainers.phase import PhaseState, PhaseTrainer
+from pair_jax.trainers.phase import BCOffline
 
 
 def dt_networks(cfg: TrainConfig, env) -> DTNetworks:
@@ -30,15 +32,11 @@ def dataset_contexts(demos: EpisodeStore, idx: jax.Array, cfg: DTConfig) -> Cont
 
 
 # -------------------------------------------------------------- offline step
-def dt_offline(trainer: PhaseTrainer, ps: PhaseState, demos: EpisodeStore,
-               rng: jax.Array) -> tuple[PhaseState, dict]:
+def dt_offline(cfg: TrainConfig, nets: DTNetworks, online) -> BCOffline:
     """DT's offline step: ``pair.bc.epochs`` epochs of unweighted BC of the transformer's
     policy on the dataset's contexts (``offline_bc`` with context inputs); the
     parameters under ``policy`` (the whole shared transformer) move."""
-    cfg = trainer.cfg
-    params, bc_opt_state, metrics = offline_bc(
-        trainer.nets, trainer.bc_optimizer, ps.params, ps.bc_opt_state, demos, rng,
-        cfg.pair.bc, cfg.ppo.gamma, cfg.ppo.gae_lambda, weighted=False,
-        inputs=lambda idx: dataset_contexts(demos, idx, cfg.pair.dt),
-    )
-    return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
+    del online  # BC has its own optimiser
+    return BCOffline(nets, make_bc_optimizer(cfg.pair.bc), cfg.pair.bc, cfg.ppo.gamma,
+                     cfg.ppo.gae_lambda, weighted=False,
+                     inputs=partial(dataset_contexts, cfg=cfg.pair.dt))

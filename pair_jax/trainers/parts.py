@@ -13,7 +13,8 @@ networks    ``default``: ``network.kind``'s actor and critic, ``blocks.collect.c
 online      ``ppo``: PPOOnline (PPO, SIL's joined loss, or no update for GCSL);
             ``awac``: AWACOnline (replay buffer, AWAC steps)
 offline     ``awbc``: advantage-weighted (or plain) BC; ``awac``: AWAC steps on the
-            dataset; ``dt``: the transformer's supervised learning
+            dataset (with the online learner's networks); ``dt``: the
+            transformer's supervised learning
 ==========  =====================================================================
 """
 
@@ -25,12 +26,13 @@ from typing import Any, Callable
 from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
 from pair_jax.blocks.collect import collect, collect_dt
+from pair_jax.blocks.ppo import make_optimizer
 from pair_jax.config import TrainConfig
 from pair_jax.nets.networks import make_networks
 from pair_jax.trainers.awac import AWACOnline, awac_offline
 from pair_jax.trainers.base import Trainer
 from pair_jax.trainers.dt import dt_networks, dt_offline
-from pair_jax.trainers.phase import Collect, OfflineStep, PhaseTrainer, PPOOnline, awbc_offline
+from pair_jax.trainers.phase import CollectFn, OfflineStep, PhaseTrainer, PPOOnline, awbc_offline
 from pair_jax.trainers.ppo import PPOTrainer
 
 
@@ -46,7 +48,7 @@ class NetworksPart:
 
     build: Callable[[TrainConfig, GoalEnv], Any]
     """``build(cfg, env) -> networks``"""
-    collect: Collect
+    collect: CollectFn
     """the online phase's collection with these networks"""
 
 
@@ -56,11 +58,16 @@ NETWORKS: dict[str, NetworksPart] = {
 }
 """``Algorithm.networks`` -> networks and collection"""
 
-ONLINE: dict[str, Callable[[TrainConfig, Any], Any]] = {"ppo": PPOOnline, "awac": AWACOnline}
-"""``Algorithm.online`` -> the online learner's class (built from the config and networks)"""
+ONLINE: dict[str, Callable[[TrainConfig, GoalEnv, Any, Any], Any]] = {
+    "ppo": PPOOnline, "awac": AWACOnline}
+"""``Algorithm.online`` -> the online learner's class (built from the config, env,
+networks and PPO's optimiser): ``unroll_length``, ``learner`` (an
+``trainers.iteration.Learner``) and ``init(state, rng) -> state``"""
 
-OFFLINE: dict[str, OfflineStep] = {"awbc": awbc_offline, "awac": awac_offline, "dt": dt_offline}
-"""``Algorithm.offline`` -> the offline step"""
+OFFLINE: dict[str, Callable[[TrainConfig, Any, Any], OfflineStep]] = {
+    "awbc": awbc_offline, "awac": awac_offline, "dt": dt_offline}
+"""``Algorithm.offline`` -> the offline step's builder ``(cfg, networks, online learner)
+-> step``"""
 
 
 def build(cfg: TrainConfig, env: GoalEnv) -> Trainer:
@@ -74,5 +81,7 @@ def build(cfg: TrainConfig, env: GoalEnv) -> Trainer:
     nets = networks.build(cfg, env)
     if algo.trainer == "ppo":
         return PPOTrainer(cfg, env, nets)
-    return PhaseTrainer(cfg, env, nets, collect=networks.collect,
-                        online=ONLINE[algo.online](cfg, nets), offline=OFFLINE[algo.offline])
+    optimizer = make_optimizer(cfg.ppo)
+    online = ONLINE[algo.online](cfg, env, nets, optimizer)
+    return PhaseTrainer(cfg, env, nets, collect=networks.collect, online=online,
+                        offline=OFFLINE[algo.offline](cfg, nets, online), optimizer=optimizer)

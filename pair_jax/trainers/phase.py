@@ -2,8 +2,8 @@
 
 A phase of PAIR (Algorithm 1, Appendix B.3):
 
-1. **Online** (``online_phase``: ``PPOOnline.iteration`` scanned ``N_online / batch``
-   times): collect
+1. **Online** (``online_phase``: the shared ``trainers.iteration.Iteration`` with
+   ``PPOOnline``'s learner, scanned ``N_online / batch`` times): collect
    ``num_envs x unroll_length`` transitions, assembling whole episodes on the way
    (successes into the dataset, failures into the failure buffer), then one PPO
    update with the intrinsic reward (``blocks.ppo.ppo_batch``).
@@ -11,7 +11,7 @@ A phase of PAIR (Algorithm 1, Appendix B.3):
    failed tasks (CEM sub-goal search, two-segment execution from the restored first
    state) and add the results to the dataset. Reduction's env steps count toward
    ``env_steps`` and are also counted apart (``reduction_steps``).
-3. **Offline** (``trainer.offline_step``, by default ``awbc_offline`` =
+3. **Offline** (``trainer.offline``, by default ``awbc_offline``'s ``BCOffline`` =
    ``blocks.bc.offline_bc``): ``M_epoch`` epochs of advantage-weighted BC in minibatches of
    ``m`` transitions, weight ``exp((R - V) / beta)`` with ``R - V`` the GAE
    advantage of the critic as it stood after the online phase; only the policy is
@@ -21,8 +21,10 @@ The trainer is composed of parts that ``pair_jax.trainers.parts`` picks from the
 algorithm's switches: the networks with their collection (``collect``, or phasic DT's
 ``collect_dt`` on episode contexts), the online learner (``PPOOnline`` here, or
 ``pair_jax.trainers.awac.AWACOnline`` with its replay buffer) and the offline step
-(``step(trainer, state, dataset, rng) -> (state, metrics)``: ``awbc_offline`` here,
-AWAC's or DT's). With ``pair.warm_start`` the run's initial state already holds a random policy's
+(``step(state, dataset, rng) -> (state, metrics)``: ``awbc_offline`` here, AWAC's or
+DT's, each built from what it reads). Each part takes the state and returns it: the
+collection moves the envs, episodes in progress and stores (``PhaseState.collection``,
+a ``blocks.collect.Collection``) together. With ``pair.warm_start`` the run's initial state already holds a random policy's
 demonstrations and the policy after one offline step on them
 (``pair_jax.blocks.warm_start``).
 
@@ -43,17 +45,19 @@ capacities with validity masks, and memory does not grow with the number of phas
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
-from typing import Any, Callable
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from pair_jax import algorithms
-from pair_jax.blocks import ppo, sharding, warm_start
+from pair_jax.blocks import warm_start
 from pair_jax.blocks.augment import ActFn, ValueFn, augment
 from pair_jax.blocks.bc import make_bc_optimizer, offline_bc
+from pair_jax.blocks.collect import Collection
 from pair_jax.blocks.curriculum import CurriculumState, curriculum_metrics
 from pair_jax.blocks.episodes import (
     EpisodeAssembler,
@@ -63,11 +67,10 @@ from pair_jax.blocks.episodes import (
     store_clear,
     store_init,
 )
-from pair_jax.blocks.rollout import episode_stats
-from pair_jax.blocks.sil import JointBatch, joint_loss, sample_sl_batch
 from pair_jax.blocks.tree import all_finite, strong_types, summarize
-from pair_jax.config import TrainConfig
+from pair_jax.config import BCConfig, TrainConfig
 from pair_jax.trainers.base import Trainer
+from pair_jax.trainers.iteration import Iteration, PPOLearner
 
 
 @struct.dataclass
@@ -107,78 +110,93 @@ class PhaseState:
     """the online learner's replay buffer (phasic AWAC's ``blocks.replay.Replay``; None)"""
 
 
-def awbc_offline(trainer: "PhaseTrainer", ps: PhaseState, demos: EpisodeStore, rng: jax.Array
+    @property
+    def collection(self) -> Collection:
+        """What collection carries: the envs, the episodes in progress, both stores."""
+        return Collection(self.env_state, self.assembler, self.demos, self.failures)
+
+    def with_collection(self, c: Collection) -> "PhaseState":
+        """The state with the collection ``c``'s envs, episodes in progress and stores."""
+        return self.replace(env_state=c.env_state, assembler=c.assembler, demos=c.demos,
+                            failures=c.failures)
+
+
+CollectFn = Callable[..., tuple[Collection, Any]]
+"""``collect(auto_env, nets, params, collection, rng, length) -> (collection,
+transitions [length, B])`` (``blocks.collect``)"""
+
+
+def collect_into(collect: CollectFn, auto_env, nets, length: int, ps: PhaseState,
+                 rng: jax.Array) -> tuple[PhaseState, Any]:
+    """``length`` steps of ``collect`` with the state's policy, the state's collection
+    moved on: ``(state, transitions [length, B])`` (an ``Iteration``'s collection)."""
+    c, tr = collect(auto_env, nets, ps.params, ps.collection, rng, length)
+    return ps.with_collection(c), tr
+
+
+class OfflineStep(Protocol):
+    """One offline phase on the dataset: ``step(state, dataset, rng) -> (state,
+    metrics)``, the state returned with whatever it trained; ``init(params)`` is its
+    optimiser's state (``PhaseState.bc_opt_state``)."""
+
+    def init(self, params) -> Any:
+        ...
+
+    def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
                  ) -> tuple[PhaseState, dict]:
-    """The offline step of PAIR and its ablations: ``offline_bc`` on ``demos`` (weighted
-    unless the algorithm clones plainly), the policy and ``bc_opt_state`` updated."""
-    cfg = trainer.cfg
-    params, bc_opt_state, metrics = offline_bc(
-        trainer.nets, trainer.bc_optimizer, ps.params, ps.bc_opt_state, demos, rng, cfg.pair.bc,
-        cfg.ppo.gamma, cfg.ppo.gae_lambda, trainer.algo.weighted_bc,
-    )
-    return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
+        ...
 
 
-OfflineStep = Callable[["PhaseTrainer", PhaseState, EpisodeStore, jax.Array],
-                       tuple[PhaseState, dict]]
-"""``step(trainer, state, dataset, rng) -> (state, metrics)``: one offline phase on the
-dataset, returning the state with whatever it trained"""
+@dataclass(frozen=True)
+class BCOffline:
+    """The offline step of PAIR, its ablations and phasic DT: ``offline_bc`` on the
+    dataset (weighted unless ``weighted`` is off), the policy and ``bc_opt_state``
+    updated; ``inputs(demos, idx)``: the policy's inputs of dataset steps (DT's
+    contexts; None: the stored observations)."""
+
+    nets: Any
+    optimizer: Any
+    cfg: BCConfig
+    gamma: float
+    gae_lambda: float
+    weighted: bool
+    inputs: Callable[[EpisodeStore, jax.Array], Any] | None = None
+
+    def init(self, params) -> Any:
+        return self.optimizer.init(params["policy"])
+
+    def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
+                 ) -> tuple[PhaseState, dict]:
+        inputs = None if self.inputs is None else partial(self.inputs, demos)
+        params, bc_opt_state, metrics = offline_bc(
+            self.nets, self.optimizer, ps.params, ps.bc_opt_state, demos, rng, self.cfg,
+            self.gamma, self.gae_lambda, self.weighted, inputs=inputs)
+        return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
 
 
-Collect = Callable[..., tuple]
-"""``collect(auto_env, nets, params, env_state, asm, demos, failures, rng, length) ->
-(env_state, asm, demos, failures, transitions [length, B])`` (``blocks.collect``)"""
+def awbc_offline(cfg: TrainConfig, nets: Any, online: Any) -> BCOffline:
+    """PAIR's offline step: advantage-weighted BC (plain BC where the algorithm clones
+    without weights, e.g. GCSL)."""
+    del online  # BC has its own optimiser
+    return BCOffline(nets, make_bc_optimizer(cfg.pair.bc), cfg.pair.bc, cfg.ppo.gamma,
+                     cfg.ppo.gae_lambda, algorithms.resolve(cfg).weighted_bc)
 
 
 class PPOOnline:
     """The online learner of PAIR and the baselines but phasic AWAC: PPO with the
     intrinsic reward (with SIL's SL loss joined for sil / sir; no update for gcsl)."""
 
-    def __init__(self, cfg: TrainConfig, nets: Any):
-        del cfg, nets  # nothing of its own: it trains with the trainer's optimizer
+    def __init__(self, cfg: TrainConfig, env, nets: Any, optimizer: Any):
+        del env  # nothing of its own to initialise
+        algo = algorithms.resolve(cfg)
+        self.unroll_length = cfg.ppo.unroll_length
+        self.learner = PPOLearner(nets, optimizer, cfg.ppo, algorithms.intrinsic_alpha(cfg),
+                                  joint=cfg.pair if algo.joint_sl else None,
+                                  rl=algo.online_rl, keys=2)
 
-    def init(self, trainer: "PhaseTrainer", ps: PhaseState, rng: jax.Array) -> PhaseState:
+    def init(self, ps: PhaseState, rng: jax.Array) -> PhaseState:
         """The fresh state as it is (PPO's parameters and optimiser)."""
         return ps
-
-    def iteration(self, trainer: "PhaseTrainer", ps: PhaseState) -> tuple[PhaseState, dict]:
-        """One online round: collect ``num_envs x unroll_length``, route episodes, then
-        a PPO update (with the joined SL loss for sil / sir; none for gcsl)."""
-        cfg, algo = trainer.cfg.ppo, trainer.algo
-        rng, k_roll, k_update, k_sl = jax.random.split(ps.rng, 4)
-        env_state, asm, demos, failures, tr = trainer.collect(ps, k_roll, cfg.unroll_length)
-        tr = sharding.constrain(tr, axis=1)  # [T, B]: the envs' axis on the devices
-        params, opt_state = ps.params, ps.opt_state
-        metrics = episode_stats(tr)
-        if algo.online_rl:
-            batch, reward_metrics = ppo.ppo_batch(trainer.nets, params, tr, cfg, trainer.alpha)
-            loss_fn = ppo.ppo_loss
-            if algo.joint_sl:
-                p = trainer.cfg.pair
-                sl = sample_sl_batch(k_sl, demos, batch.obs.shape[0], cfg.gamma)
-                batch = JointBatch(rl=batch, sl=sl)
-                loss_fn = partial(joint_loss, sl_coef=p.sl_coef, sl_value_coef=p.sl_value_coef,
-                                  log_prob_floor=p.bc.log_prob_floor)
-            params, opt_state, loss_metrics = ppo.update(
-                params, opt_state, batch, k_update, trainer.nets, trainer.optimizer, cfg, loss_fn
-            )
-            metrics.update({**reward_metrics, **loss_metrics})
-        params = trainer.nets.update_obs_stats(params, tr.obs)
-        metrics["finite_params"] = all_finite(params)
-        cur_state, env_state = trainer.advance_curriculum(ps.curriculum, env_state, tr)
-        ps = ps.replace(
-            params=params,
-            opt_state=opt_state,
-            env_state=env_state,
-            curriculum=cur_state,
-            assembler=asm,
-            demos=demos,
-            failures=failures,
-            rng=rng,
-            env_steps=ps.env_steps + trainer.steps_per_iteration,
-            iteration=ps.iteration + 1,
-        )
-        return ps, metrics
 
 
 # ----------------------------------------------------------------------- trainer
@@ -193,16 +211,19 @@ class PhaseTrainer(Trainer):
     sharded_fields = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
                       "failures.valid")
 
-    def __init__(self, cfg: TrainConfig, env, nets, collect: Collect, online: Any,
-                 offline: OfflineStep):
-        super().__init__(cfg, env, nets)
+    def __init__(self, cfg: TrainConfig, env, nets, collect: CollectFn, online: Any,
+                 offline: OfflineStep, optimizer: Any = None):
+        super().__init__(cfg, env, nets, optimizer)
         self.algo = algorithms.resolve(cfg)
-        self.alpha = algorithms.intrinsic_alpha(cfg)
         self.online_iterations = algorithms.online_iterations(cfg)
-        self.bc_optimizer = make_bc_optimizer(cfg.pair.bc)
-        self._collect = collect
+        self.collect_fn = collect
         self.online = online
-        self._offline_step = offline
+        self.offline = offline
+        self.iteration = Iteration(
+            collect=partial(collect_into, collect, self.auto_env, nets, online.unroll_length),
+            learner=online.learner, update_obs_stats=nets.update_obs_stats,
+            curriculum=self.curriculum, steps=self.steps_per_iteration)
+        """one online round of the online learner: ``state -> (state, metrics)``"""
 
     # ------------------------------------------------------------ pure parts
     def init(self, rng: jax.Array) -> PhaseState:
@@ -221,7 +242,7 @@ class PhaseTrainer(Trainer):
                                           store_clear(ps.demos), k_build, cfg.pair.warm_start,
                                           algorithms.warm_start_transitions(cfg),
                                           cfg.pair.relabel.strategy)
-        ps, _ = self.offline_step(ps.replace(demos=demos, rng=rng), demos, k_offline)
+        ps, _ = self.offline(ps.replace(demos=demos, rng=rng), demos, k_offline)
         if cfg.pair.warm_start.count_samples:
             ps = ps.replace(env_steps=ps.env_steps + metrics["warm_start/env_steps"])
         return ps
@@ -229,7 +250,7 @@ class PhaseTrainer(Trainer):
     def offline_step(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
                      ) -> tuple[PhaseState, dict]:
         """The algorithm's offline step on ``demos``."""
-        return self._offline_step(self, ps, demos, rng)
+        return self.offline(ps, demos, rng)
 
     def initial_state(self, rng: jax.Array) -> PhaseState:
         """A fresh run: new parameters and envs (``Trainer.fresh``), empty stores, then
@@ -249,7 +270,7 @@ class PhaseTrainer(Trainer):
         state = PhaseState(
             params=ts.params,
             opt_state=ts.opt_state,
-            bc_opt_state=self.bc_optimizer.init(ts.params["policy"]),
+            bc_opt_state=self.offline.init(ts.params),
             env_state=ts.env_state,
             assembler=assembler_init(start, length, obs, action),
             demos=store(caps.demo_capacity),
@@ -261,17 +282,12 @@ class PhaseTrainer(Trainer):
             reduction_steps=zero,
             curriculum=ts.curriculum,
         )
-        return self.online.init(self, state, rng)
+        return self.online.init(state, rng)
 
-    def collect(self, ps: PhaseState, rng: jax.Array, length: int):
+    def collect(self, ps: PhaseState, rng: jax.Array, length: int) -> tuple[PhaseState, Any]:
         """``length`` steps of every env with the current policy, episodes routed to the
-        stores: ``(env_state, assembler, demos, failures, transitions [length, B])``."""
-        return self._collect(self.auto_env, self.nets, ps.params, ps.env_state, ps.assembler,
-                             ps.demos, ps.failures, rng, length)
-
-    def iteration(self, ps: PhaseState) -> tuple[PhaseState, dict]:
-        """One online round of the online learner."""
-        return self.online.iteration(self, ps)
+        stores: ``(state, transitions [length, B])``."""
+        return collect_into(self.collect_fn, self.auto_env, self.nets, length, ps, rng)
 
     def act_fn(self, params) -> ActFn:
         """The policy as task reduction executes it."""
@@ -298,7 +314,7 @@ class PhaseTrainer(Trainer):
                 ps.failures, k_augment, algo, pcfg,
             )
             if algo.offline_bc:
-                ps, offline_metrics = self.offline_step(ps, demos, k_bc)
+                ps, offline_metrics = self.offline(ps, demos, k_bc)
                 out = {**out, **offline_metrics}
             return ps, demos, out, steps
 
