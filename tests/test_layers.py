@@ -5,7 +5,8 @@ function, by an AST walk; nothing is imported) is checked against ``LAYERS``: a 
 may import modules of its own layer or below, never above; the module graph (same
 layer included) has no cycle; ``pair_jax`` uses only ``envs_mjx``'s contract
 (``envs_mjx``, ``envs_mjx.base``, ``envs_mjx.wrappers``) and ``envs_mjx`` never imports
-``pair_jax``.
+``pair_jax``. No module uses a private name (a leading underscore) of another module:
+neither ``from m import _name`` nor ``m._name`` on an imported module ``m``.
 """
 
 from __future__ import annotations
@@ -151,6 +152,65 @@ def test_pair_jax_uses_only_the_env_contract_and_envs_never_import_pair_jax():
     assert sorted(outside) == []
     for m, p in source_modules("envs_mjx").items():
         assert not any(i.startswith("pair_jax") for i in imports(p, "envs_mjx")), m
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_uses(source: str, me: str, modules: set[str]) -> list[str]:
+    """The private names of other modules of ``modules`` that the module ``me`` (its
+    ``source``) imports (``from m import _x``) or reads from an imported module (``m._x``,
+    ``m`` bound by ``import m as m`` or ``from package import m``)."""
+    tree = ast.parse(source)
+    here = me.rpartition(".")[0]
+    bound: dict[str, str] = {}  # local name -> module it is bound to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name in modules:
+                    bound[a.asname or a.name.split(".")[0]] = a.name if a.asname else \
+                        a.name.split(".")[0]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = here.split(".")
+                base = ".".join(parts[: len(parts) - node.level + 1] + ([base] if base else []))
+            for a in node.names:
+                full = f"{base}.{a.name}"
+                if full in modules:
+                    bound[a.asname or a.name] = full
+                elif base in modules and base != me and _private(a.name):
+                    found.append(f"{me} imports {base}.{a.name}")
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and \
+                _private(node.attr) and bound.get(node.value.id, me) != me:
+            found.append(f"{me} reads {bound[node.value.id]}.{node.attr}")
+    return sorted(set(found))
+
+
+def test_no_module_uses_a_private_name_of_another():
+    found = []
+    for package in ("pair_jax", "envs_mjx"):
+        for m, p in source_modules(package).items():
+            found += private_uses(open(p).read(), m, MODULES)
+    assert found == []
+
+
+def test_the_private_name_check_catches_both_forms():
+    mods = {"pair_jax.run.slim", "pair_jax.run.portable", "pair_jax.run", "pair_jax.blocks",
+            "pair_jax.blocks.sharding", "pair_jax"}
+    src = ("from pair_jax.run.slim import _host, strip\n"
+           "from pair_jax.blocks import sharding\n"
+           "import pair_jax.run.slim as slim\n"
+           "x = sharding._ACTIVE + slim._place + sharding.dotted + slim.__name__\n")
+    assert private_uses(src, "pair_jax.run.portable", mods) == [
+        "pair_jax.run.portable imports pair_jax.run.slim._host",
+        "pair_jax.run.portable reads pair_jax.blocks.sharding._ACTIVE",
+        "pair_jax.run.portable reads pair_jax.run.slim._place"]
+    assert private_uses("from pair_jax.run.slim import strip as _strip\n",
+                        "pair_jax.run.portable", mods) == []
 
 
 def test_the_checks_catch_an_upward_import_and_a_cycle():

@@ -52,7 +52,7 @@ def _rot_x(alpha: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def _panda_links() -> list[tuple[np.ndarray, np.ndarray]]:
+def panda_links() -> list[tuple[np.ndarray, np.ndarray]]:
     """Fixed (rotation, translation) of each joint frame in its parent's (turned) frame."""
     return [
         (_rot_x(alpha), np.array([a, -d * math.sin(alpha), d * math.cos(alpha)]))
@@ -64,14 +64,14 @@ def _panda_links() -> list[tuple[np.ndarray, np.ndarray]]:
 # z points down) and by 45 deg about z, so that at the Panda's ready posture the hand
 # frame is the world frame (fingers open along y, as in the gripper variant); the
 # eef point is HAND_DROP below the flange
-_HAND_R = _rot_x(math.pi) @ np.array(
+HAND_R = _rot_x(math.pi) @ np.array(
     [
         [math.cos(math.pi / 4), -math.sin(math.pi / 4), 0],
         [math.sin(math.pi / 4), math.cos(math.pi / 4), 0],
         [0, 0, 1],
     ]
 )
-_HAND_T = np.array([0.0, 0.0, PANDA_FLANGE + HAND_DROP])
+HAND_T = np.array([0.0, 0.0, PANDA_FLANGE + HAND_DROP])
 
 
 def panda_fk(q: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -80,13 +80,13 @@ def panda_fk(q: jax.Array) -> tuple[jax.Array, jax.Array]:
     The same kinematic chain as the arm's MJCF (``_xml_arm``), base at ``ARM_BASE``.
     """
     rot, pos = jnp.eye(3), jnp.asarray(ARM_BASE, jnp.float32)
-    for (r_fix, t_fix), qi in zip(_panda_links(), q, strict=True):
+    for (r_fix, t_fix), qi in zip(panda_links(), q, strict=True):
         pos = pos + rot @ jnp.asarray(t_fix, jnp.float32)
         c, s = jnp.cos(qi), jnp.sin(qi)
         rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         rot = rot @ jnp.asarray(r_fix, jnp.float32) @ rz
-    pos = pos + rot @ jnp.asarray(_HAND_T, jnp.float32)
-    return pos, rot @ jnp.asarray(_HAND_R, jnp.float32)
+    pos = pos + rot @ jnp.asarray(HAND_T, jnp.float32)
+    return pos, rot @ jnp.asarray(HAND_R, jnp.float32)
 
 
 def _pose_error(q: jax.Array, target: jax.Array, target_rot: jax.Array) -> jax.Array:

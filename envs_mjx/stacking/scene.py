@@ -18,7 +18,7 @@ from envs_mjx.stacking.geometry import (
     PALM_Z,
     PARK,
 )
-from envs_mjx.stacking.kinematics import _HAND_R, _HAND_T, ARM_BASE, PANDA_LIMITS, _panda_links
+from envs_mjx.stacking.kinematics import HAND_R, HAND_T, ARM_BASE, PANDA_LIMITS, panda_links
 
 
 def _xml_hand(cfg: StackingConfig, joints: str, pos: str) -> str:
@@ -63,7 +63,7 @@ def _fmt(values) -> str:
 
 def _xml_arm(cfg: StackingConfig) -> tuple[str, str]:
     """Robot bodies and actuators of the 7-joint arm carrying the hand (no arm contacts)."""
-    links = _panda_links()
+    links = panda_links()
     joint = f'armature="{cfg.arm_armature}" damping="{cfg.arm_damping}"'
     body = ""
     close = ""
@@ -79,8 +79,8 @@ def _xml_arm(cfg: StackingConfig) -> tuple[str, str]:
       <geom type="capsule" fromto="0 0 -0.06 0 0 0.06" size="0.05" rgba="0.95 0.95 0.95 1"/>"""
         close += "\n    </body>"
     hand_quat = np.zeros(4)
-    mujoco.mju_mat2Quat(hand_quat, _HAND_R.ravel())
-    pos = f'pos="{_fmt(_HAND_T)}" quat="{_fmt(hand_quat)}"'
+    mujoco.mju_mat2Quat(hand_quat, HAND_R.ravel())
+    pos = f'pos="{_fmt(HAND_T)}" quat="{_fmt(hand_quat)}"'
     body += _xml_hand(cfg, "", pos) + close
     act = "\n    ".join(
         f'<position name="j{i}" joint="j{i}" kp="{cfg.arm_kp}" kv="{cfg.arm_kv}" '

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -70,6 +71,11 @@ def dotted(path) -> str:
     return ".".join(parts)
 
 
+def under(name: str, fields) -> bool:
+    """Whether the dotted leaf ``name`` is one of the dotted ``fields`` or below one."""
+    return any(name == f or name.startswith(f + ".") for f in fields)
+
+
 def state_shardings(mesh: Mesh, state: Any, fields: tuple[str, ...], axis: int = 0) -> Any:
     """A ``NamedSharding`` for every leaf of ``state`` (arrays or ``ShapeDtypeStruct``):
     dimension ``axis`` on the data axis for the leaves under one of the dotted
@@ -77,9 +83,7 @@ def state_shardings(mesh: Mesh, state: Any, fields: tuple[str, ...], axis: int =
     ``axis`` is 1 for a several-seed state (the seed axis comes first)."""
 
     def one(path, leaf):
-        name = dotted(path)
-        batched = any(name == f or name.startswith(f + ".") for f in fields)
-        if batched and len(leaf.shape) > axis:
+        if under(dotted(path), fields) and len(leaf.shape) > axis:
             return NamedSharding(mesh, batch_spec(axis))
         return replicated(mesh)
 
@@ -90,6 +94,21 @@ def with_shardings(abstract: Any, shardings: Any) -> Any:
     """``ShapeDtypeStruct``s of ``abstract`` carrying ``shardings`` (for restoring)."""
     return jax.tree.map(lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s),
                         abstract, shardings)
+
+
+def to_host(x) -> np.ndarray:
+    """``x`` on the host (an array spanning processes: its replicated local copy)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(x.addressable_data(0))  # replicated over processes
+    return np.asarray(jax.device_get(x))
+
+
+def place(value: np.ndarray, like: Any) -> jax.Array:
+    """``value`` on the devices with ``like``'s sharding (none: an uncommitted array)."""
+    sharding = getattr(like, "sharding", None)
+    if sharding is None:
+        return jnp.asarray(value)
+    return jax.device_put(value, sharding)
 
 
 # ----------------------------------------------------------- inside a program

@@ -31,11 +31,10 @@ from flax import struct
 
 from pair_jax import config
 from pair_jax.blocks import sharding
-from pair_jax.blocks.sharding import dotted as _dotted
+from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
 from pair_jax.run.checkpoint import CheckpointError, config_differences
-from pair_jax.run.slim import _host, _place, _under
 from pair_jax.run.build import make_trainer
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
@@ -61,8 +60,8 @@ def portable_leaves(state: Any) -> dict[str, np.ndarray]:
     """The leaves a portable file holds, on the host, keyed by their tree path."""
     out = {}
     for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
-        if not _under(_dotted(path), NOT_PORTABLE):
-            out[jax.tree_util.keystr(path)] = _host(x)
+        if not under(dotted(path), NOT_PORTABLE):
+            out[jax.tree_util.keystr(path)] = to_host(x)
     return out
 
 
@@ -197,7 +196,7 @@ def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]
                 raise PortableError(
                     f"portable checkpoint {path}: {k} has shape {v.shape} {v.dtype}, this run "
                     f"needs {x.shape} {x.dtype}")
-            x = _place(v, x)
+            x = place(v, x)
         out.append(x)
     return jax.tree_util.tree_unflatten(have[1], out)
 
@@ -221,7 +220,7 @@ def load_policy(path: str, **changes):
         k = ".params" + jax.tree_util.keystr(p)
         if k not in leaves or leaves[k].shape != a.shape:
             raise PortableError(f"portable checkpoint {path} lacks {k} of shape {a.shape}")
-        values.append(_place(leaves[k], a))
+        values.append(place(leaves[k], a))
     counters = header["counters"]
     meta = {**counters, "step": counters.get("calls"), "run_dir": os.path.dirname(
         os.path.abspath(path))}

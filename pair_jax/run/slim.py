@@ -41,13 +41,9 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from pair_jax.blocks.sharding import dotted as _dotted
+from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.config import TrainConfig
 from pair_jax.run.checkpoint import CheckpointError, derived_physics
-
-
-def _under(name: str, prefixes) -> bool:
-    return any(name == p or name.startswith(p + ".") for p in prefixes)
 
 
 def dead_fields(trainer) -> tuple[str, ...]:
@@ -77,8 +73,8 @@ def strip(trainer, state: Any, pack: bool = True) -> Any:
                           mjx.Data)
 
     def one(path, x):
-        name = _dotted(path)
-        return _empty(x) if _under(name, dead) or (mjx_data and derived_physics(name)) else x
+        name = dotted(path)
+        return _empty(x) if under(name, dead) or (mjx_data and derived_physics(name)) else x
 
     out = jax.tree_util.tree_map_with_path(one, state)
     asm = getattr(out, "assembler", None)
@@ -102,7 +98,7 @@ def fill(trainer, state: Any, abstract: Any) -> Any:
     def one(x, a):
         if x.shape == a.shape or int(np.prod(x.shape)):
             return x
-        return _place(np.zeros(a.shape, a.dtype), a)  # held empty
+        return place(np.zeros(a.shape, a.dtype), a)  # held empty
 
     return jax.tree_util.tree_map(one, state, abstract)
 
@@ -193,7 +189,7 @@ def pack_episodes(trainer, cur: Any, current_obs: Any) -> Any:
                            mask=_empty(cur.mask))
     packed = _pack_jit(trainer, codec, ag_of_obs, narrow)(cur, current_obs)
     exact, packed = packed
-    if not bool(_host(exact)):
+    if not bool(to_host(exact)):
         return None
     return packed.replace(reward=_empty(cur.reward), mask=_empty(cur.mask),
                           achieved_goal=_empty(cur.achieved_goal) if ag_of_obs is not None
@@ -260,20 +256,6 @@ def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
             packed, current_obs)
     # uncommitted, as ``checkpoint._unpack`` places leaves (else train_call compiles again)
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), jax.jit(fn)(packed, current_obs))
-
-
-# ------------------------------------------------------------ placing arrays
-def _host(x) -> np.ndarray:
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        return np.asarray(x.addressable_data(0))  # replicated over processes
-    return np.asarray(jax.device_get(x))
-
-
-def _place(value: np.ndarray, like: Any) -> jax.Array:
-    sharding = getattr(like, "sharding", None)
-    if sharding is None:
-        return jnp.asarray(value)
-    return jax.device_put(value, sharding)
 
 
 def restore_full(ckpt, step: int, trainer, cfg: TrainConfig):
