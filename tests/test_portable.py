@@ -24,6 +24,7 @@ import pytest
 
 import envs_mjx
 from pair_jax import algorithms, cli, config, presets
+from pair_jax.blocks import sharding
 from pair_jax.run import checkpoint
 from pair_jax.run import loop
 from pair_jax.run import portable, slim
@@ -109,8 +110,7 @@ def gpu_shapes():
 def test_gpu_preset_sizes(gpu_shapes, env):
     trainer, abstract = gpu_shapes[env]
     portable_bytes = sum(_nbytes(x) for path, x in jax.tree_util.tree_leaves_with_path(abstract)
-                         if not any(slim._under(slim._dotted(path), [p])
-                                    for p in portable.NOT_PORTABLE))
+                         if not sharding.under(sharding.dotted(path), portable.NOT_PORTABLE))
     assert portable_bytes < 16e6, portable_bytes
     full, stripped = _nbytes(abstract), slim.strip(trainer, abstract)
     stores = _nbytes(abstract.demos) + _nbytes(abstract.failures)
