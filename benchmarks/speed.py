@@ -210,7 +210,7 @@ def e2e(cfg, repeats: int, donate: bool = False) -> dict:
 
     trainer = make_trainer(cfg)
     ts = trainer.init(jax.random.PRNGKey(0))
-    jitted = jax.jit(trainer.train_call.__wrapped__, donate_argnums=(0,) if donate else ())
+    jitted = jax.jit(trainer.train_step, donate_argnums=(0,) if donate else ())
     with sharding.using(trainer.mesh):
         compiled, compile_s = _compile(jitted, ts)
     seconds, _ = _median_steady(compiled, ts, repeats)

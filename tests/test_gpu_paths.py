@@ -191,9 +191,9 @@ def test_dt_trainer_builds_everything_from_its_own_networks(tmp_path):
     trainer = make_trainer(tiny(tmp_path, "phasic_dt"))
     assert isinstance(trainer.nets, dt_nets.DTNetworks)
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    params = jax.eval_shape(jax.vmap(trainer.init.__wrapped__), keys).params
+    params = jax.eval_shape(jax.vmap(trainer.init_state), keys).params
     assert jax.eval_shape(trainer.evaluate_seeds, params, keys)["success"].shape == (2,)
-    one = jax.eval_shape(trainer.init.__wrapped__, keys[0]).params
+    one = jax.eval_shape(trainer.init_state, keys[0]).params
     task_params = trainer.env.default_task_params()
     out = jax.eval_shape(lambda p, k: trainer.evaluate(p, k, task_params=task_params), one,
                          keys[0])

@@ -456,7 +456,7 @@ def test_awac_update_takes_the_token_policy_through_the_networks():
     cfg = config.replace(presets.preset("stacking", "cpu"), algo="phasic_awac",
                          **{"pair.online_adaptive": False, **TINY_AWAC})
     trainer = make_trainer(cfg)
-    ps = jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0))
+    ps = jax.eval_shape(trainer.init_state, jax.random.PRNGKey(0))
     n, obs = 8, trainer.env.observation_size
     shape, dtype = trainer.nets.dist.action_shape_dtype()
     batch = replay.TransitionBatch(

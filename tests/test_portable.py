@@ -102,7 +102,7 @@ def gpu_shapes():
     out = {}
     for env in ("antmaze", "stacking"):
         trainer = make_trainer(config.replace(presets.preset(env, "gpu"), algo="pair"))
-        out[env] = (trainer, jax.eval_shape(trainer.init.__wrapped__, jax.random.PRNGKey(0)))
+        out[env] = (trainer, jax.eval_shape(trainer.init_state, jax.random.PRNGKey(0)))
     return out
 
 

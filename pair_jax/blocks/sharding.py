@@ -145,16 +145,17 @@ def constrain(tree: Any, axis: int = 0) -> Any:
 
 class MeshJit:
     """``jax.jit(fun, **shardings())`` built on first use and traced under ``using(mesh)``
-    (the shardings may follow state shapes known only once the trainer exists).
-    ``__wrapped__`` is ``fun``."""
+    (the shardings may follow state shapes known only once the trainer exists). The
+    pure ``fun`` keeps its own name at its owner (``Trainer.init_state`` is compiled
+    as ``Trainer.init``)."""
 
     def __init__(self, mesh: Mesh, fun: Callable, shardings: Callable[[], dict[str, Any]]):
-        self.mesh, self.__wrapped__, self._shardings, self._jitted = mesh, fun, shardings, None
+        self.mesh, self.fun, self._shardings, self._jitted = mesh, fun, shardings, None
 
     @property
     def jitted(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self.__wrapped__, **self._shardings())
+            self._jitted = jax.jit(self.fun, **self._shardings())
         return self._jitted
 
     def __call__(self, *args, **kwargs):

@@ -166,8 +166,7 @@ def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
 def fresh_state_fn(trainer):
     """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
     the run's state so that ``train_call`` compiles once."""
-    base = getattr(trainer, "initial_state", None) or trainer.init.__wrapped__
-    fn = lambda k: strong_types(base(k))  # noqa: E731
+    fn = lambda k: strong_types(trainer.initial_state(k))  # noqa: E731
     seeds = trainer.num_seeds > 1
     if seeds:
         fn = jax.vmap(fn)

@@ -3,10 +3,11 @@ devices, and the run's state (one seed, or several on a leading axis).
 
 A trainer is built by ``pair_jax.trainers.build`` (through ``pair_jax.run.make_trainer``,
 which first runs the pre-flight checks) from a config, its env and its networks. A
-subclass defines the pure parts: ``init(rng) -> state`` and ``_train_call(state) ->
+subclass defines the pure parts: ``init_state(rng) -> state`` and ``train_step(state) ->
 (state, metrics)`` (``PPOTrainer``: PPO iterations; ``PhaseTrainer``: a phase). This
-class jits them once, with in/out shardings on the run's mesh
-(``pair_jax.blocks.sharding``), and adds what the host loop calls: ``init_run``,
+class compiles them once under their own names, ``init`` and ``train_call`` (with
+``init_seeds`` and ``seeds_call`` of several seeds), with in/out shardings on the run's
+mesh (``pair_jax.blocks.sharding``), and adds what the host loop calls: ``init_run``,
 ``run_call``, ``evaluate_run``, ``abstract_state``.
 """
 
@@ -72,15 +73,19 @@ class Trainer:
 
         # jitted so that its outputs are committed device arrays like train_call's:
         # otherwise the first train_call compiles twice (uncommitted vs committed inputs)
-        self.init = sharding.MeshJit(self.mesh, self.init,
+        self.init = sharding.MeshJit(self.mesh, self.init_state,
                                      lambda: {"out_shardings": self.state_sharding()})
-        self.train_call = sharding.MeshJit(self.mesh, self._train_call,
+        """``init_state`` compiled"""
+        self.train_call = sharding.MeshJit(self.mesh, self.train_step,
                                            lambda: state_in_out(False))
+        """``train_step`` compiled"""
         # the run's state: one seed as is, several on a leading axis (run.num_seeds)
-        self.init_seeds = sharding.MeshJit(self.mesh, jax.vmap(self.init.__wrapped__),
+        self.init_seeds = sharding.MeshJit(self.mesh, self.init_seeds_state,
                                            lambda: {"out_shardings": self.state_sharding(True)})
-        self.seeds_call = sharding.MeshJit(self.mesh, self._seeds_call,
+        """``init_seeds_state`` compiled"""
+        self.seeds_call = sharding.MeshJit(self.mesh, self.seeds_step,
                                            lambda: state_in_out(True, (rep,), (rep,)))
+        """``seeds_step`` compiled"""
         evaluate = make_evaluate(env, nets, cfg.run.eval_episodes)
         self.evaluate = jax.jit(evaluate, static_argnames="task")
         self.evaluate_seeds = jax.jit(
@@ -90,12 +95,21 @@ class Trainer:
         )
 
     # ------------------------------------------------------------ pure parts
-    def init(self, rng: jax.Array) -> Any:
-        """A fresh run's state (one seed)."""
-        raise NotImplementedError
+    def init_state(self, rng: jax.Array) -> Any:
+        """A fresh run's state (one seed): ``initial_state`` unless a subclass adds to it."""
+        return self.initial_state(rng)
 
-    def _train_call(self, state):
-        """One compiled call: ``(state, metrics)``."""
+    def initial_state(self, rng: jax.Array) -> Any:
+        """A fresh run's state before anything is learned (no warm start): what a
+        resume from a portable file starts from (PPO: ``fresh``)."""
+        return self.fresh(rng)
+
+    def init_seeds_state(self, keys: jax.Array) -> Any:
+        """``init_state`` of every seed's key ``[S]``, stacked."""
+        return jax.vmap(self.init_state)(keys)
+
+    def train_step(self, state):
+        """What one compiled call does: ``(state, metrics)``."""
         raise NotImplementedError
 
     def fresh(self, rng: jax.Array) -> TrainState:
@@ -120,14 +134,14 @@ class Trainer:
             curriculum=cur_state,
         ))
 
-    def _seeds_call(self, ts, total_env_steps: jax.Array):
-        """``train_call`` of every seed at once (``vmap``); a seed that has already spent
+    def seeds_step(self, ts, total_env_steps: jax.Array):
+        """``train_step`` of every seed at once (``vmap``); a seed that has already spent
         ``total_env_steps`` keeps its state, so each seed stops where its own run would.
 
         Returns ``(state, metrics [S], advanced [S])``.
         """
         advanced = ts.env_steps < total_env_steps
-        new, metrics = jax.vmap(self._train_call)(ts)
+        new, metrics = jax.vmap(self.train_step)(ts)
 
         def keep(n, o):
             return jnp.where(advanced.reshape(advanced.shape + (1,) * (n.ndim - 1)), n, o)
@@ -179,9 +193,9 @@ class Trainer:
         return ts if self.num_seeds == 1 else jax.tree.map(lambda x: x[k], ts)
 
     def one_seed_abstract(self) -> Any:
-        """``jax.eval_shape`` of ``init`` (one seed), computed once."""
+        """``jax.eval_shape`` of ``init_state`` (one seed), computed once."""
         if self._abstract is None:
-            self._abstract = jax.eval_shape(self.init.__wrapped__, jax.random.PRNGKey(0))
+            self._abstract = jax.eval_shape(self.init_state, jax.random.PRNGKey(0))
         return self._abstract
 
     def state_sharding(self, seeds: bool = False) -> Any:
@@ -197,6 +211,6 @@ class Trainer:
         """Shapes and shardings of the run's state (what a checkpoint holds, restored
         onto this run's devices whatever devices wrote it)."""
         seeds = self.num_seeds > 1
-        init = self.init_seeds if seeds else self.init
-        abstract = jax.eval_shape(init.__wrapped__, self.seed_keys())
+        init = self.init_seeds_state if seeds else self.init_state
+        abstract = jax.eval_shape(init, self.seed_keys())
         return sharding.with_shardings(abstract, self.state_sharding(seeds))

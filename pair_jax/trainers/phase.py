@@ -203,7 +203,8 @@ class PPOOnline:
 class PhaseTrainer(Trainer):
     """The trainer of every algorithm but ppo: a compiled call is a whole phase.
 
-    Same interface as ``Trainer`` (``init``, ``train_call``, ``evaluate``,
+    Same interface as ``Trainer`` (``init_state`` / ``init``, ``train_step`` /
+    ``train_call``, ``evaluate``,
     ``abstract_state``); the state is a ``PhaseState``. ``collect``, ``online`` and
     ``offline`` are the parts (see the module docstring).
     """
@@ -226,7 +227,7 @@ class PhaseTrainer(Trainer):
         """one online round of the online learner: ``state -> (state, metrics)``"""
 
     # ------------------------------------------------------------ pure parts
-    def init(self, rng: jax.Array) -> PhaseState:
+    def init_state(self, rng: jax.Array) -> PhaseState:
         """A fresh run (``initial_state``), warm-started if ``pair.warm_start.enabled``."""
         state = self.initial_state(rng)
         if self.cfg.pair.warm_start.enabled:
@@ -375,7 +376,8 @@ class PhaseTrainer(Trainer):
                    else v / count.astype(jnp.float32) for k, v in sums.items()}
         return ps, {**metrics, "online/iterations": count}
 
-    def _train_call(self, ps: PhaseState):
+    def train_step(self, ps: PhaseState):
+        """``algorithms.phases_per_call`` phases: ``(state, metrics of the call)``."""
         n = algorithms.phases_per_call(self.cfg)
         if n == 1:
             ps, metrics = self.phase(ps)

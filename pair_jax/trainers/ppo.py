@@ -43,11 +43,8 @@ class PPOTrainer(Trainer):
             steps=self.steps_per_iteration)
         """one PPO iteration: ``state -> (state, metrics)``"""
 
-    def init(self, rng: jax.Array) -> TrainState:
-        """A fresh run: new parameters, optimiser and fresh tasks (``Trainer.fresh``)."""
-        return self.fresh(rng)
-
-    def _train_call(self, ts: TrainState):
+    def train_step(self, ts: TrainState):
+        """``run.iterations_per_call`` PPO iterations: ``(state, metrics of the call)``."""
         ts, metrics = jax.lax.scan(
             lambda t, _: self.iteration(t), ts, None, length=self.cfg.run.iterations_per_call
         )
