@@ -187,9 +187,7 @@ def cmd_train(argv: list[str]) -> int:
 
 
 def cmd_evaluate(argv: list[str]) -> int:
-    from pair_jax import config
-    from pair_jax.run import portable
-    from pair_jax.run.build import make_trainer
+    from pair_jax.run import restore
 
     p = Parser(prog="pair-jax evaluate",
                description="Success of a run's latest checkpoint on fresh tasks.")
@@ -201,44 +199,12 @@ def cmd_evaluate(argv: list[str]) -> int:
     args = p.parse_args(argv)
     if args.episodes < 1:
         raise UsageError("pair-jax evaluate: --episodes must be >= 1")
-    if os.path.isfile(args.run_dir):  # a portable checkpoint (pair-jax export)
-        # PortableError (a CheckpointError): exit 1 (main)
-        trainer, params, meta = portable.load_policy(args.run_dir,
-                                                     **{"run.eval_episodes": args.episodes})
-        _evaluate_params(args, trainer, params, meta)
-        return 0
-    cfg = config.replace(_run_dir_config(args.run_dir), **{"run.eval_episodes": args.episodes})
-    trainer = make_trainer(cfg)
-    ts, meta = _restore_latest(args.run_dir, trainer, cfg)
-    _evaluate_params(args, trainer, ts.params, meta)
+    # not a run directory (ConfigError): exit 2; no or a damaged checkpoint, an unreadable
+    # portable file (CheckpointError): exit 1 (main)
+    trainer, params, meta = restore.load_policy(args.run_dir,
+                                                **{"run.eval_episodes": args.episodes})
+    _evaluate_params(args, trainer, params, meta)
     return 0
-
-
-def _run_dir_config(run_dir: str):
-    """The config of a run directory, its ``runs_dir`` set to where the directory is."""
-    from pair_jax import config
-    from pair_jax.run.checkpoint import read_run_config
-
-    cfg_path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(cfg_path):
-        raise UsageError(f"{run_dir} is not a run directory (no config.json)")
-    return config.replace(read_run_config(cfg_path),
-                          **{"run.runs_dir": os.path.dirname(os.path.abspath(run_dir))})
-
-
-def _restore_latest(run_dir: str, trainer, cfg):
-    """``(state, meta)`` of a run directory's latest checkpoint (CheckpointError if none)."""
-    from pair_jax.run import slim
-    from pair_jax.run.checkpoint import CheckpointError, Checkpointer
-
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
-    try:
-        step = ckpt.latest_step()
-        if step is None:
-            raise CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
-        return slim.restore_full(ckpt, step, trainer, cfg)
-    finally:
-        ckpt.close()  # before the interpreter exits (orbax's threads)
 
 
 def _evaluate_params(args, trainer, all_params, meta) -> None:
@@ -264,8 +230,7 @@ def cmd_export(argv: list[str]) -> int:
     import jax
     import numpy as np
 
-    from pair_jax.run import portable
-    from pair_jax.run.build import make_trainer
+    from pair_jax.run import portable, restore
 
     p = Parser(
         prog="pair-jax export",
@@ -277,9 +242,8 @@ def cmd_export(argv: list[str]) -> int:
     p.add_argument("-o", "--output", default=None,
                    help="the file to write (default: <run_dir>/<name>.pair)")
     args = p.parse_args(argv)
-    cfg = _run_dir_config(args.run_dir)
-    trainer = make_trainer(cfg)
-    ts, meta = _restore_latest(args.run_dir, trainer, cfg)
+    trainer, ts, meta = restore.load_state(args.run_dir)
+    cfg = trainer.cfg
     out = args.output or portable.run_file(cfg)
     counters = {k: meta[k] for k in ("calls", "env_steps", "seed_env_steps") if k in meta}
     counters.setdefault("seed_env_steps", [int(x) for x in np.atleast_1d(

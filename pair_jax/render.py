@@ -335,32 +335,21 @@ def resolve(path: str) -> tuple[str, int | None]:
 
 
 def load_policy(path: str):
-    """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``)."""
-    from pair_jax import config
-    from pair_jax.run import portable, slim
-    from pair_jax.run.build import make_trainer
-    from pair_jax.run.checkpoint import Checkpointer, read_run_config
+    """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``) or a portable
+    file, by ``pair_jax.run.restore.load_policy``; a several-seed run (``run.num_seeds``)
+    shows its first seed."""
+    from pair_jax.run import portable, restore
+    from pair_jax.run.checkpoint import CheckpointError
 
     if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
-        try:
-            trainer, params, meta = portable.load_policy(path)
-        except portable.PortableError as e:
-            raise RenderError(str(e)) from None
-        return trainer, trainer.seed_state(params, 0), meta
-    run_dir, step = resolve(path)
-    cfg = read_run_config(os.path.join(run_dir, "config.json"))
-    cfg = config.replace(cfg, **{"run.runs_dir": os.path.dirname(run_dir)})
-    trainer = make_trainer(cfg)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+        run_dir, step = path, None
+    else:
+        run_dir, step = resolve(path)
     try:
-        step = ckpt.latest_step() if step is None else step
-        if step is None:
-            raise RenderError(f"no checkpoint in {run_dir}/checkpoints")
-        state, meta = slim.restore_full(ckpt, step, trainer, cfg)
-    finally:
-        ckpt.close()
-    # a several-seed run (run.num_seeds) shows its first seed
-    return trainer, trainer.seed_state(state, 0).params, {**meta, "step": step, "run_dir": run_dir}
+        trainer, params, meta = restore.load_policy(run_dir, step)
+    except CheckpointError as e:  # PortableError too
+        raise RenderError(str(e)) from None
+    return trainer, trainer.seed_state(params, 0), meta
 
 
 def render(path: str, out: str | None = None, episodes: int = 4, task: str | None = None,

@@ -375,9 +375,9 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
 def assert_same_run_state(a, b, trainer) -> None:
     """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots, the
     episodes in progress only on their recorded steps."""
-    from pair_jax.run import slim  # noqa: PLC0415
+    from pair_jax.run import compact  # noqa: PLC0415
 
-    dead = slim.dead_fields(trainer)
+    dead = compact.dead_fields(trainer)
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                             strict=True):
         name = ".".join(str(getattr(k, "name", getattr(k, "key", k))) for k in path)

@@ -27,7 +27,7 @@ from pair_jax import algorithms, cli, config, presets
 from pair_jax.blocks import sharding
 from pair_jax.run import checkpoint
 from pair_jax.run import loop
-from pair_jax.run import portable, slim
+from pair_jax.run import compact, portable
 from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_offline import TINY_AWAC, TINY_DT
@@ -52,20 +52,20 @@ def _nbytes(tree) -> int:
 def test_dead_fields_follow_keep_dataset(algo, dead):
     cfg = config.replace(presets.preset("push"), algo=algo)
     algo_ = None if algo == "ppo" else algorithms.resolve(cfg)
-    assert slim.dead_fields(types.SimpleNamespace(algo=algo_)) == dead
+    assert compact.dead_fields(types.SimpleNamespace(algo=algo_)) == dead
 
 
 def test_full_checkpoint_leaves_out_the_stores(tmp_path):
     cfg = tiny_line(tmp_path, **{"run.total_env_steps": 1})
     trainer = make_trainer(cfg)
     abstract = trainer.abstract_state()
-    stripped = slim.strip(trainer, abstract, pack=False)  # packed episodes: below
+    stripped = compact.strip(trainer, abstract, pack=False)  # packed episodes: below
     assert _nbytes(stripped) == _nbytes(abstract) - _nbytes(abstract.demos.data) \
         - _nbytes(abstract.demos.valid) - _nbytes(abstract.failures.data) \
         - _nbytes(abstract.failures.valid)
     assert _nbytes(stripped.demos.added) == _nbytes(abstract.demos.added)  # counters kept
     # the episodes in progress: without the goal slice, the rewards and the mask
-    packed, cur = slim.strip(trainer, abstract).assembler.packed, abstract.assembler.current
+    packed, cur = compact.strip(trainer, abstract).assembler.packed, abstract.assembler.current
     assert packed.obs.shape == cur.obs.shape[:-1] + (cur.obs.shape[-1] - trainer.env.goal_size,)
     assert packed.reward.shape == packed.mask.shape == (0,)
     assert packed.achieved_goal.shape == cur.achieved_goal.shape  # not in the line's obs
@@ -112,9 +112,9 @@ def test_gpu_preset_sizes(gpu_shapes, env):
     portable_bytes = sum(_nbytes(x) for path, x in jax.tree_util.tree_leaves_with_path(abstract)
                          if not sharding.under(sharding.dotted(path), portable.NOT_PORTABLE))
     assert portable_bytes < 16e6, portable_bytes
-    full, stripped = _nbytes(abstract), slim.strip(trainer, abstract)
+    full, stripped = _nbytes(abstract), compact.strip(trainer, abstract)
     stores = _nbytes(abstract.demos) + _nbytes(abstract.failures)
-    assert _nbytes(slim.strip(trainer, abstract, pack=False)) < full - stores \
+    assert _nbytes(compact.strip(trainer, abstract, pack=False)) < full - stores \
         - 0.9 * _nbytes(abstract.env_state.pipeline_state) + 1e5  # no stores, 10% of physics
     assert _nbytes(stripped) <= 0.10 * full  # the bound
     physics = _nbytes(stripped.env_state.pipeline_state)
@@ -233,7 +233,7 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     # learns as the uninterrupted run of test_train.test_ppo_learns_line_reach must
     trainer = make_trainer(second)
     ckpt = checkpoint.Checkpointer(str(run / "checkpoints"), 10)
-    ts, meta = slim.restore_full(ckpt, 5, trainer, second)
+    ts, meta = compact.restore_full(ckpt, 5, trainer, second)
     ckpt.close()
     after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1), task="far")["success"])

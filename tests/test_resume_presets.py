@@ -24,7 +24,7 @@ from flax import struct
 import envs_mjx
 from pair_jax import algorithms, config, presets
 from pair_jax.blocks.episodes import EpisodeAssembler, Episodes
-from pair_jax.run import checkpoint, loop, slim
+from pair_jax.run import checkpoint, compact, loop
 from pair_jax.run.build import make_trainer
 from tests.test_offline import TINY_AWAC, TINY_DT
 from tests.test_phase import assert_same_run_state
@@ -158,17 +158,17 @@ def test_packed_episodes_come_back_exactly_on_their_recorded_steps():
     env = envs_mjx.make("stacking", n_cubes=2)
     trainer = types.SimpleNamespace(env=env)
     cur, current = _episodes(env, np.random.default_rng(0))
-    kept, fill = slim._obs_codec(trainer)
+    kept, fill = compact._obs_codec(trainer)
     n, g = env.n_cubes, env.goal_size
     flags = [11 + 16 * i + 15 for i in range(n)]
     assert sorted(set(range(env.observation_size)) - set(kept.tolist())) == \
         flags + list(range(env.observation_size - 2 * g, env.observation_size)) and fill == -1
-    packed = slim.pack_episodes(trainer, cur, current)
+    packed = compact.pack_episodes(trainer, cur, current)
     assert packed.obs.shape == cur.obs.shape[:-1] + (len(kept),)
     assert packed.action.dtype == jnp.int8 and packed.reward.size == packed.mask.size == 0
     assert packed.achieved_goal.size == 0
     like = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), cur)
-    back = slim.unpack_episodes(trainer, packed, current, like)
+    back = compact.unpack_episodes(trainer, packed, current, like)
     steps = np.arange(cur.obs.shape[1]) < np.asarray(cur.length)[:, None]
     for field in ("obs", "action", "achieved_goal", "reward"):
         want, got = np.asarray(getattr(cur, field)), np.asarray(getattr(back, field))
@@ -176,7 +176,7 @@ def test_packed_episodes_come_back_exactly_on_their_recorded_steps():
         np.testing.assert_array_equal(got[steps], want[steps], err_msg=field)
     np.testing.assert_array_equal(np.asarray(back.mask), False)
     # the abstract form has the packed shapes
-    shaped = slim.pack_episodes(trainer, like, jax.ShapeDtypeStruct(current.shape,
+    shaped = compact.pack_episodes(trainer, like, jax.ShapeDtypeStruct(current.shape,
                                                                         current.dtype))
     assert jax.tree.map(lambda x: (x.shape, x.dtype), shaped) == \
         jax.tree.map(lambda x: (x.shape, x.dtype), packed)
@@ -192,14 +192,14 @@ def test_episodes_that_would_not_come_back_are_written_whole(damage):
     env = envs_mjx.make("stacking", n_cubes=2)
     trainer = types.SimpleNamespace(env=env)
     cur, current = _episodes(env, np.random.default_rng(1))
-    assert slim.pack_episodes(trainer, cur, current) is not None
+    assert compact.pack_episodes(trainer, cur, current) is not None
     stale = cur.replace(obs=cur.obs.at[0, 3, -1].add(1.0))  # past length: not read
-    assert slim.pack_episodes(trainer, stale, current) is not None
-    assert slim.pack_episodes(trainer, damage(cur), current) is None
+    assert compact.pack_episodes(trainer, stale, current) is not None
+    assert compact.pack_episodes(trainer, damage(cur), current) is None
     trainer.algo = None
-    for episodes, kind in ((cur, slim.PackedAssembler), (damage(cur), EpisodeAssembler)):
+    for episodes, kind in ((cur, compact.PackedAssembler), (damage(cur), EpisodeAssembler)):
         state = _State(assembler=EpisodeAssembler(current=episodes), env_state=_Env(obs=current))
-        assert isinstance(slim.strip(trainer, state).assembler, kind)
+        assert isinstance(compact.strip(trainer, state).assembler, kind)
 
 
 @struct.dataclass

@@ -50,7 +50,7 @@ RESUMABLE_FIELDS = {
 
 
 #: the fields of an ``mjx.Data`` that ``mjx.step`` reads (MuJoCo's ``mjSTATE_INTEGRATION``):
-#: all a checkpoint holds of the envs' physics (``pair_jax.run.slim.strip``)
+#: all a checkpoint holds of the envs' physics (``pair_jax.run.compact.strip``)
 PHYSICS_STATE = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state",
                  "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
                  "mocap_quat", "userdata")

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from pair_jax.config import TrainConfig
-from pair_jax.run import parallel, portable, slim
+from pair_jax.run import compact, parallel, portable
 from pair_jax.run.build import make_trainer
 from pair_jax.run.checkpoint import Checkpointer, config_differences
 from pair_jax.run.logs import (
@@ -121,7 +121,7 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         calls = 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
-        ts, meta = slim.restore_full(ckpt, step, trainer, cfg)
+        ts, meta = compact.restore_full(ckpt, step, trainer, cfg)
         calls = int(meta["calls"])
         print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(np.min(ts.env_steps)):,} "
               "env steps", file=out)
@@ -238,7 +238,7 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             counters = {"calls": calls, "env_steps": min(env_steps)}
             if many:
                 counters["seed_env_steps"] = env_steps
-            ckpt.save(calls, slim.strip(trainer, ts), cfg, counters)
+            ckpt.save(calls, compact.strip(trainer, ts), cfg, counters)
         if cfg.run.export_every and (calls % cfg.run.export_every == 0 or final) and \
                 parallel.is_main_process():
             counters = {"calls": calls, "env_steps": min(env_steps), "seed_env_steps": env_steps}

@@ -29,13 +29,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from pair_jax import config
 from pair_jax.blocks import sharding
 from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
 from pair_jax.run.checkpoint import CheckpointError, config_differences
-from pair_jax.run.build import make_trainer
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
@@ -205,13 +203,10 @@ def is_portable(path: str) -> bool:
     return os.path.isfile(path)
 
 
-def load_policy(path: str, **changes):
-    """``(trainer, params, meta)`` of a portable file, ``params`` of every seed (a leading
-    seed axis for several); ``changes``: config fields to replace (``run.eval_episodes``)."""
-    header, leaves = load(path)
-    cfg = config.replace(TrainConfig.from_dict(header["config"]),
-                         **{"run.runs_dir": os.path.dirname(os.path.abspath(path)), **changes})
-    trainer = make_trainer(cfg)
+def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
+    """The parameters of every seed that a portable file's ``leaves`` hold, shaped and
+    placed like ``trainer``'s (``PortableError`` naming the first missing one);
+    ``pair_jax.run.restore.load_policy`` reads a file with it."""
     abstract = trainer.abstract_state().params
     flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     values = []
@@ -220,10 +215,7 @@ def load_policy(path: str, **changes):
         if k not in leaves or leaves[k].shape != a.shape:
             raise PortableError(f"portable checkpoint {path} lacks {k} of shape {a.shape}")
         values.append(place(leaves[k], a))
-    counters = header["counters"]
-    meta = {**counters, "step": counters.get("calls"), "run_dir": os.path.dirname(
-        os.path.abspath(path))}
-    return trainer, jax.tree_util.tree_unflatten(treedef, values), meta
+    return jax.tree_util.tree_unflatten(treedef, values)
 
 
 def restore_logs(header: dict, run_dir: str) -> list[str]:
@@ -238,4 +230,4 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
     return written
 
 
-__all__ = ["PortableError", "dumps", "export", "load", "load_policy", "resume_state"]
+__all__ = ["PortableError", "dumps", "export", "load", "params_of", "resume_state"]
