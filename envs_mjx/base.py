@@ -31,7 +31,8 @@ from brax.envs.base import Env, State
 from flax import struct
 from mujoco import mjx
 
-__all__ = ["Env", "GoalEnv", "Snapshot", "State", "bins_to_action", "load_mjx_model"]
+__all__ = ["MJX_INTEGRATION", "Env", "GoalEnv", "Snapshot", "State", "bins_to_action",
+           "load_mjx_model"]
 
 
 @struct.dataclass
@@ -47,6 +48,13 @@ class Snapshot:
     qpos: jax.Array
     qvel: jax.Array
     extra: Any = struct.field(default_factory=dict)
+
+
+MJX_INTEGRATION = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state",
+                   "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
+                   "mocap_quat", "userdata")
+"""the fields of an ``mjx.Data`` that ``mjx.step`` reads (MuJoCo's
+``mjSTATE_INTEGRATION``); ``GoalEnv.integration_fields``"""
 
 
 def bins_to_action(bins: jax.Array, num_bins: int) -> jax.Array:
@@ -180,6 +188,21 @@ class GoalEnv(Env, abc.ABC):
     def relabel(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
         return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)
+
+    def relabel_columns(self) -> tuple[int, ...]:
+        """The observation columns that ``relabel`` writes from the goal and the other
+        columns: with any of them set to -1 (an absent object's value) its output is
+        the same. The default: the desired goal, the last ``goal_size`` columns. A
+        checkpoint leaves them out of the episodes in progress and refills them so."""
+        return tuple(range(self.observation_size - self.goal_size, self.observation_size))
+
+    def integration_fields(self, pipeline_state: Any) -> tuple[str, ...] | None:
+        """The fields of the physics state ``pipeline_state`` (``State.pipeline_state``,
+        arrays or shapes) that the next ``step`` reads; the others are recomputed by it,
+        so a checkpoint holds only these (the others restore as zeros). For an
+        ``mjx.Data``, MuJoCo's integration state (``MJX_INTEGRATION``): every env here
+        reads no other field of it before stepping. None: every field."""
+        return MJX_INTEGRATION if isinstance(pipeline_state, mjx.Data) else None
 
     def achieved_goal(self, obs: jax.Array) -> jax.Array | None:
         """The achieved goal that observations ``obs [..., O]`` hold (``info['achieved_goal']``

@@ -22,6 +22,7 @@ import pytest
 from flax import struct
 
 import envs_mjx
+from envs_mjx.base import MJX_INTEGRATION
 from pair_jax import algorithms, config, presets
 from pair_jax.blocks.episodes import EpisodeAssembler, Episodes
 from pair_jax.run import checkpoint, compact, loop
@@ -89,15 +90,15 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
     saved = ckpt.saved_keys(2)
     ckpt.close()
     physics = {k for k in saved if k.startswith(".env_state.pipeline_state.")}
-    assert physics and all(k.split(".")[3] in checkpoint.PHYSICS_STATE for k in physics)
+    assert physics and all(k.split(".")[3] in MJX_INTEGRATION for k in physics)
     assert ".assembler.packed.obs" in saved and ".assembler.current.obs" not in saved
     assert ".assembler.packed.reward" not in saved and ".assembler.packed.mask" not in saved
     assert (".assembler.packed.achieved_goal" in saved) == (env == "antmaze")
     if env != "stacking":
         return
     # the check can fail: without the solver's warm start the resumed run differs
-    monkeypatch.setattr(checkpoint, "PHYSICS_STATE",
-                        tuple(f for f in checkpoint.PHYSICS_STATE if f != "qacc_warmstart"))
+    monkeypatch.setattr(type(trainer.env), "integration_fields", lambda self, pipeline_state:
+                        tuple(f for f in MJX_INTEGRATION if f != "qacc_warmstart"))
     cut = config.replace(part_cfg, **{"run.runs_dir": str(tmp_path / "c")})
     marks = [int(float(r.split(",")[0])) for r in
              (tmp_path / "p" / "tiny" / "metrics.csv").read_text().strip().splitlines()[1:]]
@@ -154,11 +155,41 @@ def _episodes(env, rng, batch=3, length=5):
     return cur, jnp.asarray(current)
 
 
+def _columns_relabel_ignores(env) -> tuple[int, ...]:
+    """The observation columns that, set to -1, change no entry of ``relabel``'s output
+    (column by column, then all together; random observations and goals)."""
+    obs_size, goal_size = int(env.observation_size), int(env.goal_size)
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.normal(size=(32, obs_size)), jnp.float32)
+    goal = jnp.asarray(rng.normal(size=(32, goal_size)), jnp.float32)
+    relabel = jax.jit(env.relabel)
+    want = np.asarray(relabel(obs, goal))
+
+    def same(cols):
+        return np.array_equal(np.asarray(relabel(obs.at[:, cols].set(-1.0), goal)), want)
+
+    found = [j for j in range(obs_size) if same([j])]
+    assert same(found)
+    return tuple(found)
+
+
+@pytest.mark.parametrize("name,options", [("push", {}), ("antmaze", {}), ("pointmaze", {}),
+                                          ("stacking", {"n_cubes": 2}), ("line_reach", {})])
+def test_relabel_columns_are_the_columns_relabel_rewrites(name, options):
+    """What a checkpoint leaves out of the episodes in progress (the env's
+    ``relabel_columns``) is exactly what ``relabel`` never needs."""
+    from tests.probe_env import LineReach
+
+    envs_mjx.registry.setdefault("line_reach", LineReach)
+    env = envs_mjx.make(name, **options)
+    assert tuple(env.relabel_columns()) == _columns_relabel_ignores(env)
+
+
 def test_packed_episodes_come_back_exactly_on_their_recorded_steps():
     env = envs_mjx.make("stacking", n_cubes=2)
     trainer = types.SimpleNamespace(env=env)
     cur, current = _episodes(env, np.random.default_rng(0))
-    kept, fill = compact._obs_codec(trainer)
+    kept, fill = compact.obs_codec(env)
     n, g = env.n_cubes, env.goal_size
     flags = [11 + 16 * i + 15 for i in range(n)]
     assert sorted(set(range(env.observation_size)) - set(kept.tolist())) == \

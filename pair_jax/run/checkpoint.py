@@ -16,13 +16,14 @@ from __future__ import annotations
 import json
 import os
 import sys
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from envs_mjx.base import MJX_INTEGRATION
 from pair_jax.config import TrainConfig
 from pair_jax.run import ckpt_integrity
 
@@ -49,22 +50,19 @@ RESUMABLE_FIELDS = {
 }
 
 
-#: the fields of an ``mjx.Data`` that ``mjx.step`` reads (MuJoCo's ``mjSTATE_INTEGRATION``):
-#: all a checkpoint holds of the envs' physics (``pair_jax.run.compact.strip``)
-PHYSICS_STATE = ("time", "qpos", "qvel", "act", "history", "qacc_warmstart", "plugin_state",
-                 "ctrl", "qfrc_applied", "xfrc_applied", "eq_active", "mocap_pos",
-                 "mocap_quat", "userdata")
-_PHYSICS = "env_state.pipeline_state."
+PHYSICS = "env_state.pipeline_state."
+"""where a state holds its envs' physics"""
 
 
-def derived_physics(name: str) -> bool:
-    """Whether leaf ``name`` (dotted, or a tree-path string), of a state whose envs'
-    physics is an ``mjx.Data``, is a field that the next step recomputes (not in
-    ``PHYSICS_STATE``): a checkpoint may lack it, and it restores as zeros."""
+def derived_physics(name: str, kept: tuple[str, ...] = MJX_INTEGRATION) -> bool:
+    """Whether leaf ``name`` (dotted, or a tree-path string) is a field of the envs'
+    physics that the next step recomputes: not among ``kept`` (the env's
+    ``GoalEnv.integration_fields``; default: an ``mjx.Data``'s). A checkpoint may lack
+    it, and it restores as zeros (``pair_jax.run.compact.strip``)."""
     name = name.lstrip(".")
-    if not name.startswith(_PHYSICS):
+    if not name.startswith(PHYSICS):
         return False
-    return name[len(_PHYSICS):].split(".")[0] not in PHYSICS_STATE
+    return name[len(PHYSICS):].split(".")[0] not in kept
 
 
 class CheckpointError(RuntimeError):
@@ -171,8 +169,11 @@ class Checkpointer:
     def _restore_item(self, step: int, **items):
         return self._manager.restore(step, args=ocp.args.Composite(**items))
 
-    def restore(self, step: int, abstract_state: Any, config: TrainConfig):
-        """Returns ``(state, meta)``; raises CheckpointError if unusable."""
+    def restore(self, step: int, abstract_state: Any, config: TrainConfig,
+                may_lack: Callable[[str], bool] = derived_physics):
+        """Returns ``(state, meta)``; raises CheckpointError if unusable. ``may_lack(name)``:
+        whether the checkpoint may lack a leaf (it then restores as zeros; default: the
+        derived fields of an ``mjx.Data``)."""
         where = os.path.join(self.directory, str(step))
         _ignore_abandoned_reads()  # before reading: they can arrive before orbax raises
         damaged = ckpt_integrity.damaged_files(where)
@@ -208,7 +209,7 @@ class Checkpointer:
         want = _pack(abstract_state)
         if record is not None:  # derived physics it left out comes back as zeros
             lacking = [k for k in want if k not in record.get("arrays", {})]
-            needed = [k for k in lacking if not derived_physics(k)]
+            needed = [k for k in lacking if not may_lack(k)]
             if needed:
                 raise CheckpointError(
                     f"checkpoint {where} lacks arrays this run needs: {', '.join(needed[:5])}"

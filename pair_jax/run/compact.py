@@ -1,4 +1,5 @@
-"""What a full checkpoint holds: only the state that the next call reads, exactly.
+"""Compacting full checkpoints: a checkpoint holds only the state that the next call
+reads, exactly.
 
 Full checkpoints (``pair_jax.run.checkpoint``) resume a run bit for bit on the same kind of
 machine. Between two compiled calls some of the state is dead: every phase starts by
@@ -10,15 +11,17 @@ and ``next_index`` are kept.
 
 Two more parts are held in fewer bytes, exactly (``strip`` / ``fill`` again):
 
-* env physics: of each env's ``mjx.Data`` only MuJoCo's integration state
-  (``checkpoint.PHYSICS_STATE``: time, qpos, qvel, act, history, qacc_warmstart, plugin_state, ctrl,
-  applied forces, eq_active, mocap, userdata), which is all ``mjx.step`` reads; every
+* env physics: of each env's ``mjx.Data`` only MuJoCo's integration state (the env's
+  ``GoalEnv.integration_fields``, ``envs_mjx.base.MJX_INTEGRATION``: time, qpos, qvel, act,
+  history, qacc_warmstart, plugin_state, ctrl, applied forces, eq_active, mocap,
+  userdata), which is all ``mjx.step`` reads; every
   derived field (kinematics, inertia, contacts, constraint Jacobians, forces) is
   recomputed by the next step from it, and comes back as zeros. The envs read no other
   field of the state before stepping (``Stacking``, ``AntMaze`` and ``Push`` read qpos,
   qvel and ctrl).
 * the episodes in progress (``pack_episodes``): the observation columns that the env's
-  ``relabel`` rewrites from the goal and the other columns (the desired goal, and for
+  ``relabel`` rewrites from the goal and the other columns (``GoalEnv.relabel_columns``:
+  the desired goal, and for
   stacking the achieved goal and the is-target flags) are left out and recomputed by
   ``relabel`` under the episode's goal; the achieved goals are left out where the
   observation holds them (``GoalEnv.achieved_goal``); the rewards (0 on every
@@ -33,13 +36,13 @@ Two more parts are held in fewer bytes, exactly (``strip`` / ``fill`` again):
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from mujoco import mjx
 
 from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.config import TrainConfig
@@ -58,6 +61,13 @@ def dead_fields(trainer) -> tuple[str, ...]:
     return dead
 
 
+def physics_fields(trainer, state: Any) -> tuple[str, ...] | None:
+    """The fields of the envs' physics state that a checkpoint of ``state`` holds (the
+    env's ``integration_fields``; None: all of them)."""
+    env_state = getattr(state, "env_state", None)
+    return trainer.env.integration_fields(getattr(env_state, "pipeline_state", None))
+
+
 def _empty(x):
     if isinstance(x, jax.ShapeDtypeStruct):
         return jax.ShapeDtypeStruct((0,), x.dtype)
@@ -68,13 +78,12 @@ def strip(trainer, state: Any, pack: bool = True) -> Any:
     """``state`` (arrays or ``ShapeDtypeStruct``s) as a checkpoint holds it: its dead
     fields and derived physics as empty arrays, its episodes in progress packed
     (``pack_episodes``; ``pack=False``: whole)."""
-    dead = dead_fields(trainer)
-    mjx_data = isinstance(getattr(getattr(state, "env_state", None), "pipeline_state", None),
-                          mjx.Data)
+    dead, physics = dead_fields(trainer), physics_fields(trainer, state)
 
     def one(path, x):
         name = dotted(path)
-        return _empty(x) if under(name, dead) or (mjx_data and derived_physics(name)) else x
+        derived = physics is not None and derived_physics(name, physics)
+        return _empty(x) if under(name, dead) or derived else x
 
     out = jax.tree_util.tree_map_with_path(one, state)
     asm = getattr(out, "assembler", None)
@@ -111,32 +120,15 @@ class PackedAssembler:
     packed: Any
 
 
-def _obs_codec(trainer):
+def obs_codec(env) -> tuple[np.ndarray, float] | None:
     """``(kept, fill)`` of the episodes' observations: the column indices a checkpoint
-    holds and the value the others take before ``relabel`` rewrites them; ``None`` when
-    ``relabel`` rewrites nothing. A column is left out when setting it to ``fill``
-    changes no entry of ``relabel``'s output (tried column by column and then all
-    together, on random observations and goals)."""
-    if hasattr(trainer, "_obs_codec"):
-        return trainer._obs_codec
-    env = trainer.env
-    obs_size, goal_size, fill_value = int(env.observation_size), int(env.goal_size), -1.0
-    rng = np.random.default_rng(0)
-    obs = jnp.asarray(rng.normal(size=(32, obs_size)), jnp.float32)
-    goal = jnp.asarray(rng.normal(size=(32, goal_size)), jnp.float32)
-    relabel = jax.jit(env.relabel)
-    want = np.asarray(relabel(obs, goal))
-
-    def same(cols):
-        return np.array_equal(np.asarray(relabel(obs.at[:, cols].set(fill_value), goal)), want)
-
-    dropped = [j for j in range(obs_size) if same([j])]
-    codec = None
-    if dropped and same(dropped):
-        kept = np.asarray([j for j in range(obs_size) if j not in set(dropped)], np.int32)
-        codec = (kept, fill_value)
-    trainer._obs_codec = codec
-    return codec
+    holds and the value the others take before ``relabel`` rewrites them (the env's
+    ``relabel_columns``); ``None`` when ``relabel`` rewrites none."""
+    dropped = set(env.relabel_columns())
+    if not dropped:
+        return None
+    kept = [j for j in range(int(env.observation_size)) if j not in dropped]
+    return np.asarray(kept, np.int32), -1.0
 
 
 def _bits(x: jax.Array) -> jax.Array:
@@ -156,15 +148,15 @@ def _next_obs(obs: jax.Array, length: jax.Array, current_obs: jax.Array) -> jax.
     return jnp.where(last, current_obs[..., None, :], ahead)
 
 
-def _achieved_goal_fn(trainer):
+def _achieved_goal_fn(env):
     """The env's ``achieved_goal(obs)`` where its observations hold the achieved goal."""
-    fn = getattr(trainer.env, "achieved_goal", None)
-    probe = jax.ShapeDtypeStruct((int(trainer.env.observation_size),), jnp.float32)
+    fn = getattr(env, "achieved_goal", None)
+    probe = jax.ShapeDtypeStruct((int(env.observation_size),), jnp.float32)
     return fn if fn is not None and jax.eval_shape(fn, probe) is not None else None
 
 
-def _narrow_actions(trainer, action):
-    bins = getattr(trainer.env, "action_bins", None)
+def _narrow_actions(env, action):
+    bins = getattr(env, "action_bins", None)
     if bins and bins <= 127 and jnp.issubdtype(action.dtype, jnp.integer):
         return jnp.int8
     return None
@@ -175,9 +167,10 @@ def pack_episodes(trainer, cur: Any, current_obs: Any) -> Any:
     ``ShapeDtypeStruct``s) as a checkpoint holds them (see the module docstring);
     ``current_obs``: the envs' observations now ``[..., B, O]``. Returns ``None`` for
     concrete episodes that would not come back bit for bit (kept whole then)."""
-    codec = _obs_codec(trainer)
-    ag_of_obs = _achieved_goal_fn(trainer)
-    narrow = _narrow_actions(trainer, cur.action)
+    env = trainer.env
+    codec = obs_codec(env)
+    ag_of_obs = _achieved_goal_fn(env)
+    narrow = _narrow_actions(env, cur.action)
     if isinstance(cur.obs, jax.ShapeDtypeStruct):
         def like(x, shape, dtype=None):
             return jax.ShapeDtypeStruct(shape, dtype or x.dtype,
@@ -187,8 +180,8 @@ def pack_episodes(trainer, cur: Any, current_obs: Any) -> Any:
         ag = _empty(cur.achieved_goal) if ag_of_obs is not None else cur.achieved_goal
         return cur.replace(obs=obs, action=action, achieved_goal=ag, reward=_empty(cur.reward),
                            mask=_empty(cur.mask))
-    packed = _pack_jit(trainer, codec, ag_of_obs, narrow)(cur, current_obs)
-    exact, packed = packed
+    kept = None if codec is None else tuple(codec[0].tolist())
+    exact, packed = _pack_checked(env, kept, narrow, cur, current_obs)
     if not bool(to_host(exact)):
         return None
     return packed.replace(reward=_empty(cur.reward), mask=_empty(cur.mask),
@@ -196,34 +189,29 @@ def pack_episodes(trainer, cur: Any, current_obs: Any) -> Any:
                           else packed.achieved_goal)
 
 
-def _pack_jit(trainer, codec, ag_of_obs, narrow):
-    key = ("_pack_episodes_fn", codec is None, ag_of_obs is None, narrow)
-    if getattr(trainer, "_pack_key", None) == key:
-        return trainer._pack_fn
+@partial(jax.jit, static_argnums=(0, 1, 2))
+def _pack_checked(env, kept: tuple[int, ...] | None, narrow, cur, current_obs):
+    """``(exact, packed)``: ``cur`` packed (observation columns ``kept``, actions as
+    ``narrow``) and whether unpacking gives its recorded steps back bit for bit."""
+    codec = None if kept is None else (np.asarray(kept, np.int32), -1.0)
+    packed = cur.replace(
+        obs=cur.obs if codec is None else jnp.take(cur.obs, jnp.asarray(codec[0]), axis=-1),
+        action=cur.action if narrow is None else cur.action.astype(narrow))
+    back = _unpack(env, codec, _achieved_goal_fn(env), narrow, packed, current_obs, cur)
+    steps = jnp.arange(cur.obs.shape[-2]) < cur.length[..., None]  # [..., B, L]
 
-    def fn(cur, current_obs):
-        packed = cur.replace(
-            obs=cur.obs if codec is None else jnp.take(cur.obs, jnp.asarray(codec[0]), axis=-1),
-            action=cur.action if narrow is None else cur.action.astype(narrow))
-        back = _unpack(trainer, codec, ag_of_obs, narrow, packed, current_obs, cur)
-        steps = jnp.arange(cur.obs.shape[-2]) < cur.length[..., None]  # [..., B, L]
+    def agree(x, y):
+        same = _bits(x) == _bits(y)
+        return jnp.all(same | ~steps.reshape(steps.shape + (1,) * (x.ndim - steps.ndim)))
 
-        def agree(x, y):
-            same = _bits(x) == _bits(y)
-            return jnp.all(same | ~steps.reshape(steps.shape + (1,) * (x.ndim - steps.ndim)))
-
-        exact = (agree(back.obs, cur.obs) & agree(back.action, cur.action)
-                 & agree(back.achieved_goal, cur.achieved_goal)
-                 & agree(back.reward, cur.reward) & ~jnp.any(cur.mask))
-        return exact, packed
-
-    trainer._pack_key, trainer._pack_fn = key, jax.jit(fn)
-    return trainer._pack_fn
+    exact = (agree(back.obs, cur.obs) & agree(back.action, cur.action)
+             & agree(back.achieved_goal, cur.achieved_goal)
+             & agree(back.reward, cur.reward) & ~jnp.any(cur.mask))
+    return exact, packed
 
 
-def _unpack(trainer, codec, ag_of_obs, narrow, packed, current_obs, like):
+def _unpack(env, codec, ag_of_obs, narrow, packed, current_obs, like):
     """The episodes of ``packed`` whole (``like``: their shapes)."""
-    env = trainer.env
     obs = packed.obs
     if codec is not None:
         kept, fill_value = codec
@@ -242,14 +230,15 @@ def _unpack(trainer, codec, ag_of_obs, narrow, packed, current_obs, like):
 
 def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
     """Inverse of ``pack_episodes``, placed like ``like`` (the abstract episodes)."""
-    codec = _obs_codec(trainer)
-    ag_of_obs = _achieved_goal_fn(trainer)
+    env = trainer.env
+    codec = obs_codec(env)
+    ag_of_obs = _achieved_goal_fn(env)
     narrow = None if packed.action.dtype == like.action.dtype else packed.action.dtype
     if packed.obs.shape == like.obs.shape:
         codec = None
 
     def fn(p, o):
-        return _unpack(trainer, codec, ag_of_obs, narrow, p, o, like)
+        return _unpack(env, codec, ag_of_obs, narrow, p, o, like)
 
     if getattr(like.obs, "sharding", None) is not None:  # the run's mesh
         return jax.jit(fn, out_shardings=jax.tree.map(lambda a: a.sharding, like))(
@@ -268,14 +257,17 @@ def restore_full(ckpt, step: int, trainer, cfg: TrainConfig):
         want = jax.tree_util.tree_map_with_path(
             lambda p, x, a: a if not int(np.prod(x.shape)) and jax.tree_util.keystr(p) in saved
             else x, want, abstract)
+    physics = physics_fields(trainer, abstract)
+    may_lack = (lambda name: False) if physics is None else partial(derived_physics,
+                                                                    kept=physics)
     try:
-        state, meta = ckpt.restore(step, want, cfg)
+        state, meta = ckpt.restore(step, want, cfg, may_lack)
     except CheckpointError as e:
         if saved is not None or "could not be read" not in str(e):
             raise
-        return ckpt.restore(step, abstract, cfg)  # written with the stores (older pair-jax)
+        return ckpt.restore(step, abstract, cfg, may_lack)  # with the stores (older pair-jax)
     return fill(trainer, state, abstract), meta
 
 
-__all__ = ["PackedAssembler", "dead_fields", "fill", "pack_episodes", "restore_full", "strip",
-           "unpack_episodes"]
+__all__ = ["PackedAssembler", "dead_fields", "fill", "obs_codec", "pack_episodes",
+           "physics_fields", "restore_full", "strip", "unpack_episodes"]
