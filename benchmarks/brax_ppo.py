@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import jax
 
-    from benchmarks.throughput import _versions, write_record
+    from benchmarks.workers import versions, write_record
 
     hidden = tuple(args.hidden)
     cfg = ours_config(args.env, args.num_envs, args.unroll, args.minibatches, args.epochs, hidden,
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0]
     record = {
         "benchmark": "brax_ppo_vs_ours", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "device": device.device_kind, "platform": device.platform, "versions": _versions(),
+        "device": device.device_kind, "platform": device.platform, "versions": versions(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "env": args.env, "num_envs": args.num_envs,
         "unroll_length": args.unroll, "num_minibatches": args.minibatches, "num_epochs": args.epochs,
         "hidden": list(hidden), "iterations": args.iterations, "rows": [],

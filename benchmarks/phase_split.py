@@ -128,11 +128,11 @@ def execute_all(trainer, ps, subgoals, rng):
 
 
 def _timed(fn, args: tuple, repeats: int):
-    """speed's ``_timed_part``: (compile s, median steady s, output); ``repeats`` 0 times
+    """speed's ``timed_part``: (compile s, median steady s, output); ``repeats`` 0 times
     the first call after the compilation."""
-    from benchmarks.speed import _timed_part
+    from benchmarks.speed import timed_part
 
-    return _timed_part(fn, args, repeats)
+    return timed_part(fn, args, repeats)
 
 
 def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
@@ -232,7 +232,7 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
         "demo_capacity": cfg.pair.stores.demo_capacity,
         "bc_batch_size": cfg.pair.bc.batch_size,
         "failures": int(jnp.sum(ps.failures.valid)),
-        "online_episodes": int(online_metrics["episodes"]),
+        "online_episodes": int(online_metrics["episodes"].value),
         "dataset_transitions": transitions,
         "parts": parts, "parts_seconds": total,
         "phase_seconds": phase_s, "phase_seconds_measured": measured,
@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import jax
 
-    from benchmarks.throughput import _versions, write_record
+    from benchmarks.workers import versions, write_record
     from pair_jax import config
 
     try:
@@ -311,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0]
     record = {
         "benchmark": "phase_split", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "device": device.device_kind, "platform": device.platform, "versions": _versions(),
+        "device": device.device_kind, "platform": device.platform, "versions": versions(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "scale": args.scale,
         "overrides": args.set, "rows": [row],
     }

@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.worker:
         print("RESULT " + json.dumps(_point(args, args.devices[0])))
         return 0
-    from throughput import _versions, parent_process, run_worker, write_record
+    from workers import parent_process, run_worker, versions, write_record
 
     if not args.in_process:
         parent_process()  # it counts the devices: no GPU memory taken from the workers
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     record = {
         "benchmark": "scaling", "date": datetime.datetime.now(datetime.UTC).isoformat(),
         "device": device.device_kind, "platform": device.platform, "visible_devices": visible,
-        "versions": _versions(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
+        "versions": versions(), "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
     }
     if args.out and rows:
         print("wrote " + write_record(record, args.out, f"scaling-{args.env}-{args.algo}"))

@@ -27,6 +27,9 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+from benchmarks import workers  # noqa: E402  (after ROOT is on the path)
+from benchmarks.workers import bench_config, peak_bytes, versions, write_record  # noqa: E402
+
 #: one lever = config changes, an unroll length, XLA flags (added to the caller's) or
 #: donation of the state buffers; "default" is the baseline every lever is compared to
 LEVERS: dict[str, dict] = {
@@ -71,7 +74,7 @@ def _compile(jitted, *args):
     return compiled, time.perf_counter() - t0
 
 
-def _timed_part(fn, args: tuple, repeats: int):
+def timed_part(fn, args: tuple, repeats: int):
     """(compile s, median steady s, output) of the jitted ``fn(*args)`` on fixed args;
     ``repeats`` 0: the first call after the (AOT) compilation is the one timed, no
     warm-up."""
@@ -88,15 +91,8 @@ def _timed_part(fn, args: tuple, repeats: int):
     return compile_s, statistics.median(times), out
 
 
-def _peak_bytes() -> int | None:
-    import jax
-
-    return (jax.devices()[0].memory_stats() or {}).get("peak_bytes_in_use")
-
-
 def make_config(bench: dict, changes: dict | None = None, num_seeds: int = 1):
-    """``throughput.bench_config`` of ``bench`` with ``changes`` (dotted config fields)."""
-    from benchmarks.throughput import bench_config
+    """``workers.bench_config`` of ``bench`` with ``changes`` (dotted config fields)."""
     from pair_jax import config
 
     cfg = bench_config(bench["env"], bench["num_envs"], bench["unroll"], bench["iterations"],
@@ -124,7 +120,7 @@ def breakdown(cfg, repeats: int, physics: bool = True, profile_dir: str | None =
     parts: dict[str, dict] = {}
 
     def record(name, fn, args):
-        compile_s, seconds, out = _timed_part(fn, args, repeats)
+        compile_s, seconds, out = timed_part(fn, args, repeats)
         parts[name] = {"seconds": seconds, "compile_s": compile_s,
                        "steps_per_s": p.num_envs * p.unroll_length / seconds}
         return out
@@ -270,7 +266,7 @@ def run_spec(spec: dict) -> dict:
         "minibatch": p.num_envs * p.unroll_length // p.num_minibatches,
         "iterations_per_call": cfg.run.iterations_per_call,
         "policy_hidden": list(cfg.network.policy_hidden), "network": cfg.network.kind,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""), "peak_gpu_bytes": _peak_bytes(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""), "peak_gpu_bytes": peak_bytes(),
         "jnp_dtype": str(jnp.zeros(()).dtype),
     })
     return row
@@ -281,9 +277,8 @@ def run_worker(spec: dict, label: str, xla_flags: str = "", timeout: float | Non
                ) -> dict | None:
     """``run_spec(spec)`` in a fresh process with ``xla_flags`` added to ``XLA_FLAGS``;
     its ``RESULT`` row, or None (its stderr printed) when it failed or timed out."""
-    from benchmarks import throughput
 
-    return throughput.run_worker(__file__, ["--worker", json.dumps(spec)], label, xla_flags,
+    return workers.run_worker(__file__, ["--worker", json.dumps(spec)], label, xla_flags,
                                  timeout)
 
 
@@ -305,18 +300,16 @@ def _record(kind: str, args, rows: list[dict], extra: dict | None = None) -> dic
 
     import jax
 
-    from benchmarks.throughput import _versions
 
     device = jax.devices()[0]
     return {"benchmark": kind, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "device": device.device_kind, "platform": device.platform, "versions": _versions(),
+            "device": device.device_kind, "platform": device.platform, "versions": versions(),
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "env": args.env,
             "env_options": list(args.env_option), "rows": rows, **(extra or {})}
 
 
 def _write(record: dict, args, stem: str, quiet: bool = False) -> None:
     """Writes ``record`` (rewritten whole each time: the same stem, the same file)."""
-    from benchmarks.throughput import write_record
 
     if args.out and record["rows"]:
         path = write_record(record, args.out, stem)

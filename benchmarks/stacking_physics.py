@@ -44,7 +44,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 
-from throughput import _peak_bytes, _timed, _versions, parent_process, worker_env, write_record
+from workers import parent_process, peak_bytes, timed, versions, worker_env, write_record
 
 #: one lever at a time against the default 6-cube gripper scene (StackingConfig overrides)
 LEVERS: dict[str, dict] = {  # the likeliest gains first: a sweep cut short has measured them
@@ -139,7 +139,7 @@ def bench_point(overrides: dict, num_envs: int, steps: int, repeats: int) -> dic
         return s, succ.sum(), finite.all()
 
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
-    first, t, (state, successes, finite) = _timed(jax.jit(run), state, jax.random.PRNGKey(1),
+    first, t, (state, successes, finite) = timed(jax.jit(run), state, jax.random.PRNGKey(1),
                                                   repeats=repeats)
     cfg = base.config
     row = {
@@ -147,7 +147,7 @@ def bench_point(overrides: dict, num_envs: int, steps: int, repeats: int) -> dic
         "steps": steps, "control_hz": 1.0 / (cfg.timestep * cfg.substeps),
         "control_steps_per_s": num_envs * steps / t, "compile_s": first - t,
         "random_successes": int(successes), "finite": bool(finite),
-        "peak_gpu_bytes": _peak_bytes(), "device": jax.devices()[0].device_kind,
+        "peak_gpu_bytes": peak_bytes(), "device": jax.devices()[0].device_kind,
     }
     for name in ("variant", "n_cubes", "timestep", "substeps", "solver_iterations",
                  "ls_iterations", "tolerance", "cone", "impratio", "cube_condim", "palm_condim",
@@ -171,7 +171,7 @@ def breakdown(env, data, repeats: int) -> dict:
     }
     ms = {}
     for name, fn in parts.items():
-        _, t, _ = _timed(jax.jit(jax.vmap(fn)), data, repeats=max(repeats, 3))
+        _, t, _ = timed(jax.jit(jax.vmap(fn)), data, repeats=max(repeats, 3))
         ms[f"{name}_ms"] = 1e3 * t
     step = ms["physics_step_ms"]
     ms["collision_frac"] = ms["collision_ms"] / step
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
             record = {
                 "benchmark": stem,
                 "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-                "device": r["device"], "versions": _versions(),
+                "device": r["device"], "versions": versions(),
                 "xla_flags": os.environ.get("XLA_FLAGS", ""), "check_envs": args.check_envs,
                 "rows": rows,
             }

@@ -26,7 +26,6 @@ import argparse
 import datetime
 import json
 import os
-import subprocess
 import sys
 import time
 
@@ -34,123 +33,19 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
-def _versions() -> dict[str, str]:
-    import importlib.metadata as md
+from benchmarks.workers import (  # noqa: E402  (after ROOT is on the path)
+    bench_config,
+    parent_process,
+    peak_bytes,
+    run_worker,
+    timed,
+    versions,
+    worker_env,
+    write_record,
+)
 
-    out = {}
-    for pkg in ["jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax"]:
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            out[pkg] = "missing"
-    out["python"] = sys.version.split()[0]
-    return out
-
-
-def _peak_bytes() -> int | None:
-    import jax
-
-    stats = jax.devices()[0].memory_stats() or {}
-    return stats.get("peak_bytes_in_use")
-
-
-_PREALLOCATE = "XLA_PYTHON_CLIENT_PREALLOCATE"
-_WORKER_PREALLOCATE = os.environ.get(_PREALLOCATE)  # what the workers get: the caller's
-
-
-def parent_process() -> None:
-    """Makes this process (one that starts measuring workers) take no GPU memory ahead:
-    its config checks (the memory estimate asks the device for its limit) and device
-    name would otherwise start the GPU backend, which preallocates most of the card and
-    leaves a worker none (cuSolver then fails to create its handle). Call before JAX
-    starts a backend; workers get the caller's own setting back (``worker_env``)."""
-    os.environ[_PREALLOCATE] = "false"
-
-
-def worker_env(xla_flags: str = "") -> dict[str, str]:
-    """The environment of a measuring worker: the caller's, with ``xla_flags`` added
-    to ``XLA_FLAGS`` and without ``parent_process``'s no-preallocation setting."""
-    env = dict(os.environ)
-    env.pop(_PREALLOCATE, None)
-    if _WORKER_PREALLOCATE is not None:
-        env[_PREALLOCATE] = _WORKER_PREALLOCATE
-    if xla_flags:
-        env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {xla_flags}".strip()
-    return env
-
-
-def run_worker(script: str, argv: list[str], label: str, xla_flags: str = "",
-               timeout: float | None = None) -> dict | None:
-    """Runs ``script argv`` (a ``--worker`` call) in a fresh process (``worker_env``), so
-    that its peak GPU memory is its own; returns its ``RESULT`` row, or None (its stderr
-    printed) when it failed or ran past ``timeout`` seconds."""
-    try:
-        proc = subprocess.run([sys.executable, os.path.abspath(script), *argv],
-                              capture_output=True, text=True, check=False,
-                              env=worker_env(xla_flags), timeout=timeout)
-    except subprocess.TimeoutExpired:
-        print(f"{label}: timed out after {timeout:.0f} s", file=sys.stderr, flush=True)
-        return None
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    if proc.returncode or not lines:
-        print(f"{label} failed:\n{proc.stderr[-3000:]}", file=sys.stderr, flush=True)
-        return None
-    return json.loads(lines[-1][len("RESULT "):])
-
-
-def write_record(record: dict, out_dir: str, stem: str) -> str:
-    """Writes ``record`` to ``out_dir/<stem>-<device>-<date>.json``; returns the path."""
-    os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, f"{stem}-{record['device'].replace(' ', '_')}-"
-                                 f"{record['date'][:10]}.json")
-    with open(path, "w") as f:
-        json.dump(record, f, indent=2)
-    return path
-
-
-def _timed(fn, *args, repeats: int):
-    """(first-call seconds, median steady seconds, result)."""
-    import jax
-
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return first, times[len(times) // 2], out
-
-
-def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
-                 epochs: int, scale: str = "gpu", hidden: tuple[int, ...] | None = None,
-                 env_options: tuple[str, ...] = ()):
-    """The ``TrainConfig`` one point measures: the ``scale`` preset of ``env_name`` run
-    as PPO with the given batch shape and env options; ``hidden`` (if given) replaces
-    both MLPs' hidden layer sizes."""
-    import jax
-
-    import envs_mjx
-    from pair_jax import config, presets
-    from pair_jax.env_options import env_overrides
-
-    cfg = presets.preset(env_name, scale)
-    changes = {
-        "algo": "ppo", "ppo.num_envs": num_envs, "ppo.unroll_length": unroll,
-        "ppo.num_minibatches": minibatches, "ppo.num_epochs": epochs,
-        "run.iterations_per_call": iterations, "run.progress": False,
-        "env_options": tuple(env_options),
-    }
-    if hidden:
-        changes.update({"network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden)})
-    cfg = config.replace(cfg, **changes)
-    if cfg.curriculum.enabled:  # one level per entry of the env's task_params
-        env = envs_mjx.make(env_name, **env_overrides(cfg))
-        levels = jax.eval_shape(env.default_task_params).shape[0]
-        cfg = config.replace(cfg, **{"curriculum.n_levels": levels})
-    return cfg.validate()
+__all__ = ["bench_config", "bench_point", "main", "parent_process", "run_worker", "worker_env",
+           "write_record"]
 
 
 def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, minibatches: int,
@@ -177,7 +72,7 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
 
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), num_envs))
     physics_jit = jax.jit(physics)
-    p_first, p_time, _ = _timed(physics_jit, state, jax.random.PRNGKey(1), repeats=repeats)
+    p_first, p_time, _ = timed(physics_jit, state, jax.random.PRNGKey(1), repeats=repeats)
     physics_sps = num_envs * physics_steps / p_time
 
     ts = trainer.init(jax.random.PRNGKey(0))
@@ -185,7 +80,7 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
     lowered = trainer.train_call.lower(ts)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    _, e_time, _ = _timed(lambda t: compiled(t)[1], ts, repeats=repeats)
+    _, e_time, _ = timed(lambda t: compiled(t)[1], ts, repeats=repeats)
     e2e_sps = num_envs * unroll * iterations / e_time
     return {
         "env": env_name, "num_envs": num_envs, "unroll_length": unroll,
@@ -194,7 +89,7 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
         "physics_steps_per_s": physics_sps, "physics_compile_s": p_first - p_time,
         "e2e_steps_per_s": e2e_sps, "e2e_compile_s": compile_s,
         "e2e_over_physics": e2e_sps / physics_sps,
-        "peak_gpu_bytes": _peak_bytes(),
+        "peak_gpu_bytes": peak_bytes(),
         "policy_hidden": list(cfg.network.policy_hidden), "scale": scale,
         "network": cfg.network.kind, "env_options": list(env_options),
         "observation_size": trainer.env.observation_size,
@@ -310,7 +205,7 @@ def main(argv: list[str] | None = None, prog: str | None = None) -> int:
     device = jax.devices()[0]
     record = {
         "benchmark": "throughput", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-        "device": device.device_kind, "platform": device.platform, "versions": _versions(),
+        "device": device.device_kind, "platform": device.platform, "versions": versions(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""), "env_options": args.env_option, "rows": rows,
     }
     if args.out and rows:

@@ -341,7 +341,7 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
     """The experiment's JSON summary: per run, its last evaluation and its speed."""
     import jax
 
-    from benchmarks.throughput import _versions
+    from benchmarks.workers import versions
     from pair_jax import __version__
 
     runs = {}
@@ -364,7 +364,7 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
     return {"experiment": name, "env": exp.env, "paper": exp.note,
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
             "device": jax.devices()[0].device_kind, "backend": jax.default_backend(),
-            "versions": {"pair_jax": __version__, **_versions()},
+            "versions": {"pair_jax": __version__, **versions()},
             "runs": runs}
 
 

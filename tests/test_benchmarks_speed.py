@@ -378,10 +378,10 @@ def test_measuring_parent_takes_no_gpu_memory_from_its_workers(monkeypatch, tmp_
     asks the device) and names the device: with the card preallocated by it, a worker
     failed to create its cuSolver handle (H100, 2026-12-15). The parent preallocates
     nothing; a worker gets the caller's own setting back."""
-    from benchmarks import throughput
+    from benchmarks import throughput, workers
 
     monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
-    monkeypatch.setattr(throughput, "_WORKER_PREALLOCATE", None)
+    monkeypatch.setattr(workers, "WORKER_PREALLOCATE", None)
     throughput.parent_process()
     import os
 
@@ -389,7 +389,7 @@ def test_measuring_parent_takes_no_gpu_memory_from_its_workers(monkeypatch, tmp_
     env = throughput.worker_env("--xla_foo=1")
     assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in env
     assert env["XLA_FLAGS"].endswith("--xla_foo=1")
-    monkeypatch.setattr(throughput, "_WORKER_PREALLOCATE", "true")  # the user's own choice
+    monkeypatch.setattr(workers, "WORKER_PREALLOCATE", "true")  # the user's own choice
     assert throughput.worker_env()["XLA_PYTHON_CLIENT_PREALLOCATE"] == "true"
     probe = tmp_path / "probe.py"
     probe.write_text("import json, os\n"

@@ -9,6 +9,7 @@ from flax import struct
 from envs_mjx.base import State
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks.curriculum import LEVEL_KEY
+from pair_jax.blocks.tree import Flag, Sum
 from pair_jax.nets.networks import Networks
 
 
@@ -64,12 +65,12 @@ def rollout(env: AutoReset, nets: Networks, params, state: State, rng, length: i
     return jax.lax.scan(body, state, jax.random.split(rng, length))
 
 
-def episode_stats(tr: Transition) -> dict[str, jax.Array]:
-    """Sums over a rollout: finished episodes, successes, finite-observation flag
-    (``next_obs`` may be a pytree, e.g. phasic DT's contexts)."""
+def episode_stats(tr: Transition) -> dict[str, Sum | Flag]:
+    """Sums over a rollout: finished episodes, successes (``Sum``s), finite-observation
+    flag (a ``Flag``; ``next_obs`` may be a pytree, e.g. phasic DT's contexts)."""
     return {
-        "episodes": tr.done.sum(),
-        "successes": (tr.success * tr.done).sum(),
-        "finite_obs": jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tr.next_obs)
-                                 if jnp.issubdtype(x.dtype, jnp.inexact)]).all(),
+        "episodes": Sum(tr.done.sum()),
+        "successes": Sum((tr.success * tr.done).sum()),
+        "finite_obs": Flag(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tr.next_obs)
+                                      if jnp.issubdtype(x.dtype, jnp.inexact)]).all()),
     }

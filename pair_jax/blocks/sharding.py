@@ -17,6 +17,7 @@ config are ``pair_jax.run.parallel``.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -31,8 +32,6 @@ from pair_jax.errors import ConfigError
 
 AXIS = "data"
 """the mesh axis that batches are split on"""
-
-_ACTIVE: list[Mesh] = []
 
 
 # ---------------------------------------------------------------------- devices
@@ -112,18 +111,31 @@ def place(value: np.ndarray, like: Any) -> jax.Array:
 
 
 # ----------------------------------------------------------- inside a program
-@contextlib.contextmanager
-def using(mesh: Mesh):
-    """Makes ``mesh`` the one ``constrain`` uses while tracing."""
-    _ACTIVE.append(mesh)
-    try:
-        yield mesh
-    finally:
-        _ACTIVE.pop()
+class Tracing(threading.local):
+    """The meshes being traced for, innermost last (one stack per thread): ``MeshJit``
+    traces its program inside ``using(mesh)``, and ``constrain`` reads ``active``."""
+
+    def __init__(self):
+        self.meshes: list[Mesh] = []
+
+    @contextlib.contextmanager
+    def using(self, mesh: Mesh):
+        """Makes ``mesh`` the one ``constrain`` uses while tracing."""
+        self.meshes.append(mesh)
+        try:
+            yield mesh
+        finally:
+            self.meshes.pop()
+
+    def active(self) -> Mesh | None:
+        return self.meshes[-1] if self.meshes else None
 
 
-def active_mesh() -> Mesh | None:
-    return _ACTIVE[-1] if _ACTIVE else None
+TRACING = Tracing()
+"""the one owner of the meshes being traced for"""
+
+using = TRACING.using
+active_mesh = TRACING.active
 
 
 def constrain(tree: Any, axis: int = 0) -> Any:

@@ -9,6 +9,8 @@ the trainers is passed in:
 * ``collect(state, rng) -> (state, transitions [T, B])``: the envs stepped, and whatever
   the collection carries with them (PAIR's episodes in progress and stores) moved on in
   the returned state (``blocks.rollout.rollout``, ``blocks.collect.collect``).
+The metrics carry their kinds (``blocks.tree``: ``Sum``, ``Flag``, plain means).
+
 * a ``Learner``: ``learner(state, transitions, *keys) -> (state, metrics)`` updates what
   it trains (``PPOLearner``: PPO, SIL's joined loss, or nothing for GCSL;
   ``trainers.awac.AWACLearner``: the replay buffer and AWAC steps), with ``keys`` PRNG
@@ -28,7 +30,7 @@ from pair_jax.blocks import ppo, sharding
 from pair_jax.blocks.curriculum import curriculum_update
 from pair_jax.blocks.rollout import Transition, episode_stats
 from pair_jax.blocks.sil import JointBatch, joint_loss, sample_sl_batch
-from pair_jax.blocks.tree import all_finite
+from pair_jax.blocks.tree import Flag, all_finite
 from pair_jax.config import CurriculumConfig, PAIRConfig, PPOConfig
 
 Collect = Callable[[Any, jax.Array], tuple[Any, Transition]]
@@ -104,7 +106,8 @@ class Iteration:
         state, learned = self.learner(state, tr, *k_learn)
         if not self.learner.stats_first:
             state = state.replace(params=self.update_obs_stats(state.params, tr.obs))
-        metrics = {**episode_stats(tr), **learned, "finite_params": all_finite(state.params)}
+        metrics = {**episode_stats(tr), **learned,
+                   "finite_params": Flag(all_finite(state.params))}
         cur_state, env_state = state.curriculum, state.env_state
         if self.curriculum is not None:
             cur_state, env_state = curriculum_update(self.curriculum, cur_state, env_state, tr)

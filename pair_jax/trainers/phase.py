@@ -67,7 +67,7 @@ from pair_jax.blocks.episodes import (
     store_clear,
     store_init,
 )
-from pair_jax.blocks.tree import all_finite, strong_types, summarize
+from pair_jax.blocks.tree import Flag, Last, Sum, all_finite, strong_types, summarize, values
 from pair_jax.config import BCConfig, TrainConfig
 from pair_jax.trainers.base import Trainer
 from pair_jax.trainers.iteration import Iteration, PPOLearner
@@ -332,7 +332,7 @@ class PhaseTrainer(Trainer):
             ps, demos, aug_metrics, steps = augment_and_offline(ps)
         metrics.update(aug_metrics)
         if algo.offline_bc:
-            metrics["finite_params"] = metrics["finite_params"] & all_finite(ps.params)
+            metrics["finite_params"] = Flag(metrics["finite_params"].value & all_finite(ps.params))
         ps = ps.replace(
             demos=demos,
             rng=rng,
@@ -340,7 +340,7 @@ class PhaseTrainer(Trainer):
             phase=ps.phase + 1,
             reduction_steps=ps.reduction_steps + steps,
         )
-        metrics.update({"phase": ps.phase, "reduction_steps": ps.reduction_steps})
+        metrics.update({"phase": Last(ps.phase), "reduction_steps": Last(ps.reduction_steps)})
         return ps, metrics
 
     def online_phase(self, ps: PhaseState) -> tuple[PhaseState, dict]:
@@ -358,8 +358,9 @@ class PhaseTrainer(Trainer):
             return ps, {**summarize(online), "online/iterations": jnp.asarray(n, jnp.int32)}
 
         # running sums of the metrics (flags: and-ed), as ``summarize`` reduces them
-        start = {k: jnp.full(x.shape, k.startswith("finite"), x.dtype)
-                 for k, x in jax.eval_shape(self.iteration, ps)[1].items()}
+        shapes = jax.eval_shape(self.iteration, ps)[1]
+        start = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        start = {k: Flag(~v.value) if isinstance(v, Flag) else v for k, v in start.items()}
 
         def go_on(carry):
             ps, i, _ = carry
@@ -368,12 +369,13 @@ class PhaseTrainer(Trainer):
         def body(carry):
             ps, i, sums = carry
             ps, m = self.iteration(ps)
-            sums = {k: sums[k] & m[k] if k.startswith("finite") else sums[k] + m[k] for k in m}
+            sums = {k: Flag(sums[k].value & m[k].value) if isinstance(m[k], Flag)
+                    else jax.tree.map(jnp.add, sums[k], m[k]) for k in m}
             return ps, i + 1, sums
 
         ps, count, sums = jax.lax.while_loop(go_on, body, (ps, jnp.zeros((), jnp.int32), start))
-        metrics = {k: v if k.startswith("finite") or k in ("episodes", "successes")
-                   else v / count.astype(jnp.float32) for k, v in sums.items()}
+        metrics = {k: v if isinstance(v, (Sum, Flag)) else v / count.astype(jnp.float32)
+                   for k, v in sums.items()}
         return ps, {**metrics, "online/iterations": count}
 
     def train_step(self, ps: PhaseState):
@@ -383,7 +385,6 @@ class PhaseTrainer(Trainer):
             ps, metrics = self.phase(ps)
         else:
             ps, metrics = jax.lax.scan(lambda s, _: self.phase(s), ps, None, length=n)
-            last = {k: metrics[k][-1] for k in ("phase", "reduction_steps")}
-            metrics = {**summarize(metrics), **last}
-        return ps, {**metrics, **curriculum_metrics(self.curriculum, ps.curriculum)}
+            metrics = summarize(metrics)
+        return ps, {**values(metrics), **curriculum_metrics(self.curriculum, ps.curriculum)}
 

@@ -18,7 +18,7 @@ import jax
 from pair_jax import algorithms
 from pair_jax.blocks.curriculum import curriculum_metrics
 from pair_jax.blocks.rollout import Transition, rollout
-from pair_jax.blocks.tree import summarize
+from pair_jax.blocks.tree import summarize, values
 from pair_jax.trainers.base import Trainer, TrainState
 from pair_jax.trainers.iteration import Iteration, PPOLearner
 
@@ -48,4 +48,5 @@ class PPOTrainer(Trainer):
         ts, metrics = jax.lax.scan(
             lambda t, _: self.iteration(t), ts, None, length=self.cfg.run.iterations_per_call
         )
-        return ts, {**summarize(metrics), **curriculum_metrics(self.curriculum, ts.curriculum)}
+        return ts, {**values(summarize(metrics)),
+                    **curriculum_metrics(self.curriculum, ts.curriculum)}
