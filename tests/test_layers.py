@@ -199,17 +199,17 @@ def test_no_module_uses_a_private_name_of_another():
 
 
 def test_the_private_name_check_catches_both_forms():
-    mods = {"pair_jax.run.slim", "pair_jax.run.portable", "pair_jax.run", "pair_jax.blocks",
+    mods = {"pair_jax.run.compact", "pair_jax.run.portable", "pair_jax.run", "pair_jax.blocks",
             "pair_jax.blocks.sharding", "pair_jax"}
-    src = ("from pair_jax.run.slim import _host, strip\n"
+    src = ("from pair_jax.run.compact import _host, strip\n"
            "from pair_jax.blocks import sharding\n"
-           "import pair_jax.run.slim as slim\n"
-           "x = sharding._ACTIVE + slim._place + sharding.dotted + slim.__name__\n")
+           "import pair_jax.run.compact as compact\n"
+           "x = sharding._ACTIVE + compact._place + sharding.dotted + compact.__name__\n")
     assert private_uses(src, "pair_jax.run.portable", mods) == [
-        "pair_jax.run.portable imports pair_jax.run.slim._host",
+        "pair_jax.run.portable imports pair_jax.run.compact._host",
         "pair_jax.run.portable reads pair_jax.blocks.sharding._ACTIVE",
-        "pair_jax.run.portable reads pair_jax.run.slim._place"]
-    assert private_uses("from pair_jax.run.slim import strip as _strip\n",
+        "pair_jax.run.portable reads pair_jax.run.compact._place"]
+    assert private_uses("from pair_jax.run.compact import strip as _strip\n",
                         "pair_jax.run.portable", mods) == []
 
 
