@@ -61,6 +61,8 @@ def test_every_algorithm_is_composed_from_its_named_parts(algo):
         return
     assert type(trainer) is PhaseTrainer
     assert type(trainer.online) is {"ppo": PPOOnline, "awac": AWACOnline}[a.online]
-    assert trainer.offline == parts.OFFLINE[a.offline](cfg, trainer.nets, trainer.online)
+    assert type(trainer.offline) is type(parts.OFFLINE[a.offline](cfg, trainer.nets,
+                                                                  trainer.online))
+    assert trainer.iteration.learner is trainer.online.learner
     assert trainer.collect_fn is parts.NETWORKS[a.networks].collect
     assert isinstance(trainer.nets, DTNetworks) == (a.networks == "dt")

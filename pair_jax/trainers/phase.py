@@ -109,7 +109,6 @@ class PhaseState:
     replay: Any = None
     """the online learner's replay buffer (phasic AWAC's ``blocks.replay.Replay``; None)"""
 
-
     @property
     def collection(self) -> Collection:
         """What collection carries: the envs, the episodes in progress, both stores."""
@@ -204,9 +203,9 @@ class PhaseTrainer(Trainer):
     """The trainer of every algorithm but ppo: a compiled call is a whole phase.
 
     Same interface as ``Trainer`` (``init_state`` / ``init``, ``train_step`` /
-    ``train_call``, ``evaluate``,
-    ``abstract_state``); the state is a ``PhaseState``. ``collect``, ``online`` and
-    ``offline`` are the parts (see the module docstring).
+    ``train_call``, ``evaluate``, ``abstract_state``); the state is a ``PhaseState``.
+    ``collect_fn``, ``online`` and ``offline`` are the parts (see the module docstring),
+    ``iteration`` the shared ``Iteration`` built from them.
     """
 
     sharded_fields = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
