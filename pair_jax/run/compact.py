@@ -63,9 +63,9 @@ def dead_fields(trainer) -> tuple[str, ...]:
 
 def physics_fields(trainer, state: Any) -> tuple[str, ...] | None:
     """The fields of the envs' physics state that a checkpoint of ``state`` holds (the
-    env's ``integration_fields``; None: all of them)."""
-    env_state = getattr(state, "env_state", None)
-    return trainer.env.integration_fields(getattr(env_state, "pipeline_state", None))
+    env's ``integration_fields``; None: all of them, or a state without envs)."""
+    physics = getattr(getattr(state, "env_state", None), "pipeline_state", None)
+    return None if physics is None else trainer.env.integration_fields(physics)
 
 
 def _empty(x):
