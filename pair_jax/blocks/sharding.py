@@ -17,10 +17,12 @@ config are ``pair_jax.run.parallel``.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
@@ -30,8 +32,6 @@ from pair_jax.errors import ConfigError
 
 AXIS = "data"
 """the mesh axis that batches are split on"""
-
-_ACTIVE: list[Mesh] = []
 
 
 # ---------------------------------------------------------------------- devices
@@ -70,6 +70,11 @@ def dotted(path) -> str:
     return ".".join(parts)
 
 
+def under(name: str, fields) -> bool:
+    """Whether the dotted leaf ``name`` is one of the dotted ``fields`` or below one."""
+    return any(name == f or name.startswith(f + ".") for f in fields)
+
+
 def state_shardings(mesh: Mesh, state: Any, fields: tuple[str, ...], axis: int = 0) -> Any:
     """A ``NamedSharding`` for every leaf of ``state`` (arrays or ``ShapeDtypeStruct``):
     dimension ``axis`` on the data axis for the leaves under one of the dotted
@@ -77,9 +82,7 @@ def state_shardings(mesh: Mesh, state: Any, fields: tuple[str, ...], axis: int =
     ``axis`` is 1 for a several-seed state (the seed axis comes first)."""
 
     def one(path, leaf):
-        name = dotted(path)
-        batched = any(name == f or name.startswith(f + ".") for f in fields)
-        if batched and len(leaf.shape) > axis:
+        if under(dotted(path), fields) and len(leaf.shape) > axis:
             return NamedSharding(mesh, batch_spec(axis))
         return replicated(mesh)
 
@@ -92,19 +95,47 @@ def with_shardings(abstract: Any, shardings: Any) -> Any:
                         abstract, shardings)
 
 
+def to_host(x) -> np.ndarray:
+    """``x`` on the host (an array spanning processes: its replicated local copy)."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(x.addressable_data(0))  # replicated over processes
+    return np.asarray(jax.device_get(x))
+
+
+def place(value: np.ndarray, like: Any) -> jax.Array:
+    """``value`` on the devices with ``like``'s sharding (none: an uncommitted array)."""
+    sharding = getattr(like, "sharding", None)
+    if sharding is None:
+        return jnp.asarray(value)
+    return jax.device_put(value, sharding)
+
+
 # ----------------------------------------------------------- inside a program
-@contextlib.contextmanager
-def using(mesh: Mesh):
-    """Makes ``mesh`` the one ``constrain`` uses while tracing."""
-    _ACTIVE.append(mesh)
-    try:
-        yield mesh
-    finally:
-        _ACTIVE.pop()
+class Tracing(threading.local):
+    """The meshes being traced for, innermost last (one stack per thread): ``MeshJit``
+    traces its program inside ``using(mesh)``, and ``constrain`` reads ``active``."""
+
+    def __init__(self):
+        self.meshes: list[Mesh] = []
+
+    @contextlib.contextmanager
+    def using(self, mesh: Mesh):
+        """Makes ``mesh`` the one ``constrain`` uses while tracing."""
+        self.meshes.append(mesh)
+        try:
+            yield mesh
+        finally:
+            self.meshes.pop()
+
+    def active(self) -> Mesh | None:
+        return self.meshes[-1] if self.meshes else None
 
 
-def active_mesh() -> Mesh | None:
-    return _ACTIVE[-1] if _ACTIVE else None
+TRACING = Tracing()
+"""the one owner of the meshes being traced for"""
+
+using = TRACING.using
+active_mesh = TRACING.active
 
 
 def constrain(tree: Any, axis: int = 0) -> Any:
@@ -126,16 +157,17 @@ def constrain(tree: Any, axis: int = 0) -> Any:
 
 class MeshJit:
     """``jax.jit(fun, **shardings())`` built on first use and traced under ``using(mesh)``
-    (the shardings may follow state shapes known only once the trainer exists).
-    ``__wrapped__`` is ``fun``."""
+    (the shardings may follow state shapes known only once the trainer exists). The
+    pure ``fun`` keeps its own name at its owner (``Trainer.init_state`` is compiled
+    as ``Trainer.init``)."""
 
     def __init__(self, mesh: Mesh, fun: Callable, shardings: Callable[[], dict[str, Any]]):
-        self.mesh, self.__wrapped__, self._shardings, self._jitted = mesh, fun, shardings, None
+        self.mesh, self.fun, self._shardings, self._jitted = mesh, fun, shardings, None
 
     @property
     def jitted(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self.__wrapped__, **self._shardings())
+            self._jitted = jax.jit(self.fun, **self._shardings())
         return self._jitted
 
     def __call__(self, *args, **kwargs):

@@ -29,14 +29,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from pair_jax import config
 from pair_jax.blocks import sharding
-from pair_jax.blocks.sharding import dotted as _dotted
+from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
 from pair_jax.run.checkpoint import CheckpointError, config_differences
-from pair_jax.run.slim import _host, _place, _under
-from pair_jax.run.build import make_trainer
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
@@ -61,8 +58,8 @@ def portable_leaves(state: Any) -> dict[str, np.ndarray]:
     """The leaves a portable file holds, on the host, keyed by their tree path."""
     out = {}
     for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
-        if not _under(_dotted(path), NOT_PORTABLE):
-            out[jax.tree_util.keystr(path)] = _host(x)
+        if not under(dotted(path), NOT_PORTABLE):
+            out[jax.tree_util.keystr(path)] = to_host(x)
     return out
 
 
@@ -167,8 +164,7 @@ def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
 def fresh_state_fn(trainer):
     """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
     the run's state so that ``train_call`` compiles once."""
-    base = getattr(trainer, "initial_state", None) or trainer.init.__wrapped__
-    fn = lambda k: strong_types(base(k))  # noqa: E731
+    fn = lambda k: strong_types(trainer.initial_state(k))  # noqa: E731
     seeds = trainer.num_seeds > 1
     if seeds:
         fn = jax.vmap(fn)
@@ -197,7 +193,7 @@ def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]
                 raise PortableError(
                     f"portable checkpoint {path}: {k} has shape {v.shape} {v.dtype}, this run "
                     f"needs {x.shape} {x.dtype}")
-            x = _place(v, x)
+            x = place(v, x)
         out.append(x)
     return jax.tree_util.tree_unflatten(have[1], out)
 
@@ -207,13 +203,10 @@ def is_portable(path: str) -> bool:
     return os.path.isfile(path)
 
 
-def load_policy(path: str, **changes):
-    """``(trainer, params, meta)`` of a portable file, ``params`` of every seed (a leading
-    seed axis for several); ``changes``: config fields to replace (``run.eval_episodes``)."""
-    header, leaves = load(path)
-    cfg = config.replace(TrainConfig.from_dict(header["config"]),
-                         **{"run.runs_dir": os.path.dirname(os.path.abspath(path)), **changes})
-    trainer = make_trainer(cfg)
+def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
+    """The parameters of every seed that a portable file's ``leaves`` hold, shaped and
+    placed like ``trainer``'s (``PortableError`` naming the first missing one);
+    ``pair_jax.run.restore.load_policy`` reads a file with it."""
     abstract = trainer.abstract_state().params
     flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     values = []
@@ -221,11 +214,8 @@ def load_policy(path: str, **changes):
         k = ".params" + jax.tree_util.keystr(p)
         if k not in leaves or leaves[k].shape != a.shape:
             raise PortableError(f"portable checkpoint {path} lacks {k} of shape {a.shape}")
-        values.append(_place(leaves[k], a))
-    counters = header["counters"]
-    meta = {**counters, "step": counters.get("calls"), "run_dir": os.path.dirname(
-        os.path.abspath(path))}
-    return trainer, jax.tree_util.tree_unflatten(treedef, values), meta
+        values.append(place(leaves[k], a))
+    return jax.tree_util.tree_unflatten(treedef, values)
 
 
 def restore_logs(header: dict, run_dir: str) -> list[str]:
@@ -240,4 +230,4 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
     return written
 
 
-__all__ = ["PortableError", "dumps", "export", "load", "load_policy", "resume_state"]
+__all__ = ["PortableError", "dumps", "export", "load", "params_of", "resume_state"]
