@@ -7,6 +7,7 @@ Usage (on the GPU machine):
   python benchmarks/stacking_physics.py --sweep levers --levers default "16ms x 5 substeps"
   python benchmarks/stacking_physics.py --combine "16ms x 5 substeps" "palm_condim=1 (own group)"
   python benchmarks/stacking_physics.py --point n_cubes=6 variant=arm --num-envs 4096
+  python benchmarks/stacking_physics.py --sweep cubes --impls jax warp   # both backends
   bash benchmarks/gpu_stacking.sh                              # the bounded GPU run
 
 Each point steps ``AutoReset(Stacking(...))`` with uniformly random discrete actions
@@ -23,7 +24,12 @@ summed over the batch. After the timing the worker runs, with that point's confi
   (``mjx.collision``) and constraint-solver (``mjx.solve``) parts, each compiled
   alone on the batch's state after the timing, beside the control step's time
   (``substeps`` physics steps plus the env's own work), so one can say where the
-  time goes.
+  time goes. MJX-JAX only: under ``impl=warp`` (``mjx.collision`` / ``mjx.solve``
+  exist only for JAX) the row says ``breakdown: skipped (impl=warp)`` instead.
+
+``--impls jax warp`` measures every point on each physics backend (the env option
+``impl``; Warp's contact pool sized for the point's envs, ``warp_worlds``); each row
+names its ``impl``.
 
 The worker prints a ``RESULT`` row after each stage, so a point cut by
 ``--point-timeout`` keeps what it measured (``stage`` says how far it got). Prints a
@@ -72,13 +78,13 @@ LEVERS: dict[str, dict] = {  # the likeliest gains first: a sweep cut short has 
 
 #: the columns of the CSV (and the row fields the tests check)
 ROW_FIELDS = (
-    "point", "stage", "num_envs", "steps", "variant", "n_cubes", "timestep", "substeps",
+    "point", "stage", "impl", "num_envs", "steps", "variant", "n_cubes", "timestep", "substeps",
     "solver_iterations", "ls_iterations", "tolerance", "cone", "impratio", "cube_condim",
     "palm_condim", "cube_shape", "integrator", "eulerdamp", "max_geom_pairs",
     "max_contact_points", "rest_check", "control_hz", "control_steps_per_s", "compile_s",
     "random_successes", "finite", "peak_gpu_bytes", "device",
     "control_step_ms", "physics_step_ms", "collision_ms", "solve_ms", "collision_frac",
-    "solve_frac",
+    "solve_frac", "breakdown",
     "check_envs", "tower_ok", "tower_drift_m", "tower_pen_cubes_m", "pick_place_ok",
     "pick_place_success_rate", "pick_place_too_early", "pick_place_misplaced",
     "pick_place_base_move_m", "pick_place_pen_cubes_m", "checks_s",
@@ -125,6 +131,8 @@ def bench_point(overrides: dict, num_envs: int, steps: int, repeats: int) -> dic
     import envs_mjx
     from envs_mjx.wrappers import AutoReset
 
+    if overrides.get("impl") == "warp" and not overrides.get("warp_worlds"):
+        overrides = {**overrides, "warp_worlds": num_envs}  # the shared pool for the batch
     base = envs_mjx.make("stacking", **overrides)
     env = AutoReset(base)
     bins = base.action_bins
@@ -144,7 +152,7 @@ def bench_point(overrides: dict, num_envs: int, steps: int, repeats: int) -> dic
     cfg = base.config
     row = {
         **{k: v for k, v in overrides.items()}, "stage": "timed", "num_envs": num_envs,
-        "steps": steps, "control_hz": 1.0 / (cfg.timestep * cfg.substeps),
+        "impl": cfg.impl, "steps": steps, "control_hz": 1.0 / (cfg.timestep * cfg.substeps),
         "control_steps_per_s": num_envs * steps / t, "compile_s": first - t,
         "random_successes": int(successes), "finite": bool(finite),
         "peak_gpu_bytes": _peak_bytes(), "device": jax.devices()[0].device_kind,
@@ -188,14 +196,21 @@ def measure_point(overrides: dict, num_envs: int, steps: int, repeats: int, chec
     emit = emit or (lambda row: None)
     row, env, data = bench_point(overrides, num_envs, steps, repeats)
     emit(row)
-    if with_breakdown:
+    if with_breakdown and env.physics.warp:
+        print("breakdown: skipped (impl=warp: mjx.collision / mjx.solve exist only for the "
+              "JAX backend)", file=sys.stderr, flush=True)
+        row = {**row, "breakdown": "skipped (impl=warp)"}
+    elif with_breakdown:
         row = {**row, **breakdown(env, data, repeats), "stage": "breakdown",
+               "breakdown": "measured",
                "control_step_ms": 1e3 * num_envs / row["control_steps_per_s"]}
         emit(row)
     if check_envs > 0:
         from envs_mjx.stacking import checks
 
         t0 = time.perf_counter()
+        if env.physics.warp and env.physics.worlds < check_envs:  # the checks' own batch
+            env = type(env)(env.config, warp_worlds=check_envs)
         metrics = checks.acceptance(env, batch=check_envs)
         row = {**row, **metrics, "check_envs": check_envs, "stage": "checked",
                "checks_s": time.perf_counter() - t0}
@@ -229,6 +244,15 @@ def run_point(argv: list[str], label: str, timeout: float | None) -> dict | None
 
 
 def _points(args) -> list[tuple[str, dict, int]]:
+    """The points of ``args``, each repeated per ``--impls`` backend (named in the point)."""
+    points = _base_points(args)
+    if not args.impls:
+        return points
+    return [(f"{name} [{impl}]", {**ov, "impl": impl}, n)
+            for name, ov, n in points for impl in args.impls]
+
+
+def _base_points(args) -> list[tuple[str, dict, int]]:
     if args.point is not None:
         ov = parse_overrides(args.point)
         return [(" ".join(args.point) or "default", ov, n) for n in args.num_envs]
@@ -259,13 +283,13 @@ def format_row(r: dict) -> str:
     pick = (f"{_mark(r.get('pick_place_ok'))} {r['pick_place_success_rate']:.2f}"
             if "pick_place_ok" in r else "-")
     coll = f"{100 * r['collision_frac']:.0f}%/{100 * r['solve_frac']:.0f}%" if "collision_frac" in r else "-"
-    return (f"{r['point'][:44]:<44} {r['num_envs']:>6} | {r['control_steps_per_s']:>15,.0f} | "
+    return (f"{r['point'][:52]:<52} {r['num_envs']:>6} | {r['control_steps_per_s']:>15,.0f} | "
             f"{r['compile_s']:>6.1f}s | {(r['peak_gpu_bytes'] or 0) / 2**30:>5.2f} | "
             f"{tower:>14} | {pick:>9} | {coll:>9}" + ("" if r["finite"] else "  NaN!")
             + ("  (cut)" if r.get("timed_out") else ""))
 
 
-HEADER = (f"{'point':<44} {'envs':>6} | {'control steps/s':>15} | compile | peakG | "
+HEADER = (f"{'point':<52} {'envs':>6} | {'control steps/s':>15} | compile | peakG | "
           f"{'tower_ok drift':>14} | {'pick_ok':>9} | coll/solve")
 
 
@@ -290,6 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--point", nargs="*", default=None, metavar="KEY=VALUE",
                    help="one StackingConfig override set instead of a sweep")
     p.add_argument("--num-envs", type=int, nargs="+", default=[4096])
+    p.add_argument("--impls", nargs="+", choices=("jax", "warp"), default=None,
+                   help="measure every point on each of these physics backends (env option "
+                        "impl; default: the point's own, jax)")
     p.add_argument("--steps", type=int, default=50, help="control steps per timed call")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--check-envs", type=int, default=None,

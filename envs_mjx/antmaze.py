@@ -38,8 +38,8 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
+from envs_mjx import physics
 from envs_mjx.base import GoalEnv, Snapshot, State, local_device
 
 _ASSET = os.path.join(os.path.dirname(__file__), "assets", "antmaze.xml")
@@ -184,8 +184,8 @@ class MazeEnv(GoalEnv):
         self.success_threshold = config.success_threshold
         self.mj_model = mj_model
         self.mj_model.actuator_ctrlrange[:] = [-config.action_scale, config.action_scale]
-        self.sys = mjx.put_model(self.mj_model, impl="jax", device=local_device())
-        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
+        self.physics = physics.build(self.mj_model, config, local_device())
+        self.sys, self._data0 = self.physics.sys, self.physics.data0
         self._start_rects = jnp.asarray(free_rectangles(config.start_margin))
         self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin))
         self.tasks = {"hard": ((0.0, 0.0), (0.0, 16.0))}
@@ -207,17 +207,17 @@ class MazeEnv(GoalEnv):
         # no mjx.forward: mjx.step recomputes every derived quantity from qpos/qvel
         data = self._data0.replace(qpos=qpos, qvel=qvel)
         goal = jnp.asarray(goal, jnp.float32)
-        return self.initial_state(data, self._obs(qpos, qvel, goal), goal, qpos[:2])
+        state = self.initial_state(data, self._obs(qpos, qvel, goal), goal, qpos[:2])
+        return state.replace(info={**state.info, **self.physics.info()})
 
     # ------------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
         ctrl = jnp.clip(action, -1.0, 1.0) * self.config.action_scale
         data = state.pipeline_state.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(
-            0, self.config.substeps, lambda _, d: mjx.step(self.sys, d), data
-        )
+        data, overflow = self.physics.substeps(data, self.config.substeps)
         obs = self._obs(data.qpos, data.qvel, state.info["goal"])
-        return self.finish_step(state, data, obs, data.qpos[:2])
+        return self.finish_step(state, data, obs, data.qpos[:2],
+                                info=self.physics.info(overflow))
 
     @staticmethod
     def _obs(qpos, qvel, goal):
@@ -258,7 +258,7 @@ class MazeEnv(GoalEnv):
 
 
 @dataclass(frozen=True)
-class AntMazeConfig:
+class AntMazeConfig(physics.BackendOptions):
     """Ant Maze task parameters (defaults follow the paper and Nachum et al.'s env)."""
 
     episode_length: int = 500

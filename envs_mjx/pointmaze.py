@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 
+from envs_mjx import physics
 from envs_mjx.antmaze import MazeEnv
 from envs_mjx.base import State
 
@@ -40,7 +41,7 @@ _ASSET = os.path.join(os.path.dirname(__file__), "assets", "pointmaze.xml")
 
 
 @dataclass(frozen=True)
-class PointMazeConfig:
+class PointMazeConfig(physics.BackendOptions):
     """Point Maze task parameters (the maze, margins and success radius are Ant Maze's)."""
 
     episode_length: int = 60

@@ -14,15 +14,16 @@ from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
+import mujoco
 
-from envs_mjx.base import GoalEnv, Snapshot, State, load_mjx_model, local_device
+from envs_mjx import physics
+from envs_mjx.base import GoalEnv, Snapshot, State, local_device
 
 _ASSET = os.path.join(os.path.dirname(__file__), "assets", "push.xml")
 
 
 @dataclass(frozen=True)
-class PushConfig:
+class PushConfig(physics.BackendOptions):
     """Push task parameters (defaults follow the paper)."""
 
     episode_length: int = 50
@@ -62,8 +63,9 @@ class Push(GoalEnv):
         self.config = config
         self.episode_length = config.episode_length
         self.success_threshold = config.success_threshold
-        self.mj_model, self.sys = load_mjx_model(_ASSET)
-        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
+        self.mj_model = mujoco.MjModel.from_xml_path(_ASSET)
+        self.physics = physics.build(self.mj_model, config, local_device())
+        self.sys, self._data0 = self.physics.sys, self.physics.data0
         control_dt = self.mj_model.opt.timestep * config.substeps
         # velocity command (m/s) that moves the hand hand_step metres per control step
         self._speed = config.hand_step / control_dt
@@ -100,17 +102,17 @@ class Push(GoalEnv):
     def _start(self, qpos, qvel, goal) -> State:
         data = self._data0.replace(qpos=qpos, qvel=qvel)
         goal = jnp.asarray(goal, jnp.float32)
-        return self.initial_state(data, self._obs(qpos, goal), goal, qpos[2:4])
+        state = self.initial_state(data, self._obs(qpos, goal), goal, qpos[2:4])
+        return state.replace(info={**state.info, **self.physics.info()})
 
     # ------------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
         ctrl = jnp.clip(action, -1.0, 1.0) * self._speed
         data = state.pipeline_state.replace(ctrl=ctrl)
-        data = jax.lax.fori_loop(
-            0, self.config.substeps, lambda _, d: mjx.step(self.sys, d), data
-        )
+        data, overflow = self.physics.substeps(data, self.config.substeps)
         obs = self._obs(data.qpos, state.info["goal"])
-        return self.finish_step(state, data, obs, data.qpos[2:4])
+        return self.finish_step(state, data, obs, data.qpos[2:4],
+                                info=self.physics.info(overflow))
 
     @staticmethod
     def _obs(qpos, goal):

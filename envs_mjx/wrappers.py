@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from brax.envs.base import Wrapper
 
 from envs_mjx.base import GoalEnv, State
+from envs_mjx.physics import OVERFLOW_KEY, select
 
 
 class AutoReset(Wrapper):
@@ -48,7 +49,8 @@ class AutoReset(Wrapper):
         def pick(new, old):
             return jnp.where(done, new, old)
 
-        physics = jax.tree_util.tree_map(pick, fresh.pipeline_state, state.pipeline_state)
+        # the data's own where: under impl=warp its contact pool is shared by all envs
+        physics = select(done, fresh.pipeline_state, state.pipeline_state)
         info = dict(state.info)
         for name in set(fresh.info) - _TRANSITION_KEYS:
             info[name] = jax.tree_util.tree_map(pick, fresh.info[name], state.info[name])
@@ -58,4 +60,4 @@ class AutoReset(Wrapper):
 
 # info fields that describe the transition just taken, not the episode in progress
 _TRANSITION_KEYS = {"success", "truncation", "rng", "task_params", "final_obs",
-                    "final_achieved_goal"}
+                    "final_achieved_goal", OVERFLOW_KEY}

@@ -61,6 +61,26 @@ def env_overrides(cfg: Any) -> dict[str, Any]:
     return out
 
 
+def physics_batch(cfg: Any) -> int:
+    """The most envs one vectorised physics call of ``cfg``'s run steps: its seeds times
+    the largest of the rollout batch, the warm start's, the evaluation episodes and the
+    reduction's chunk of failed tasks (what MuJoCo Warp's shared contact pool is sized
+    for, ``warp_worlds``)."""
+    red = cfg.pair.reduction
+    failures = red.chunk or cfg.pair.stores.failure_capacity
+    batch = max(cfg.ppo.num_envs, cfg.pair.warm_start.num_envs, cfg.run.eval_episodes,
+                failures)
+    return cfg.run.num_seeds * batch
+
+
+def with_physics_batch(cfg: Any, overrides: dict[str, Any]) -> dict[str, Any]:
+    """``overrides`` with ``warp_worlds = physics_batch(cfg)`` added when the env runs on
+    MuJoCo Warp (``impl=warp``) and ``warp_worlds`` was not given."""
+    if overrides.get("impl") != "warp" or overrides.get("warp_worlds"):
+        return overrides
+    return {**overrides, "warp_worlds": physics_batch(cfg)}
+
+
 def _literal(text: str) -> Any:
     try:
         return ast.literal_eval(text)

@@ -4,8 +4,8 @@ Every ``import`` / ``from ... import`` of the source tree (at module level or in
 function, by an AST walk; nothing is imported) is checked against ``LAYERS``: a module
 may import modules of its own layer or below, never above; the module graph (same
 layer included) has no cycle; ``pair_jax`` uses only ``envs_mjx``'s contract
-(``envs_mjx``, ``envs_mjx.base``, ``envs_mjx.wrappers``) and ``envs_mjx`` never imports
-``pair_jax``.
+(``envs_mjx``, ``envs_mjx.base``, ``envs_mjx.wrappers``, ``envs_mjx.physics``) and
+``envs_mjx`` never imports ``pair_jax``.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ LAYERS = [
 ]
 """bottom to top: a module's layer is that of the longest prefix listed"""
 
-ENV_CONTRACT = {"envs_mjx", "envs_mjx.base", "envs_mjx.wrappers"}
+ENV_CONTRACT = {"envs_mjx", "envs_mjx.base", "envs_mjx.wrappers", "envs_mjx.physics"}
 """the only envs_mjx modules that pair_jax may import"""
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from flax import struct
 
 from envs_mjx.base import bins_to_action
+from envs_mjx.physics import OVERFLOW_KEY, CapacityError, overflow_message
 from envs_mjx.stacking.env import Stacking
 from envs_mjx.stacking.geometry import CUBE_DIM, HALF, ROBOT_DIM, WORKSPACE_HIGH, WORKSPACE_LOW
 from envs_mjx.stacking.tasks import Layout, tower_height
@@ -159,27 +160,46 @@ def script_step(env: Stacking, obs: jax.Array, s: Script) -> tuple[jax.Array, Sc
 
 
 # ------------------------------------------------------------------ rollout
-def penetration_fn(env: Stacking):
-    """``data -> (pen_cubes, pen_table, pen_hand)``: the deepest penetrations (m, >= 0)
-    among the last physics step's contacts, cube geoms found by their bodies (so that
-    a capsule cube counts as its cube)."""
+def _pair_masks(env: Stacking):
+    """``geom [k, 2] -> (cube-cube, cube-table, hand-cube)`` masks of contact pairs, cube
+    geoms found by their bodies (so that a capsule cube counts as its cube)."""
     m = env.mj_model
     cube_bodies = np.array([m.body(f"cube{i}").id for i in range(env.n_cubes)])
     hand_bodies = np.array([m.body(b).id for b in ("hand", "finger_l", "finger_r")])
-    body = jnp.asarray(m.geom_bodyid)
-    table = m.geom("table").id
+    body, table = jnp.asarray(m.geom_bodyid), m.geom("table").id
 
-    def penetration(data):
-        c = data._impl.contact  # MJX contact arrays of the last physics step
-        g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    def masks(geom):
+        g1, g2 = geom[:, 0], geom[:, 1]
         cube1, cube2 = jnp.isin(body[g1], cube_bodies), jnp.isin(body[g2], cube_bodies)
-        on_table = (g1 == table) | (g2 == table)
         hand1, hand2 = jnp.isin(body[g1], hand_bodies), jnp.isin(body[g2], hand_bodies)
-        hand_pair = (hand1 & cube2) | (cube1 & hand2)
-        deepest = lambda mask: jnp.maximum(0.0, -jnp.min(jnp.where(mask, c.dist, jnp.inf)))  # noqa: E731
-        return deepest(cube1 & cube2), deepest(on_table & (cube1 | cube2)), deepest(hand_pair)
+        on_table = (g1 == table) | (g2 == table)
+        return cube1 & cube2, on_table & (cube1 | cube2), (hand1 & cube2) | (cube1 & hand2)
 
-    return penetration
+    return masks
+
+
+def penetration_fn(env: Stacking):
+    """``batched data -> {pen_cubes, pen_table, pen_hand: [B]}``: the deepest penetrations
+    (m, >= 0) among the last physics step's contacts of each env. Under JAX each env has
+    its contact slots; under Warp all envs share one pool (its first ``nacon`` entries,
+    each with its world id)."""
+    pair_masks, names = _pair_masks(env), ("pen_cubes", "pen_table", "pen_hand")
+
+    def one_jax(data):
+        c = data._impl.contact  # MJX contact arrays of the last physics step
+        return [jnp.maximum(0.0, -jnp.min(jnp.where(mask, c.dist, jnp.inf)))
+                for mask in pair_masks(c.geom)]
+
+    def batch_warp(data):
+        impl, b = data._impl, data.qpos.shape[0]
+        valid = jnp.arange(impl.contact__dist.shape[0]) < impl.nacon[0]
+        world = jnp.where(valid, impl.contact__worldid, b)  # unused entries: segment b
+        return [jnp.maximum(0.0, jax.ops.segment_max(
+            jnp.where(mask & valid, -impl.contact__dist, 0.0), world, num_segments=b + 1)[:b])
+            for mask in pair_masks(impl.contact__geom)]
+
+    batch = batch_warp if env.physics.warp else jax.vmap(one_jax)
+    return lambda data: dict(zip(names, batch(data)))
 
 
 def make_rollout(env: Stacking, horizon: int = HORIZON, observe=None):
@@ -191,9 +211,11 @@ def make_rollout(env: Stacking, horizon: int = HORIZON, observe=None):
     the state each step reached (one env's, unbatched); by default (``default_observe``)
     ``obs``, ``success``, ``at_rest``, ``success_under_goal``, ``truncation``, ``done``
     and the deepest penetrations of the step's last physics step (``pen_cubes``,
-    ``pen_table``, ``pen_hand``).
+    ``pen_table``, ``pen_hand``; taken over the batch, ``penetration_fn``, since
+    under Warp the contacts are one pool for all envs).
     """
     nb = env.action_bins
+    penetration = penetration_fn(env) if observe is None else None
     observe = observe or default_observe(env)
 
     def one(state, script, mode, key):
@@ -218,6 +240,8 @@ def make_rollout(env: Stacking, horizon: int = HORIZON, observe=None):
         def body(carry, k):
             st, sc = carry
             st, sc, out = batched(st, sc, mode, jax.random.split(k, mode.shape[0]))
+            if penetration is not None:
+                out = {**out, **penetration(st.pipeline_state)}
             return (st, sc), out
 
         (state, script), out = jax.lax.scan(body, (state, script), jax.random.split(key, horizon))
@@ -227,11 +251,10 @@ def make_rollout(env: Stacking, horizon: int = HORIZON, observe=None):
 
 
 def default_observe(env: Stacking):
-    """``make_rollout``'s default per-step outputs of one env's state (see there)."""
-    penetration = penetration_fn(env)
+    """``make_rollout``'s default per-step outputs of one env's state (see there; the
+    penetrations are added over the batch)."""
 
     def observe(state):
-        pen_cubes, pen_table, pen_hand = penetration(state.pipeline_state)
         return {
             "obs": state.obs,
             "success": state.info["success"],
@@ -239,9 +262,7 @@ def default_observe(env: Stacking):
             "success_under_goal": env.success(state, state.info["goal"]),
             "truncation": state.info["truncation"],
             "done": state.done,
-            "pen_cubes": pen_cubes,
-            "pen_table": pen_table,
-            "pen_hand": pen_hand,
+            **{k: state.info[k] for k in (OVERFLOW_KEY,) if k in state.info},
         }
 
     return observe
@@ -253,13 +274,17 @@ def _concat(chunks):
 
 def run(rollout, state, modes, key, chunks: int):
     """Rolls ``state`` out for ``chunks`` calls of ``rollout``; returns (final state,
-    outputs ``[t, b]`` as numpy)."""
+    outputs ``[t, b]`` as numpy). Raises ``CapacityError`` (the option to raise named)
+    if the physics overflowed Warp's capacities on any step."""
     script = jax.vmap(script_init)(state.obs)
     outs = []
     for c in range(chunks):
         state, script, out = rollout(state, script, jnp.asarray(modes), jax.random.fold_in(key, c))
         outs.append(out)
-    return state, _concat(outs)
+    out = _concat(outs)
+    if OVERFLOW_KEY in out and np.any(out[OVERFLOW_KEY]):
+        raise CapacityError(overflow_message(int(np.bitwise_or.reduce(out[OVERFLOW_KEY].ravel()))))
+    return state, out
 
 
 # ------------------------------------------------------------------ layouts

@@ -8,11 +8,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from envs_mjx.physics import BackendOptions
 from envs_mjx.stacking.geometry import COLORS
 
 
 @dataclass(frozen=True)
-class StackingConfig:
+class StackingConfig(BackendOptions):
     """Stacking parameters (defaults follow the authors' code unless noted)."""
 
     n_cubes: int = 6

@@ -59,6 +59,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs_mjx import physics
 from envs_mjx.base import GoalEnv, Snapshot, State, local_device
 from envs_mjx.stacking.config import StackingConfig, validate
 from envs_mjx.stacking.geometry import (
@@ -101,8 +102,8 @@ class Stacking(GoalEnv):
         self.episode_length = int(time_limit(n, config))
         self.xml = stacking_xml(config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.sys = mjx.put_model(self.mj_model, impl="jax", device=local_device())
-        self._data0 = mjx.make_data(self.sys, impl="jax", device=local_device())
+        self.physics = physics.build(self.mj_model, config, local_device())
+        self.sys, self._data0 = self.physics.sys, self.physics.data0
         self._arm = config.variant == "arm"
         # robot joints come first: (hand x, y, z | arm joints 1-7), finger l, finger r
         self._finger = 7 if self._arm else 3
@@ -225,6 +226,7 @@ class Stacking(GoalEnv):
             "eef_target": extra["eef_target"],
             "at_rest": cube_rest[self.goal_id(goal)],
             "cube_rest": cube_rest,
+            **self.physics.info(),
         }
         return state.replace(info=info)
 
@@ -259,17 +261,19 @@ class Stacking(GoalEnv):
         target = self.goal_id(state.info["goal"])
 
         def substep(_, carry):
-            d, lin, ang = carry
-            d = mjx.step(self.sys, d)
+            d, lin, ang, bits = carry
+            d = self.physics.step(d)
             v = d.qvel[self._robot_nv :].reshape(self.n_cubes, 6)
             return (
                 d,
                 jnp.maximum(lin, jnp.linalg.norm(v[:, :3], axis=-1)),
                 jnp.maximum(ang, jnp.linalg.norm(v[:, 3:], axis=-1)),
+                bits | self.physics.overflow(d),
             )
 
         zero = jnp.zeros((self.n_cubes,), jnp.float32)
-        data, lin, ang = jax.lax.fori_loop(0, cfg.substeps, substep, (data, zero, zero))
+        data, lin, ang, overflow = jax.lax.fori_loop(
+            0, cfg.substeps, substep, (data, zero, zero, jnp.zeros((), jnp.int32)))
         data = self._park_absent(data, state.info["cube_mask"])
         obs = self._obs(data, state.info["goal"], state.info["cube_mask"])
         achieved = self.achieved_goal(obs)
@@ -279,7 +283,7 @@ class Stacking(GoalEnv):
             cube_rest = (lin < cfg.rest_lin_speed) & (ang < cfg.rest_ang_speed)
         cube_rest = cube_rest.astype(jnp.float32)
         return self.finish_step(state, data, obs, achieved, at_rest=cube_rest[target],
-                                cube_rest=cube_rest)
+                                cube_rest=cube_rest, overflow=overflow)
 
     def _control(self, data: mjx.Data, eef_target: jax.Array, action: jax.Array):
         """Actuator targets and the new eef target (moved, kept near the eef, clipped).
@@ -347,7 +351,7 @@ class Stacking(GoalEnv):
             return d.qpos[self._robot_nq :].reshape(self.n_cubes, 7)[:, :3]
 
         future = jax.lax.fori_loop(
-            0, self._rest_sim_steps, lambda _, d: mjx.step(self.sys, d), data
+            0, self._rest_sim_steps, lambda _, d: self.physics.step(d), data
         )
         return jnp.linalg.norm(pos(future) - pos(data), axis=-1) < self.config.rest_sim_tol
 
@@ -363,12 +367,12 @@ class Stacking(GoalEnv):
         return in_place * eef_clear * rest
 
     def finish_step(self, state, data, obs, achieved_goal, *, at_rest=None,
-                    cube_rest=None) -> State:
+                    cube_rest=None, overflow=None) -> State:
         """Success (in place, eef clear, at rest), reward, own time limit and done.
 
         ``at_rest``: the target's rest flag (default 1); ``cube_rest``: every cube's
         ``[n]`` (default: ``at_rest`` for all), kept in ``info['cube_rest']`` for
-        ``success`` under other goals.
+        ``success`` under other goals; ``overflow``: the physics' overflow bits (impl=warp).
         """
         goal = state.info["goal"]
         rest = jnp.ones((), jnp.float32) if at_rest is None else at_rest
@@ -376,7 +380,8 @@ class Stacking(GoalEnv):
             cube_rest = jnp.full((self.n_cubes,), rest, jnp.float32)
         return super().finish_step(state, data, obs, achieved_goal,
                                    self._success(obs, goal, rest), state.info["time_limit"],
-                                   {"at_rest": rest, "cube_rest": cube_rest})
+                                   {"at_rest": rest, "cube_rest": cube_rest,
+                                    **self.physics.info(overflow)})
 
     def success(self, state: State, goal: jax.Array) -> jax.Array:
         """The env's success of ``state`` under ``goal``: ``goal``'s cube in place, the eef

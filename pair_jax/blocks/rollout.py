@@ -7,6 +7,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs_mjx.base import State
+from envs_mjx.physics import CONTACTS, OVERFLOW_KEY, ROWS
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks.curriculum import LEVEL_KEY
 from pair_jax.nets.networks import Networks
@@ -20,7 +21,8 @@ class Transition:
     marks termination and ``truncation`` a time-limit end; ``done`` is their max.
     ``level`` is the episode's curriculum level (``info[curriculum.LEVEL_KEY]`` of the
     state before the step, so an ended episode keeps its own), ``None`` for envs
-    without one.
+    without one. ``physics_overflow`` is the physics' overflow bits of the step
+    (``envs_mjx.physics``; ``None`` for envs whose physics cannot overflow, impl=jax).
     """
 
     obs: jax.Array
@@ -33,6 +35,7 @@ class Transition:
     next_obs: jax.Array
     achieved_goal: jax.Array
     level: jax.Array | None = None
+    physics_overflow: jax.Array | None = None
 
 
 def env_step(env: AutoReset, nets: Networks, params, state: State, rng, deterministic=False):
@@ -51,6 +54,7 @@ def env_step(env: AutoReset, nets: Networks, params, state: State, rng, determin
         next_obs=info["final_obs"],
         achieved_goal=info["final_achieved_goal"],
         level=state.info.get(LEVEL_KEY),
+        physics_overflow=info.get(OVERFLOW_KEY),
     )
     return next_state, transition
 
@@ -66,10 +70,16 @@ def rollout(env: AutoReset, nets: Networks, params, state: State, rng, length: i
 
 def episode_stats(tr: Transition) -> dict[str, jax.Array]:
     """Sums over a rollout: finished episodes, successes, finite-observation flag
-    (``next_obs`` may be a pytree, e.g. phasic DT's contexts)."""
-    return {
+    (``next_obs`` may be a pytree, e.g. phasic DT's contexts); under impl=warp also
+    ``finite_contacts`` / ``finite_rows``: the physics stayed within Warp's capacities
+    (flags and-ed like the finite ones; ``run.loop.check_finite`` stops on them)."""
+    stats = {
         "episodes": tr.done.sum(),
         "successes": (tr.success * tr.done).sum(),
         "finite_obs": jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tr.next_obs)
                                  if jnp.issubdtype(x.dtype, jnp.inexact)]).all(),
     }
+    if tr.physics_overflow is not None:
+        stats["finite_contacts"] = ~((tr.physics_overflow & CONTACTS) > 0).any()
+        stats["finite_rows"] = ~((tr.physics_overflow & ROWS) > 0).any()
+    return stats

@@ -21,6 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from envs_mjx.physics import CONTACTS, ROWS, CapacityError, overflow_message
 from pair_jax.config import TrainConfig
 from pair_jax.run import parallel, portable, slim
 from pair_jax.run.build import make_trainer
@@ -43,9 +44,23 @@ class NonFiniteError(FloatingPointError):
     """NaN or inf appeared in observations, losses or parameters."""
 
 
+def check_capacity(metrics: dict[str, Any], iteration: int, seed: int | None = None) -> None:
+    """Raises ``envs_mjx.physics.CapacityError`` (one line naming the env option to raise)
+    when an impl=warp env's physics overflowed MuJoCo Warp's capacities (its
+    ``finite_contacts`` / ``finite_rows`` flags); nothing is saved from that call."""
+    bits = (CONTACTS * (not bool(metrics.get("finite_contacts", True)))
+            | ROWS * (not bool(metrics.get("finite_rows", True))))
+    if bits:
+        of_seed = "" if seed is None else f" (seed {seed})"
+        raise CapacityError(f"{overflow_message(bits)}{of_seed}, during the call ending at "
+                            f"iteration {iteration}; stopping without saving")
+
+
 def check_finite(metrics: dict[str, Any], iteration: int, seed: int | None = None) -> None:
     """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
-    ``seed`` (of a several-seed run) is named in the message."""
+    ``seed`` (of a several-seed run) is named in the message. A Warp capacity overflow
+    is checked first (``check_capacity``): it is what makes the physics go wrong."""
+    check_capacity(metrics, iteration, seed)
     where = []
     if not bool(metrics["finite_obs"]):
         where.append("observations (the physics produced NaN/inf)")

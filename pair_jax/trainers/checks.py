@@ -16,7 +16,7 @@ from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
 from pair_jax.blocks.curriculum import LEVEL_KEY
 from pair_jax.config import TrainConfig
-from pair_jax.env_options import env_overrides
+from pair_jax.env_options import env_overrides, with_physics_batch
 from pair_jax.errors import ConfigError
 
 
@@ -24,6 +24,7 @@ def make_env(cfg: TrainConfig) -> GoalEnv:
     """The env of ``cfg`` with its ``env_options``; ConfigError naming ``env_options``
     if the env refuses them."""
     overrides = env_overrides(cfg)  # a ConfigError of its own for malformed options
+    overrides = with_physics_batch(cfg, overrides)  # impl=warp: the pool sized from the batch
     try:
         return envs_mjx.make(cfg.env, **overrides)
     except (TypeError, ValueError) as e:
@@ -82,7 +83,21 @@ def phase_problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     return out
 
 
+def backend_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+    """MuJoCo Warp's call is not partitioned over devices (no ``shard_map`` here): an
+    ``impl=warp`` env runs on one device of one process."""
+    physics = getattr(env, "physics", None)
+    if physics is None or not physics.warp:
+        return None
+    devices = cfg.parallel.num_devices or len(jax.devices())
+    if devices > 1 or cfg.parallel.num_processes > 1:
+        return (f"parallel.num_devices: env option impl=warp runs on one device ({devices} "
+                "asked for; MuJoCo Warp's call is not partitioned over devices): set "
+                "--parallel.num-devices 1 or impl=jax")
+    return None
+
+
 def problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     """Every problem of ``cfg`` with ``env`` (empty: it can be built)."""
-    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env)]
+    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env), backend_problem(cfg, env)]
     return [p for p in found if p] + phase_problems(cfg, env)
