@@ -113,28 +113,35 @@ class Episodes:
     success: Any
 
 
+#: the physics fields a frame keeps (``data`` leaves ``[T+1, E, ...]``); the host draws
+#: from ``mj_forward`` of them, so that a Warp state (whose contacts are one pool for all
+#: envs, not one slice per env) renders as a JAX one does
+FRAME_FIELDS = ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat")
+
+
 def make_rollout(env, nets, num_episodes: int, max_steps: int, task: str | None = None,
                  deterministic: bool = True):
     """Jitted ``rollout(params, rng) -> (data [T+1, E], goals, lengths, success)``.
 
     ``T = max_steps``; episodes are stepped to ``T`` (past their end, which the
-    caller cuts off at ``lengths``).
+    caller cuts off at ``lengths``); ``data`` holds ``FRAME_FIELDS``.
     """
     import jax
     import jax.numpy as jnp
-    from mujoco import mjx
 
     from pair_jax.blocks.evaluate import play, start_states
+
+    def frame(state):  # what a host MjData needs to draw (either physics backend)
+        d = state.pipeline_state
+        return {k: getattr(d, k) for k in FRAME_FIELDS if hasattr(d, k)}
 
     def rollout(params, rng):
         k_reset, k_run = jax.random.split(rng)
         state = start_states(env, k_reset, num_episodes, task)
         solved, length, traj = play(env, nets, params, state, k_run, max_steps, deterministic,
-                                    record=lambda s: s.pipeline_state)
-        first = state.pipeline_state
-        if hasattr(env, "sys"):  # a reset state may skip mjx.forward (its qM is then empty)
-            first = jax.vmap(lambda d: mjx.forward(env.sys, d))(first)
-        traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), first, traj)
+                                    record=frame)
+        traj = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), frame(state),
+                                      traj)
         return traj, state.info["goal"], length, solved
 
     return jax.jit(rollout)
@@ -146,7 +153,6 @@ def run_episodes(env, nets, params, rng, num_episodes: int = 4, max_steps: int |
     import jax
     import mujoco
     import numpy as np
-    from mujoco import mjx
 
     model = _host_model(env)
     steps = int(max_steps or env.episode_length)
@@ -155,10 +161,13 @@ def run_episodes(env, nets, params, rng, num_episodes: int = 4, max_steps: int |
     episodes = []
     for e in range(num_episodes):
         n = int(lengths[e]) + 1
-        one = jax.tree_util.tree_map(lambda x: x[:n, e], traj)  # noqa: B023
-        frames = mjx.get_data(model, one)  # a list: the time axis is the batch
-        for d in frames:
-            mujoco.mj_forward(model, d)  # reset states carry a template's kinematics
+        frames = []
+        for t in range(n):
+            d = mujoco.MjData(model)
+            for k, x in traj.items():
+                getattr(d, k)[...] = np.asarray(x[t, e]).reshape(getattr(d, k).shape)
+            mujoco.mj_forward(model, d)  # the kinematics of the frame's state
+            frames.append(d)
         episodes.append(frames)
     return Episodes(episodes, np.asarray(goals), np.asarray(lengths), np.asarray(success))
 

@@ -20,6 +20,10 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import os
+import shlex
+import subprocess
+import sys
 from types import SimpleNamespace
 
 import jax
@@ -38,6 +42,7 @@ from pair_jax.errors import ConfigError
 from pair_jax.run import loop
 from pair_jax.trainers import checks as trainer_checks
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WARP = physics.warp_installed()
 needs_warp = pytest.mark.skipif(not WARP, reason="warp-lang is not installed")
 
@@ -254,7 +259,7 @@ def test_stacking_acceptance_checks_pass_under_warp():
 
 @needs_warp
 @pytest.mark.slow  # a training program compiled for each env
-@pytest.mark.parametrize("env_name", ["push", "pointmaze", "antmaze", "stacking"])
+@pytest.mark.parametrize("env_name", ["push", "pointmaze", "stacking"])  # antmaze: below
 def test_tiny_training_call_under_warp(env_name):
     from pair_jax import presets
     from pair_jax.run.build import make_trainer
@@ -288,3 +293,110 @@ def test_training_stops_on_overflow_naming_the_option(tmp_path):
         "run.total_env_steps": 16, "run.runs_dir": str(tmp_path)})
     with pytest.raises(physics.CapacityError, match="warp_contacts"):
         loop.train(cfg, out=io.StringIO())
+
+
+# ------------------------------------------------- the GPU job's code paths
+def _benchmarks():
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import stacking_physics
+    import throughput
+    return stacking_physics, throughput
+
+
+def test_gpu_warp_script_parses_and_dry_runs(tmp_path):
+    """benchmarks/gpu_warp.sh: every command it would run is a valid command line of the
+    benchmark it calls, bounded, writing under $OUT; the wheel's split and stash."""
+    sp, tp = _benchmarks()
+    script = os.path.join(ROOT, "benchmarks", "gpu_warp.sh")
+    subprocess.run(["bash", "-n", script], check=True)
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "DRY_RUN": "1", "PYTHON": sys.executable,
+           "PARTS": "stack_4096_jax stack_4096_warp stack_16384 antmaze_4096 graph_modes"}
+    subprocess.run(["bash", script, "run"], check=True, env=env, capture_output=True, timeout=60)
+    cmds = [shlex.split(ln[4:]) for ln in open(tmp_path / "out" / "log.txt")
+            if ln.startswith("CMD ")]
+    assert len(cmds) == 7, cmds
+    for argv in cmds:
+        i = next(k for k, a in enumerate(argv) if a.endswith(".py"))
+        parser = sp.build_parser() if argv[i].endswith("stacking_physics.py") else \
+            tp.build_parser()
+        args = parser.parse_args(argv[i + 1:])
+        assert args.out.startswith(str(tmp_path / "out"))
+        if argv[i].endswith("stacking_physics.py"):
+            assert args.point_timeout and args.csv
+    sweeps = [sp.build_parser().parse_args(c[2:]) for c in cmds[:3]]
+    assert [a.impls for a in sweeps] == [["jax"], ["warp"], ["jax", "warp"]]
+    assert [a.check_envs for a in sweeps] == [64, 64, 0]
+    assert sweeps[2].num_envs == [16384]
+    assert [("impl=jax" in c, "impl=warp" in c) for c in cmds[3:5]] == [(True, False),
+                                                                        (False, True)]
+    # the wheel in parts and back
+    wheel = tmp_path / "fake_wheel-1.0-py3-none-any.whl"
+    wheel.write_bytes(os.urandom(70 * 2**20))
+    parts = {**os.environ, "PARTS_DIR": str(tmp_path / "parts"), "STASH": str(tmp_path / "st")}
+    subprocess.run(["bash", script, "split", str(wheel)], check=True, env=parts,
+                   capture_output=True)
+    assert sorted(os.listdir(tmp_path / "parts")) == ["SHA256", "part-aa", "part-ab", "part-ac"]
+    subprocess.run(["bash", script, "stash"], check=True, env=parts, capture_output=True)
+    joined = b"".join(open(tmp_path / "st" / p, "rb").read()
+                      for p in ("part-aa", "part-ab", "part-ac"))
+    assert joined == wheel.read_bytes()
+
+
+def test_stacking_points_repeat_per_backend():
+    sp, _ = _benchmarks()
+    args = sp.build_parser().parse_args(["--sweep", "cubes", "--impls", "jax", "warp"])
+    points = sp._points(args)
+    assert len(points) == 2 * 8 and points[0][1]["impl"] == "jax" and points[1][1]["impl"] == "warp"
+    assert points[1][0].endswith("[warp]")
+    assert all("impl" not in ov for _, ov, _ in sp._points(sp.build_parser().parse_args([])))
+
+
+@needs_warp
+@pytest.mark.slow  # the benchmark's worker under Warp: timing, breakdown skipped, checks
+def test_stacking_benchmark_worker_under_warp(capfd):
+    sp, _ = _benchmarks()
+    rows = []
+    row = sp.measure_point({"n_cubes": 2, "impl": "warp"}, num_envs=1, steps=2, repeats=1,
+                           check_envs=2, with_breakdown=True, emit=rows.append)
+    assert [r["stage"] for r in rows] == ["timed", "checked"]
+    assert row["impl"] == "warp" and row["breakdown"] == "skipped (impl=warp)"
+    assert row["control_steps_per_s"] > 0 and "tower_ok" in row and "pick_place_ok" in row
+    assert "breakdown: skipped (impl=warp" in capfd.readouterr().err
+
+
+@needs_warp
+@pytest.mark.slow  # AntMaze's physics and PPO under Warp, as the GPU job's throughput part
+def test_antmaze_throughput_point_under_warp():
+    _, tp = _benchmarks()
+    row = tp.bench_point("antmaze", 2, 2, 1, 1, 1, 1, 2, scale="cpu",
+                         env_options=("impl=warp",))
+    assert row["physics_steps_per_s"] > 0 and row["e2e_steps_per_s"] > 0
+
+
+# ------------------------------------------------------------------ render
+@pytest.mark.parametrize("impl", ["jax", pytest.param("warp", marks=needs_warp)])
+def test_render_frames_are_host_states_of_either_backend(impl):
+    """``render.run_episodes`` (no OpenGL needed): per episode ``length + 1`` host MjData
+    whose qpos are the episode's and whose kinematics are computed (xpos of the puck's
+    body at its qpos)."""
+    import mujoco
+
+    from pair_jax import presets, render
+    from pair_jax.run.build import make_trainer
+
+    options = ("episode_length=3",) + (("impl=warp",) if impl == "warp" else ())
+    cfg = config.replace(presets.preset("push", "cpu"), **{
+        "env_options": options, "ppo.num_envs": 2, "ppo.unroll_length": 2,
+        "ppo.num_minibatches": 1, "run.progress": False, "algo": "ppo"})
+    trainer = make_trainer(cfg)
+    params = trainer.seed_state(trainer.init(jax.random.PRNGKey(0)), 0).params
+    eps = render.run_episodes(trainer.env, trainer.nets, params, jax.random.PRNGKey(1),
+                              num_episodes=2, max_steps=3)
+    model = trainer.env.mj_model
+    puck = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "puck")
+    for frames, length in zip(eps.data, eps.lengths):
+        assert len(frames) == int(length) + 1
+        for d in frames:
+            np.testing.assert_allclose(d.xpos[puck][:2], d.qpos[2:4] + model.body_pos[puck][:2],
+                                       atol=1e-6)
+    assert not np.allclose(eps.data[0][0].qpos, eps.data[1][0].qpos)  # two fresh tasks
