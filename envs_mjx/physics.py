@@ -1,10 +1,10 @@
 """The physics backend of an env: MJX's JAX implementation or MuJoCo Warp, chosen per env.
 
-Every MJX env takes the same four options (fields of its config class, so
+Every MJX env takes the same five options (fields of its config class, so
 ``--env-options impl=warp warp_contacts=128`` sets them):
 
 * ``impl``: ``"jax"`` (default) or ``"warp"`` (``mjx.put_model(m, impl="warp")``; needs
-  the optional ``warp-lang``, ``pip install 'mujoco-mjx[warp]'``).
+  the optional ``warp-lang``: ``pip install 'pair-jax[warp]'``, i.e. ``mujoco-mjx[warp]``).
 * ``warp_worlds``: how many worlds (envs) one vectorised call may step at most; the
   contact pool Warp shares across all worlds is ``warp_worlds x warp_contacts``
   (``naconmax``). ``pair_jax`` sets it from the run's largest batch when not given.
@@ -145,7 +145,8 @@ def check_options(config: Any) -> None:
         if getattr(config, name) < 0:
             raise ValueError(f"{name}: must be >= 0, got {getattr(config, name)}")
     if config.impl == "warp" and not warp_installed():
-        raise ValueError("impl: 'warp' needs warp-lang (pip install 'mujoco-mjx[warp]')")
+        raise ValueError("impl: 'warp' needs warp-lang (pip install 'pair-jax[warp]', which is "
+                         "'mujoco-mjx[warp]')")
 
 
 #: worlds the contact pool is sized for when neither the option nor the caller says
@@ -205,11 +206,6 @@ def _quiet_solver_limits(sys_: mjx.Model) -> mjx.Model:
 
 
 # ------------------------------------------------------- batched states
-def is_warp(data: Any) -> bool:
-    """Whether ``data`` is an ``mjx.Data`` of the Warp backend."""
-    return isinstance(data, mjx.Data) and data.impl == mjx.Impl.WARP
-
-
 def select(pred: jax.Array, new: Any, old: Any) -> Any:
     """``new`` where ``pred`` else ``old``, leaf by leaf, for one env (under vmap): an
     ``mjx.Data`` merges with its own ``where`` (Warp's shared contact pool is kept

@@ -248,7 +248,11 @@ def test_warp_overflow_is_detected(option, bit, worlds):
 
 
 @needs_warp
-@pytest.mark.slow  # about 5 minutes: Warp's kernels are slow on the CPU
+@pytest.mark.slow  # about 4 minutes: Warp's kernels are slow on the CPU
+@pytest.mark.xfail(strict=True, reason=(
+    "measured on the CPU, 2026-12-17: under Warp the 6-cube tower's top cube bounces on its "
+    "4 corner contacts, tilts and falls at some tower positions ((0.42, 0.0): drift 0.25 m; "
+    "(0.45, 0.0) holds), which MJX-JAX and MuJoCo C hold; pick-and-place 1 of 4"))
 def test_stacking_acceptance_checks_pass_under_warp():
     from envs_mjx.stacking import checks
 
@@ -286,13 +290,16 @@ def test_tiny_training_call_under_warp(env_name):
 def test_training_stops_on_overflow_naming_the_option(tmp_path):
     from pair_jax import presets
 
-    cfg = config.replace(presets.preset("push", "cpu"), **{
-        "env_options": ("impl=warp", "episode_length=4", "warp_contacts=1", "warp_worlds=1"),
+    # the ant's joint limits and feet need more than 1 constraint row (Push's puck, at
+    # rest, touches nothing)
+    cfg = config.replace(presets.preset("antmaze", "cpu"), **{
+        "env_options": ("impl=warp", "episode_length=4", "warp_njmax=1"),
         "ppo.num_envs": 4, "ppo.unroll_length": 4, "ppo.num_minibatches": 2,
         "ppo.num_epochs": 1, "run.progress": False, "run.eval_every": 0, "algo": "ppo",
         "run.total_env_steps": 16, "run.runs_dir": str(tmp_path)})
-    with pytest.raises(physics.CapacityError, match="warp_contacts"):
+    with pytest.raises(physics.CapacityError, match="raise env option warp_njmax"):
         loop.train(cfg, out=io.StringIO())
+    assert not list(tmp_path.rglob("*.pair"))  # nothing saved
 
 
 # ------------------------------------------------- the GPU job's code paths
