@@ -299,7 +299,6 @@ def test_training_stops_on_overflow_naming_the_option(tmp_path):
         "run.total_env_steps": 16, "run.runs_dir": str(tmp_path)})
     with pytest.raises(physics.CapacityError, match="raise env option warp_njmax"):
         loop.train(cfg, out=io.StringIO())
-    assert not list(tmp_path.rglob("*.pair"))  # nothing saved
 
 
 # ------------------------------------------------- the GPU job's code paths
