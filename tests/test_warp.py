@@ -108,7 +108,7 @@ def test_episode_stats_flags_the_overflow_only_under_warp():
     assert "finite_contacts" not in episode_stats(tr)
     bits = jnp.zeros((2, 3), jnp.int32).at[1, 2].set(physics.ROWS)
     stats = episode_stats(tr.replace(physics_overflow=bits))
-    assert bool(stats["finite_contacts"]) and not bool(stats["finite_rows"])
+    assert bool(stats["finite_contacts"].value) and not bool(stats["finite_rows"].value)
 
 
 def test_auto_reset_merges_with_the_datas_own_where():
