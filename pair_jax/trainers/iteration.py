@@ -9,13 +9,13 @@ the trainers is passed in:
 * ``collect(state, rng) -> (state, transitions [T, B])``: the envs stepped, and whatever
   the collection carries with them (PAIR's episodes in progress and stores) moved on in
   the returned state (``blocks.rollout.rollout``, ``blocks.collect.collect``).
-The metrics carry their kinds (``blocks.tree``: ``Sum``, ``Flag``, plain means).
-
 * a ``Learner``: ``learner(state, transitions, *keys) -> (state, metrics)`` updates what
   it trains (``PPOLearner``: PPO, SIL's joined loss, or nothing for GCSL;
   ``trainers.awac.AWACLearner``: the replay buffer and AWAC steps), with ``keys`` PRNG
   keys of its own and ``stats_first`` saying whether the observation statistics move
   before its update (AWAC) or after it (PPO).
+
+The metrics carry their kinds (``blocks.tree``: ``Sum``, ``Flag``, plain means).
 """
 
 from __future__ import annotations
