@@ -3,8 +3,11 @@
 The envs follow brax's ``Env`` interface (``reset``, ``step``, ``observation_size``,
 ``action_size``, a brax ``State`` whose ``pipeline_state`` is an ``mjx.Data``), so
 brax wraps them with its own episode / vmap / auto-reset wrappers and trains on
-them. This is a smoke test at a tiny size: it must run and report finite metrics
-(about 35 s from a cold compilation cache on 2 CPU cores, 15 s warm).
+them. This is a smoke test at a tiny size: it must run and report finite metrics.
+The fast case trains without brax's evaluator (``run_evals=False``, as
+``benchmarks/brax_ppo.py`` runs it); the slow case adds the evaluator, one more compiled
+MJX rollout: 112 CPU seconds with it, 70 without, from a cold compilation cache (AMD EPYC
+2-core CPU, 2026-12-17, ``PAIR_JAX_COMPILES``).
 """
 
 import functools
@@ -12,12 +15,17 @@ import math
 
 import jax
 import numpy as np
+import pytest
 
 import envs_mjx
 from benchmarks.brax_ppo import _shim_removed_jax_apis
 
 
-def test_brax_ppo_trains_on_push():
+@pytest.mark.parametrize("evals", [
+    False,
+    # slow: the fast case covers brax's trainer on Push; this adds only brax's evaluator
+    pytest.param(True, marks=pytest.mark.slow)])
+def test_brax_ppo_trains_on_push(evals):
     _shim_removed_jax_apis()  # brax 0.14.2 calls jax.device_put_replicated (gone in jax 0.10)
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
@@ -37,7 +45,8 @@ def test_brax_ppo_trains_on_push():
         entropy_cost=0.01,
         discounting=0.99,
         normalize_observations=True,
-        num_evals=2,
+        num_evals=2 if evals else 1,
+        run_evals=evals,
         num_eval_envs=16,
         seed=0,
         progress_fn=lambda step, m: reports.append((step, dict(m))),
@@ -49,7 +58,7 @@ def test_brax_ppo_trains_on_push():
     assert reports, "brax's progress_fn was never called"
     last_step, last = reports[-1]
     assert last_step >= 4096
-    assert "eval/episode_reward" in last
+    assert ("eval/episode_reward" if evals else "training/total_loss") in last, sorted(last)
     for key, value in last.items():
         assert math.isfinite(float(value)), (key, value)
     # the trained policy acts on our observations and gives actions in [-1, 1]
