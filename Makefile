@@ -4,6 +4,10 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 ENV ?= push
 ARGS ?=
+# pytest processes (pytest-xdist); each test file runs whole in one of them, so its
+# module-scoped compiled fixtures compile once. WORKERS=0: one process
+WORKERS ?= 2
+PYTEST := $(PY) -m pytest -q -n $(WORKERS) --dist loadfile
 
 .PHONY: setup train evaluate test test-slow test-all bench clean
 
@@ -24,13 +28,13 @@ evaluate: setup  ## evaluate RUN=runs/<name>
 	$(PY) -m pair_jax evaluate $(RUN) $(ARGS)
 
 test: setup  ## the CI test suite (fast CPU tests)
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 test-slow: setup  ## only the tests marked slow (long MJX compiles, learning runs)
-	$(PY) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
 test-all: setup  ## every test, the slow ones too
-	$(PY) -m pytest -q -m ''
+	$(PYTEST) -m ''
 
 bench: setup  ## throughput benchmark (meant for the GPU machine)
 	$(PY) benchmarks/throughput.py $(ARGS)
