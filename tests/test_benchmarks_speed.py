@@ -190,11 +190,25 @@ def test_phase_split_without_reduction(tmp_path):
     assert row["reduction_env_steps"] == 0
 
 
+def _exact_value(obs):
+    """A value of the chain that float rounding cannot change: ``1 - |g - s| / 16`` on the
+    integer positions (dyadic, exact in float32, and so are their products and minima)."""
+    return 1.0 - jnp.abs(jnp.round(obs[..., -1]) - jnp.round(obs[..., 0])) / 16.0
+
+
 @pytest.mark.slow  # over a minute on 2 cores: make test-all runs it
-def test_search_and_execute_match_reduce_failures():
+def test_search_and_execute_match_reduce_failures(monkeypatch):
     """The split's search + execution are the phase's reduction cut in two: same keys,
-    same sub-goal scores, successes and env steps."""
+    same sub-goal scores, successes and env steps.
+
+    The two sides are different XLA programs, so their floats may differ in the last bits;
+    equal integers are asserted only where no float decides them: the policy is scripted
+    (steps toward the goal in the observation, 2 cells at most: integer arithmetic) and
+    the value exact (``_exact_value``), so every score is exact and every sub-goal is a
+    rounded CEM candidate (the two programs' candidates may differ by rounding, and pick
+    another sub-goal only where one lies within that rounding of a half-integer)."""
     from pair_jax.run.build import make_trainer
+    from tests.chain_env import toward_goal_act
 
     cfg = phase_split.phase_config("chain", "cpu")
     trainer = make_trainer(cfg)
@@ -202,18 +216,22 @@ def test_search_and_execute_match_reduce_failures():
     ps, _ = trainer.train_call(ps)  # a phase: the failure buffer is filled
     valid = np.asarray(augment.reducible(ps.failures, 1))
     assert valid.sum() > 0
+    act = toward_goal_act(reach=2)
+    monkeypatch.setattr(type(trainer), "act_fn", lambda self, params: act)
+    monkeypatch.setattr(type(trainer), "value_fn", lambda self, params: _exact_value)
     key = jax.random.PRNGKey(3)
-    res, scores = augment.reduce_failures(trainer.env, trainer.act_fn(ps.params),
-                                        trainer.value_fn(ps.params), ps.failures, key,
-                                        cfg.pair.reduction)
+    res, scores = augment.reduce_failures(trainer.env, act, _exact_value, ps.failures, key,
+                                          cfg.pair.reduction)
     subgoals, my_scores = phase_split.search_all(trainer, ps, key)
     out = phase_split.execute_all(trainer, ps, subgoals, key)
     assert subgoals.shape == (8, 1)
-    np.testing.assert_allclose(my_scores, scores, rtol=1e-6)
+    np.testing.assert_array_equal(my_scores, scores)  # exact: dyadic values
     np.testing.assert_array_equal(out.env_steps, res.env_steps)
     np.testing.assert_array_equal(out.success, res.success)
     np.testing.assert_array_equal(np.asarray(out.env_steps)[~valid], 0)
     assert np.all(np.asarray(out.env_steps)[valid] >= 1)
+    # the scripted policy solves short tasks only: reduction decides some
+    assert 0 < int(np.asarray(res.success)[valid].sum())
 
 
 # ------------------------------------------------------------- the lever options
