@@ -341,12 +341,19 @@ def test_warm_start_yields_only_successful_relabeled_episodes():
 
 
 # -------------------------------------------------------- phases end to end
-def test_phasic_awac_phase_on_push(tmp_path):
-    cfg = tiny_pair(tmp_path, algo="phasic_awac", **{"pair.reduction.enabled": False,
-                                                     **TINY_AWAC})
+@pytest.fixture(scope="module")
+def awac_push(tmp_path_factory):
+    """One phasic AWAC call on Push: ``(cfg, trainer, ps0, ps, metrics)``."""
+    cfg = tiny_pair(tmp_path_factory.mktemp("awac"), algo="phasic_awac",
+                    **{"pair.reduction.enabled": False, **TINY_AWAC})
     trainer = make_trainer(cfg)
     ps0 = trainer.init(jax.random.PRNGKey(3))
     ps, m = jax.device_get(trainer.train_call(ps0))
+    return cfg, trainer, ps0, ps, m
+
+
+def test_phasic_awac_phase_on_push(awac_push, tmp_path):
+    cfg, trainer, ps0, ps, m = awac_push
     assert isinstance(ps, phase.PhaseState) and ps.replay is not None
     assert bool(m["finite_params"]) and bool(m["finite_obs"])
     online = 2 * 8 * 8
@@ -376,6 +383,14 @@ def test_phasic_awac_phase_on_push(tmp_path):
     ckpt.close()
     for a, b in zip(jax.tree.leaves(ps), jax.tree.leaves(restored), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+# slow: one more compiled MJX rollout. Fast, phasic AWAC's evaluation runs on the line
+# probe (test_gpu_paths.py::test_phasic_awac_and_dt_advance_the_curriculum[phasic_awac])
+# and evaluation on Push in test_seeds.py (PPO, 2 seeds)
+@pytest.mark.slow
+def test_phasic_awac_evaluates_on_push(awac_push):
+    _, trainer, _, ps, _ = awac_push
     assert 0.0 <= float(trainer.evaluate(ps.params, jax.random.PRNGKey(0))["success"]) <= 1.0
 
 
