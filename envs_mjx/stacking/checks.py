@@ -56,7 +56,9 @@ RANDOM_BATCHES = 8
 """random play judged by the tests: this many batches of 4 sampled tasks (2 uniform
 random, 2 noisy-scripted), 64 control steps each (32 episodes, 2048 steps)"""
 WEDGE = 1e-2
-"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md)"""
+"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md): 2.9x the
+worst block's 99th-percentile sink (3.5 mm, below) and under the 2-3.4 cm of a traced
+wedge; issue 30's target for the deepest sink"""
 # Where the random-play bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
 # physics, batches of 4 as the tests run them, tasks 4g..4g+3 of the tests' 512 samples,
 # keys PRNGKey(1) then PRNGKey(1000 + g)): the statistic of each 32-episode block (the
