@@ -37,7 +37,9 @@ from envs_mjx.stacking.tasks import Layout, tower_height
 # spread is that of 4 runs with every layout shifted by up to 2 cm (the first unshifted),
 # with each Cholesky lowering (8 runs of 4 pick-and-places, 4 towers each).
 PICK_PLACE_MIN_STEP = 10
-"""a scripted success must come after this many control steps (pick, carry, release)"""
+"""a scripted success must come after this many control steps (pick, carry, release):
+the unshifted layouts first succeed at steps 27, 36, 37 and 28 with either lowering
+(2.7x margin; a success before the cube is carried is a misjudged one)"""
 PICK_PLACE_PEN_CUBES = 2e-3
 """deepest cube-cube penetration (m) allowed during the scripted pick-and-place: 0.50
 (HLO) and 0.51 mm (LAPACK) on the unshifted layouts the tests run (4x margin); 0.42-1.78
@@ -46,7 +48,10 @@ PICK_PLACE_BASE_MOVE = 3e-3
 """largest displacement (m) of a base-tower cube by the scripted pick-and-place: 0.08
 mm in all 8 runs (36x margin; a base knocked aside moves centimetres)"""
 TOWER_SETTLE_S = 0.56
-"""simulated time (s) a constructed tower may take to settle (its soft contacts bounce)"""
+"""simulated time (s) a constructed tower may take to settle (its soft contacts bounce):
+the largest per-step cube motion of 4 towers at 80 ms steps is 3.4 mm, 0.19 mm, then
+13-15 um at step 3 and 3-10 um on (the resting jitter), either lowering: settled after
+0.24 s, 2.3x margin"""
 TOWER_WINDOW_S = 10.0
 """simulated time (s) over which a settled tower's drift is measured"""
 TOWER_DRIFT = 1e-3
