@@ -156,6 +156,9 @@ def test_push_cpu_preset_learns(tmp_path):
     assert cfg.algo == "pair"
     metrics = loop.train(cfg, out=io.StringIO())["metrics"]
     assert metrics["env_steps"] >= cfg.run.total_env_steps
+    # seed 0 (the default; AMD EPYC 2-core CPU, 2026-12-15, README): 0.969 on 64 tasks; the
+    # bound leaves 0.17, 8 binomial standard deviations of 64 evaluation episodes at 0.97;
+    # other seeds' spread is not measured
     assert metrics["eval_success"] >= 0.8, metrics
 
 
