@@ -459,6 +459,10 @@ def test_variant_learns_line_reach(tmp_path, algo):
     params = loop.train(cfg, out=io.StringIO())["state"].params
     after = float(trainer.evaluate(params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(params, jax.random.PRNGKey(1), task="far")["success"])
+    # run seeds 0-2 (AMD EPYC 2-core CPU, 2026-12-17; seed 0 is this test's): phasic AWAC
+    # before 0.31-0.42, phasic DT before 0.40-0.46, after 1.0 and far 1.0 each;
+    # the bounds are test_train's: 0.14 above the worst untrained and 0.1 below the worst
+    # trained success
     assert before < 0.6 and after > 0.9 and far == 1.0, (before, after, far)
 
 
