@@ -38,7 +38,9 @@ from envs_mjx.stacking.tasks import Layout, tower_height
 # spread is that of 4 runs with every layout shifted by up to 2 cm (the first unshifted),
 # with each Cholesky lowering (8 runs of 4 pick-and-places, 4 towers each).
 PICK_PLACE_MIN_STEP = 10
-"""a scripted success must come after this many control steps (pick, carry, release)"""
+"""a scripted success must come after this many control steps (pick, carry, release):
+the unshifted layouts first succeed at steps 27, 36, 37 and 28 with either lowering
+(2.7x margin; a success before the cube is carried is a misjudged one)"""
 PICK_PLACE_PEN_CUBES = 2e-3
 """deepest cube-cube penetration (m) allowed during the scripted pick-and-place: 0.50
 (HLO) and 0.51 mm (LAPACK) on the unshifted layouts the tests run (4x margin); 0.42-1.78
@@ -47,7 +49,10 @@ PICK_PLACE_BASE_MOVE = 3e-3
 """largest displacement (m) of a base-tower cube by the scripted pick-and-place: 0.08
 mm in all 8 runs (36x margin; a base knocked aside moves centimetres)"""
 TOWER_SETTLE_S = 0.56
-"""simulated time (s) a constructed tower may take to settle (its soft contacts bounce)"""
+"""simulated time (s) a constructed tower may take to settle (its soft contacts bounce):
+the largest per-step cube motion of 4 towers at 80 ms steps is 3.4 mm, 0.19 mm, then
+13-15 um at step 3 and 3-10 um on (the resting jitter), either lowering: settled after
+0.24 s, 2.3x margin"""
 TOWER_WINDOW_S = 10.0
 """simulated time (s) over which a settled tower's drift is measured"""
 TOWER_DRIFT = 1e-3
@@ -57,7 +62,9 @@ RANDOM_BATCHES = 8
 """random play judged by the tests: this many batches of 4 sampled tasks (2 uniform
 random, 2 noisy-scripted), 64 control steps each (32 episodes, 2048 steps)"""
 WEDGE = 1e-2
-"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md)"""
+"""a cube-into-table sink (m) deeper than this is a wedging event (PHYSICS.md): 2.9x the
+worst block's 99th-percentile sink (3.5 mm, below) and under the 2-3.4 cm of a traced
+wedge; issue 30's target for the deepest sink"""
 # Where the random-play bounds come from (AMD EPYC 2-core CPU, 2026-12-17, the default
 # physics, batches of 4 as the tests run them, tasks 4g..4g+3 of the tests' 512 samples,
 # keys PRNGKey(1) then PRNGKey(1000 + g)): the statistic of each 32-episode block (the
