@@ -7,11 +7,12 @@
 #
 #   here:    bash benchmarks/gpu_warp.sh split /tmp/warp/warp_lang-1.18.0-*.whl
 #            # -> .warp_parts/part-aa .. part-ae (30 MB each, git-ignored) + SHA256
-#   device:  call 1 (carry .warp_parts/part-aa .warp_parts/SHA256):  bash benchmarks/gpu_warp.sh stash
-#            calls 2-5 (carry .warp_parts/part-ab, then -ac, -ad, -ae): the same
-#            call 6 (carry .whl):  bash benchmarks/gpu_warp.sh install
-#            then (carry .whl):   PARTS=stack_4096 bash benchmarks/gpu_warp.sh run
+#   device:  call 1 (carry .warp_parts/part-aa, part-ab, SHA256):  bash benchmarks/gpu_warp.sh stash
+#            call 2 (carry .warp_parts/part-ac, part-ad): the same
+#            call 3 (carry .warp_parts/part-ae and .whl): stash, install, then run a part
+#            then (carry .whl):   PARTS=stack_4096_warp bash benchmarks/gpu_warp.sh run
 #                                 PARTS="stack_16384 antmaze_4096" bash benchmarks/gpu_warp.sh run
+#   (two 30 MiB parts a call stay under the 64 MiB a call carries; experiments/QUEUE.md 3b)
 #
 # stash copies the carried parts to /tmp/warp-parts/; install checks that all parts are
 # there (the SHA256 of the whole wheel), cats them into /tmp/warp.whl and installs it
