@@ -40,21 +40,7 @@ if [ -z "${DRY_RUN:-}" ] && [ -z "${SKIP_SETUP:-}" ]; then
   cd "$HERE/.." && source "$HERE/gpu_env.sh" >>"$LOG" 2>&1 || { echo "setup failed" | tee -a "$LOG"; exit 1; }
 fi
 PY=${PYTHON:-python3}
-
-# run NAME TIMEOUT CMD...: runs CMD with min(TIMEOUT, what is left of the budget - 5 s)
-run() {
-  local name=$1 limit=$2; shift 2
-  local left=$(( BUDGET - ($(date +%s) - START) - 5 ))
-  if (( left < 20 )); then
-    echo "== $name: skipped, ${left}s of the budget left" | tee -a "$LOG"; return 0
-  fi
-  (( limit > left )) && limit=$left
-  echo "== $name (timeout ${limit}s, $(( $(date +%s) - START ))s into the budget)" | tee -a "$LOG"
-  local t0=$(date +%s)
-  if [ -n "${DRY_RUN:-}" ]; then { printf 'CMD'; printf ' %q' "$@"; echo; } >>"$LOG"; return 0; fi
-  timeout --kill-after=5 "$limit" "$@" >>"$LOG" 2>&1
-  echo "== $name: exit $? after $(( $(date +%s) - t0 ))s" | tee -a "$LOG"
-}
+source "$HERE/gpu_parts.sh"  # run_part NAME TIMEOUT CMD...
 
 SP="$PY $HERE/stacking_physics.py"
 IFS=';' read -ra LEVER_NAMES <<< "${LEVERS:-}"
@@ -63,24 +49,24 @@ COMMON="--steps 20 --repeats 2"
 for part in $PARTS; do
   case $part in
     cubes_4096)
-      run cubes_4096 120 $SP --sweep cubes --num-envs 4096 $COMMON --check-envs 0 \
+      run_part cubes_4096 120 $SP --sweep cubes --num-envs 4096 $COMMON --check-envs 0 \
           --point-timeout 60 --out "$OUT/cubes_4096" --csv ;;
     cubes_16384)
-      run cubes_16384 100 $SP --sweep cubes --num-envs 16384 $COMMON --check-envs 0 \
+      run_part cubes_16384 100 $SP --sweep cubes --num-envs 16384 $COMMON --check-envs 0 \
           --point-timeout 60 --out "$OUT/cubes_16384" --csv ;;
     levers)
       if (( ${#LEVER_NAMES[@]} )); then
-        run levers 250 $SP --sweep levers --levers "${LEVER_NAMES[@]}" --num-envs 4096 $COMMON \
+        run_part levers 250 $SP --sweep levers --levers "${LEVER_NAMES[@]}" --num-envs 4096 $COMMON \
             --check-envs 64 --point-timeout 150 --out "$OUT/levers" --csv
       else
-        run levers 250 $SP --sweep levers --num-envs 4096 $COMMON --check-envs 64 \
+        run_part levers 250 $SP --sweep levers --num-envs 4096 $COMMON --check-envs 64 \
             --point-timeout 150 --out "$OUT/levers" --csv
       fi ;;
     breakdown)
-      run breakdown 120 $SP --sweep levers --levers default "16ms x 5 substeps" --num-envs 4096 \
+      run_part breakdown 120 $SP --sweep levers --levers default "16ms x 5 substeps" --num-envs 4096 \
           $COMMON --check-envs 0 --breakdown --point-timeout 100 --out "$OUT/breakdown" --csv ;;
     combo)
-      run combo 200 $SP --combine "${COMBINE_NAMES[@]}" --num-envs 4096 16384 $COMMON \
+      run_part combo 200 $SP --combine "${COMBINE_NAMES[@]}" --num-envs 4096 16384 $COMMON \
           --check-envs 64 --breakdown --point-timeout 150 --out "$OUT/combo" --csv ;;
     *) echo "== unknown part $part (known: cubes_4096 cubes_16384 levers breakdown combo)" \
          | tee -a "$LOG" ;;

@@ -78,21 +78,7 @@ if [ -z "${DRY_RUN:-}" ] && [ -z "${SKIP_SETUP:-}" ]; then
   python3 -c "import warp" >>"$LOG" 2>&1 || { echo "warp-lang missing: run install" | tee -a "$LOG"; exit 1; }
 fi
 PY=${PYTHON:-python3}
-
-# run_part NAME TIMEOUT CMD...: CMD with min(TIMEOUT, what is left of the budget - 5 s)
-run_part() {
-  local name=$1 limit=$2; shift 2
-  local left=$(( BUDGET - ($(date +%s) - START) - 5 ))
-  if (( left < 20 )); then
-    echo "== $name: skipped, ${left}s of the budget left" | tee -a "$LOG"; return 0
-  fi
-  (( limit > left )) && limit=$left
-  echo "== $name (timeout ${limit}s, $(( $(date +%s) - START ))s into the budget)" | tee -a "$LOG"
-  local t0=$(date +%s)
-  if [ -n "${DRY_RUN:-}" ]; then { printf 'CMD'; printf ' %q' "$@"; echo; } >>"$LOG"; return 0; fi
-  timeout --kill-after=5 "$limit" "$@" >>"$LOG" 2>&1
-  echo "== $name: exit $? after $(( $(date +%s) - t0 ))s" | tee -a "$LOG"
-}
+source "$HERE/gpu_parts.sh"  # run_part NAME TIMEOUT CMD...
 
 SP="$PY $HERE/stacking_physics.py"
 COMMON="--steps 20 --repeats 2"
