@@ -278,6 +278,7 @@ def draw(env, episodes: Episodes, width: int = 320, height: int = 240,
 def mp4_available() -> bool:
     """Whether imageio can write mp4 here (imageio with the imageio-ffmpeg binary)."""
     try:
+        import imageio.v2  # noqa: F401
         import imageio_ffmpeg
 
         return os.path.exists(imageio_ffmpeg.get_ffmpeg_exe())
