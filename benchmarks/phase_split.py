@@ -197,7 +197,7 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
         bc_trainer = trainer
         if timed_epochs != full_epochs:
             bc_trainer = make_trainer(config.replace(cfg, **{"pair.bc.epochs": timed_epochs}))
-        c, s, bc_metrics = _timed(lambda p, d, k: bc_trainer.offline_step(p, d, k)[1],
+        c, s, bc_metrics = _timed(lambda p, d, k: bc_trainer.offline(p, d, k)[1],
                                   (ps, demos, key), repeats)
         parts["bc"] = {"seconds": s * full_epochs / max(timed_epochs, 1), "compile_s": c,
                        "epochs": full_epochs, "epochs_timed": timed_epochs,

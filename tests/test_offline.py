@@ -286,7 +286,8 @@ def test_offline_step_lowers_its_loss(tmp_path, step):
     assert trainer.algo.offline == step
     ps = trainer.init(jax.random.PRNGKey(0))
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3), (-0.2, 0.0, [2, 2])], 4, 6)
-    new, metrics = jax.jit(trainer.offline_step)(ps, store, jax.random.PRNGKey(1))
+    offline = jax.jit(lambda s, d, k: trainer.offline(s, d, k))
+    new, metrics = offline(ps, store, jax.random.PRNGKey(1))
     before, after = _nll(trainer, ps.params, store), _nll(trainer, new.params, store)
     assert after < before - 0.3, (before, after)
     assert all(np.isfinite(v) for v in jax.device_get(metrics).values())

@@ -247,11 +247,6 @@ class PhaseTrainer(Trainer):
             ps = ps.replace(env_steps=ps.env_steps + metrics["warm_start/env_steps"])
         return ps
 
-    def offline_step(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array
-                     ) -> tuple[PhaseState, dict]:
-        """The algorithm's offline step on ``demos``."""
-        return self.offline(ps, demos, rng)
-
     def initial_state(self, rng: jax.Array) -> PhaseState:
         """A fresh run: new parameters and envs (``Trainer.fresh``), empty stores, then
         whatever the online learner adds (AWAC: critics, replay buffer)."""
