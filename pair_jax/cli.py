@@ -140,6 +140,8 @@ def _pre_args(argv: list[str]):
     pre = Parser(add_help=False, prog="pair-jax train")
     pre.add_argument("--env", default="push")
     pre.add_argument("--scale", default="auto", choices=_SCALES)
+    pre.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2",
+                     help="train variants with these values in one program (run.sweep)")
     return pre.parse_known_args(argv)
 
 
@@ -149,6 +151,8 @@ def train_config(argv: list[str]):
     from pair_jax import config, presets
 
     known, rest = _pre_args(argv)
+    if known.sweep:  # --sweep FIELD=... (repeatable) is --run.sweep's entries
+        rest = [*rest, "--run.sweep", *known.sweep]
     scale = _default_scale() if known.scale == "auto" else known.scale
     default = presets.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import envs_mjx
-from pair_jax import algorithms
+from pair_jax import algorithms, sweep
 from pair_jax.env_options import env_overrides
 from pair_jax.errors import ConfigError
 
@@ -505,6 +505,11 @@ class RunConfig:
     num_seeds: int = 1
     """independent seeds seed, seed+1, ... trained together in one compiled program (a
     leading vmap axis of the whole state); metrics get a 'seed' column"""
+    sweep: tuple[str, ...] = ()
+    """hyperparameter variants trained in the same compiled program, as FIELD=v1,v2,...
+    entries (pair_jax.sweep.SWEEPABLE: scalars that change no shape); the variants are
+    the grid of the entries' values, each with every seed; metrics get a 'variant' column
+    and the fields' values"""
     total_env_steps: int = 200_000
     """stop once this many env steps (samples) are spent"""
     iterations_per_call: int = 1
@@ -582,7 +587,8 @@ class TrainConfig:
             return self.run.name
         seeds = f"{self.run.seed}" if self.run.num_seeds == 1 else \
             f"{self.run.seed}-{self.run.seed + self.run.num_seeds - 1}"
-        return f"{self.env}-{self.algo}-s{seeds}"
+        variants = len(sweep.variants(self.run.sweep))
+        return f"{self.env}-{self.algo}-s{seeds}" + (f"-x{variants}" if variants > 1 else "")
 
     def validate(self) -> "TrainConfig":
         """Raises ConfigError naming the first impossible field; returns self.
@@ -644,7 +650,19 @@ class TrainConfig:
             algorithms.validate(self, ConfigError)
         if self.parallel.num_devices < 0:
             raise ConfigError(f"parallel.num_devices: must be >= 0, got {self.parallel.num_devices}")
+        self._validate_variants()
         return self
+
+    def _validate_variants(self) -> None:
+        """Every variant of ``run.sweep`` is a valid config of its own (ConfigError naming
+        the variant and its field)."""
+        for values in sweep.variants(self.run.sweep):
+            if not values:
+                continue
+            try:
+                sweep.variant_config(self, values).validate()
+            except ConfigError as e:
+                raise ConfigError(f"run.sweep variant {sweep.label(values)}: {e}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict (stored in every checkpoint)."""

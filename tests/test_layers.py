@@ -21,7 +21,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 LAYERS = [
     ("pair_jax.errors", "pair_jax.algorithms"),
-    ("pair_jax.env_options",),
+    ("pair_jax.env_options", "pair_jax.sweep"),
     ("pair_jax.config",),
     ("pair_jax.presets",),
     ("pair_jax.nets",),

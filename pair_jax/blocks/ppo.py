@@ -151,13 +151,17 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
     return loss, metrics
 
 
-def value_loss_fn(value, old_value, target, clip_eps: float):
-    """0.5 * max((v - R)^2, (v_clipped - R)^2) averaged; no clipping if clip_eps == 0."""
+def value_loss_fn(value, old_value, target, clip_eps):
+    """0.5 * max((v - R)^2, (v_clipped - R)^2) averaged; no clipping if clip_eps == 0
+    (``clip_eps`` a number, or a traced scalar of a sweep: then chosen per lane)."""
     unclipped = (value - target) ** 2
-    if clip_eps <= 0:
+    if not isinstance(clip_eps, jax.Array) and clip_eps <= 0:
         return 0.5 * unclipped.mean()
     clipped = old_value + jnp.clip(value - old_value, -clip_eps, clip_eps)
-    return 0.5 * jnp.maximum(unclipped, (clipped - target) ** 2).mean()
+    loss = jnp.maximum(unclipped, (clipped - target) ** 2)
+    if isinstance(clip_eps, jax.Array):
+        loss = jnp.where(clip_eps > 0, loss, unclipped)
+    return 0.5 * loss.mean()
 
 
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:

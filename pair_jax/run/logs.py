@@ -22,11 +22,13 @@ class MetricsLog:
     """``metrics.csv`` of a run; on resume, rows past the checkpoint are dropped.
 
     A row with a column the file lacks (an evaluation, say) rewrites the header.
-    ``resume_env_steps`` is the checkpoint's env steps, or for a several-seed run (rows
-    with a ``seed`` column) a dict from seed to that seed's env steps.
+    ``resume_env_steps`` is the checkpoint's env steps, or for a several-lane run (rows
+    with a ``seed`` column, and a ``variant`` one with a sweep) a dict from ``(variant,
+    seed)`` to that lane's env steps.
     """
 
-    def __init__(self, path: str, resume_env_steps: int | dict[int, int] | None):
+    def __init__(self, path: str,
+                 resume_env_steps: int | dict[tuple[int, int], int] | None):
         self.path = path
         self.fields: list[str] | None = None
         if os.path.exists(path):
@@ -36,7 +38,8 @@ class MetricsLog:
 
             def limit(r):
                 if isinstance(resume_env_steps, dict):
-                    return resume_env_steps.get(int(float(r["seed"])), -1)
+                    lane = (int(float(r.get("variant") or 0)), int(float(r["seed"])))
+                    return resume_env_steps.get(lane, -1)
                 return resume_env_steps
 
             keep = [r for r in rows if resume_env_steps is not None
@@ -219,13 +222,17 @@ def progress_line(row: dict[str, Any]) -> str:
     return " | ".join(parts)
 
 
-def tensorboard_logs(run_dir: str, seeds: list[int], resume: dict | None, out) -> list:
-    if len(seeds) == 1:
-        tbs = [TensorBoardLog(run_dir, None if resume is None else resume[seeds[0]], out)]
-    else:  # one TensorBoard run per seed: runs/<name>/seed_<k>/
-        tbs = []
-        for s in seeds:
-            os.makedirs(os.path.join(run_dir, f"seed_{s}"), exist_ok=True)
-            tbs.append(TensorBoardLog(os.path.join(run_dir, f"seed_{s}"),
-                                      None if resume is None else resume[s], out))
+def tensorboard_logs(run_dir: str, lanes: list, resume: dict | None, out) -> list:
+    """One ``TensorBoardLog`` per lane (``pair_jax.sweep.Lane``): the run directory itself
+    for one lane, else ``seed_<s>/`` (a sweep: ``variant_<v>_seed_<s>/``);
+    ``resume``: ``(variant, seed) -> env steps`` of the checkpoint, or None."""
+    keys = [(lane.variant, lane.seed) for lane in lanes]
+    if len(keys) == 1:
+        return [TensorBoardLog(run_dir, None if resume is None else resume[keys[0]], out)]
+    swept = any(v for v, _ in keys)
+    tbs = []
+    for v, s in keys:
+        path = os.path.join(run_dir, f"variant_{v}_seed_{s}" if swept else f"seed_{s}")
+        os.makedirs(path, exist_ok=True)
+        tbs.append(TensorBoardLog(path, None if resume is None else resume[(v, s)], out))
     return tbs

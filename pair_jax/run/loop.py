@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from envs_mjx.physics import CONTACTS, ROWS, CapacityError, overflow_message
+from pair_jax import sweep
 from pair_jax.config import TrainConfig
 from pair_jax.run import compact, parallel, portable
 from pair_jax.run.build import make_trainer
@@ -44,22 +45,29 @@ class NonFiniteError(FloatingPointError):
     """NaN or inf appeared in observations, losses or parameters."""
 
 
-def check_capacity(metrics: dict[str, Any], iteration: int, seed: int | None = None) -> None:
+def check_capacity(metrics: dict[str, Any], iteration: int, seed: int | str | None = None
+                   ) -> None:
     """Raises ``envs_mjx.physics.CapacityError`` (one line naming the env option to raise)
     when an impl=warp env's physics overflowed MuJoCo Warp's capacities (its
     ``finite_contacts`` / ``finite_rows`` flags); nothing is saved from that call."""
     bits = (CONTACTS * (not bool(metrics.get("finite_contacts", True)))
             | ROWS * (not bool(metrics.get("finite_rows", True))))
     if bits:
-        of_seed = "" if seed is None else f" (seed {seed})"
+        of_seed = "" if seed is None else f" ({_lane_words(seed)})"
         raise CapacityError(f"{overflow_message(bits)}{of_seed}, during the call ending at "
                             f"iteration {iteration}; stopping without saving")
 
 
-def check_finite(metrics: dict[str, Any], iteration: int, seed: int | None = None) -> None:
+def _lane_words(seed: int | str) -> str:
+    return f"seed {seed}" if isinstance(seed, int) else seed
+
+
+def check_finite(metrics: dict[str, Any], iteration: int, seed: int | str | None = None
+                 ) -> None:
     """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
-    ``seed`` (of a several-seed run) is named in the message. A Warp capacity overflow
-    is checked first (``check_capacity``): it is what makes the physics go wrong."""
+    ``seed`` (of a several-lane run: the seed, or ``lane_name``) is named in the message.
+    A Warp capacity overflow is checked first (``check_capacity``): it is what makes the
+    physics go wrong."""
     check_capacity(metrics, iteration, seed)
     where = []
     if not bool(metrics["finite_obs"]):
@@ -70,7 +78,7 @@ def check_finite(metrics: dict[str, Any], iteration: int, seed: int | None = Non
     if not bool(metrics["finite_params"]):
         where.append("parameters")
     if where:
-        of_seed = "" if seed is None else f" of seed {seed}"
+        of_seed = "" if seed is None else f" of {_lane_words(seed)}"
         raise NonFiniteError(
             f"NaN/inf in {' and '.join(where)}{of_seed} during the call ending at iteration "
             f"{iteration}; "
@@ -143,15 +151,16 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
     if main:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             f.write(cfg.to_json())
-    seeds = seed_numbers(cfg)
+    lanes = trainer.lanes
     resume = None if step is None and not source else \
-        dict(zip(seeds, _per_seed(ts.env_steps), strict=True))
+        dict(zip(((lane.variant, lane.seed) for lane in lanes), _per_seed(ts.env_steps),
+                 strict=True))
     if not main:
-        log, tbs = NullLog(), [NullLog() for _ in seeds]
+        log, tbs = NullLog(), [NullLog() for _ in lanes]
     else:
         log = MetricsLog(os.path.join(run_dir, "metrics.csv"),
-                         resume if resume is None or len(seeds) > 1 else resume[seeds[0]])
-        tbs = tensorboard_logs(run_dir, seeds, resume, out)
+                         resume if resume is None or len(lanes) > 1 else resume[(0, cfg.run.seed)])
+        tbs = tensorboard_logs(run_dir, lanes, resume, out)
     try:
         return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs, clock,
                      os.path.basename(source))
@@ -163,6 +172,36 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
 def seed_numbers(cfg: TrainConfig) -> list[int]:
     """The seeds of a run: ``run.seed, run.seed + 1, ...`` (``run.num_seeds`` of them)."""
     return [cfg.run.seed + k for k in range(cfg.run.num_seeds)]
+
+
+def lane_name(trainer: Trainer, k: int) -> str:
+    """Lane ``k`` in words: ``seed 3``, or with a sweep ``variant 1 (ppo.intrinsic_alpha=0.5)
+    seed 3``."""
+    lane = trainer.lanes[k]
+    if len(trainer.variants) == 1:
+        return f"seed {lane.seed}"
+    return f"variant {lane.variant} ({sweep.label(trainer.variants[lane.variant])}) seed {lane.seed}"
+
+
+def variants_part(trainer: Trainer, rows: list[dict[str, Any]]) -> str:
+    """The progress line's part of a sweep: each variant's train success (and evaluation,
+    if the rows have one) as the mean over its seeds, with their range when several."""
+
+    def stat(values: list[float]) -> str:
+        mean = sum(values) / len(values)
+        return f"{mean:.3f}" if len(values) == 1 else \
+            f"{mean:.3f} [{min(values):.2f}-{max(values):.2f}]"
+
+    parts = []
+    for v, values in enumerate(trainer.variants):
+        mine = [r for r in rows if r["variant"] == v]
+        if not mine:
+            continue
+        text = f"{sweep.label(values)}: {stat([r['train_success'] for r in mine])}"
+        if "eval_success" in mine[0]:
+            text += f" eval {stat([r['eval_success'] for r in mine])}"
+        parts.append(text)
+    return " | ".join(parts)
 
 
 def _per_seed(x) -> list[int]:
@@ -186,8 +225,8 @@ def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
           calls: int, log: MetricsLog, tbs: list[TensorBoardLog],
           clock: CompileClock | None = None, resumed_from: str = "") -> dict:
-    seeds = seed_numbers(cfg)
-    many = len(seeds) > 1
+    lanes, swept = trainer.lanes, len(trainer.variants) > 1
+    many = len(lanes) > 1
     total = cfg.run.total_env_steps
     last: dict[str, Any] = {}
     t_start = time.time()
@@ -201,10 +240,10 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
         dt = time.time() - t0
         calls += 1
         env_steps, iterations = _per_seed(ts.env_steps), _per_seed(ts.iteration)
-        for k, s in enumerate(seeds):
+        for k, lane in enumerate(lanes):
             if advanced[k]:
                 check_finite({key: v[k] for key, v in metrics.items()}, iterations[k],
-                             s if many else None)
+                             (lane_name(trainer, k) if swept else lane.seed) if many else None)
         final = min(env_steps) >= total
         evaluate = cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final)
         if evaluate:
@@ -216,13 +255,16 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
                 evals[f"eval_success_level_{top}"] = trainer.evaluate_run(
                     ts, 3, task_params=jax.nn.one_hot(top - 1, top))
         rows = []
-        for k, s in enumerate(seeds):
-            if not advanced[k]:  # this seed had already finished: no new row
+        for k, lane in enumerate(lanes):
+            if not advanced[k]:  # this lane had already finished: no new row
                 continue
             m = {key: v[k] for key, v in metrics.items()}
             row = {"env_steps": env_steps[k], "iteration": iterations[k]}
             if many:
-                row["seed"] = s
+                row["seed"] = lane.seed
+            if swept:  # the variant and its values
+                row["variant"] = lane.variant
+                row.update(trainer.variants[lane.variant])
             row.update({
                 "wall_s": time.time() - t_start,
                 "steps_per_s": (env_steps[k] - steps_before[k]) / dt,
@@ -235,7 +277,8 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             if resumed_from:  # rows after a resume from a portable file say so
                 row["resumed_from"] = resumed_from
             log.append(row)
-            tbs[k].append({key: v for key, v in row.items() if key != "seed"})
+            tbs[k].append({key: v for key, v in row.items()
+                           if key not in ("seed", "variant") and key not in trainer.variants[0]})
             rows.append(row)
         last = rows[0] if not many else mean_row(rows)
         if cfg.run.progress:
@@ -243,11 +286,15 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             eta = eta_seconds(time.time() - t_start, compiling, min(env_steps) - steps_at_start,
                               total - min(env_steps))
             seeds_part = f"{len(rows)} seeds | " if many else ""
+            if swept:
+                seeds_part = (f"{len(trainer.variants)} variants x {trainer.num_seeds} "
+                              f"seed{'s' if trainer.num_seeds > 1 else ''} | ")
             tail = f"ETA {fmt_time(eta)}"
             if first_line and clock is not None:  # the run so far is mostly compilation
                 tail += f" (compilation {clock.seconds():.0f}s, not counted)"
             first_line = False
-            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)} | {tail}",
+            per_variant = f" | {variants_part(trainer, rows)}" if swept else ""
+            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)}{per_variant} | {tail}",
                   file=out, flush=True)
         if calls % cfg.run.checkpoint_every == 0 or final:
             counters = {"calls": calls, "env_steps": min(env_steps)}

@@ -8,7 +8,8 @@ state's shapes: tracing an env step would cost seconds), the flat PPO batch and 
 shuffled copy (``eval_shape`` of ``blocks.ppo.ppo_batch``), the minibatch activations, the CEM
 population of one reduction chunk and its two-segment rollouts, the evaluation envs
 (and their policy's carry), the gradients of both optimisers. Parts are keyed by the
-config fields that size them; everything is multiplied by ``run.num_seeds``. With
+config fields that size them; everything is multiplied by the lanes (``run.num_seeds`` x
+``run.sweep``'s variants). With
 several devices the batch-sized parts are split over the data axis
 (``pair_jax.blocks.sharding``). ``problem(trainer)`` (part of ``make_trainer``'s pre-flight) compares the
 per-device sum with the device's memory (``memory_stats()['bytes_limit']``, or
@@ -26,7 +27,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from pair_jax import algorithms
+from pair_jax import algorithms, sweep
 from pair_jax.blocks.curriculum import LEVEL_KEY
 from pair_jax.blocks.ppo import ppo_batch
 from pair_jax.blocks.rollout import Transition
@@ -146,7 +147,8 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
     size them, on a data axis of ``num_devices`` (``pair_jax.blocks.sharding``).
 
     ``trainer``: a trainer of ``cfg`` already built (default: one is built here, without
-    checks or compiling anything). Every part is multiplied by ``run.num_seeds``.
+    checks or compiling anything). Every part is multiplied by the run's lanes
+    (``run.num_seeds`` x ``run.sweep``'s variants).
     """
     if trainer is None:
         trainer = build(cfg.validate(), make_env(cfg))
@@ -202,7 +204,8 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
         evaluation += _bytes(jax.eval_shape(lambda prm, st: actor.init(prm, st, length),
                                             s.params, eval_state))
     parts[EVAL] = evaluation
-    return {k: v * cfg.run.num_seeds // (1 if k in REPLICATED else num_devices)
+    lanes = len(sweep.lanes(cfg))
+    return {k: v * lanes // (1 if k in REPLICATED else num_devices)
             for k, v in parts.items()}
 
 
@@ -241,9 +244,12 @@ def problem(trainer) -> str | None:
         return None
     largest = sorted(parts.items(), key=lambda kv: -kv[1])[:3]
     listed = "; ".join(f"{name}: {_gib(b)}" for name, b in largest)
+    variants = len(sweep.variants(cfg.run.sweep))
     seeds = f" for run.num_seeds = {cfg.run.num_seeds} seeds" if cfg.run.num_seeds > 1 else ""
+    if variants > 1:
+        seeds += f"{'' if seeds else ' for'} x {variants} run.sweep variants"
     if len(devices) > 1:
         seeds += f" per device of {len(devices)}"
     return (f"memory: the config needs about {_gib(total)}{seeds}, more than {where} "
             f"({_gib(limit)}); the largest parts: {listed}. Lower those fields (or "
-            "run.num_seeds), or set run.memory_limit_gb if the estimate is wrong.")
+            "run.num_seeds, run.sweep), or set run.memory_limit_gb if the estimate is wrong.")

@@ -163,13 +163,14 @@ def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
 
 def fresh_state_fn(trainer):
     """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
-    the run's state so that ``train_call`` compiles once."""
-    fn = lambda k: strong_types(trainer.initial_state(k))  # noqa: E731
-    seeds = trainer.num_seeds > 1
-    if seeds:
-        fn = jax.vmap(fn)
-    return sharding.MeshJit(trainer.mesh, fn,
-                            lambda: {"out_shardings": trainer.state_sharding(seeds)})
+    the run's state so that ``train_call`` compiles once (every lane its own variant's)."""
+    if not trainer.stacked:
+        return sharding.MeshJit(trainer.mesh, lambda k: strong_types(trainer.initial_state(k)),
+                                lambda: {"out_shardings": trainer.state_sharding()})
+    fn = jax.vmap(lambda k, v: strong_types(trainer.variant(v).initial_state(k)))
+    jitted = sharding.MeshJit(trainer.mesh, fn,
+                              lambda: {"out_shardings": trainer.state_sharding(True)})
+    return lambda keys: jitted(keys, trainer.lane_values())
 
 
 def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]) -> Any:

@@ -6,15 +6,20 @@ which first runs the pre-flight checks) from a config, its env and its networks.
 subclass defines the pure parts: ``init_state(rng) -> state`` and ``train_step(state) ->
 (state, metrics)`` (``PPOTrainer``: PPO iterations; ``PhaseTrainer``: a phase). This
 class compiles them once under their own names, ``init`` and ``train_call`` (with
-``init_seeds`` and ``seeds_call`` of several seeds), with in/out shardings on the run's
+``init_seeds`` and ``seeds_call`` of several lanes), with in/out shardings on the run's
 mesh (``pair_jax.blocks.sharding``), and adds what the host loop calls: ``init_run``,
 ``run_call``, ``evaluate_run``, ``abstract_state``.
+
+Several lanes (``run.num_seeds`` seeds times ``run.sweep``'s variants, ``pair_jax.sweep``)
+are one state with a leading lane axis, moved by ``vmap``; a lane's swept values are
+traced inputs of the compiled call, and ``variant(values)`` is the trainer of the config
+that has them (its parts rebuilt by ``derive``, inside the trace).
 """
 
 from __future__ import annotations
 
 from functools import partial
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -23,12 +28,13 @@ from flax import struct
 
 from envs_mjx.base import GoalEnv
 from envs_mjx.wrappers import AutoReset
-from pair_jax import algorithms
+from pair_jax import algorithms, sweep
 from pair_jax.blocks import curriculum, ppo, sharding
 from pair_jax.blocks.curriculum import CurriculumState
 from pair_jax.blocks.evaluate import make_evaluate
 from pair_jax.blocks.tree import strong_types
 from pair_jax.config import TrainConfig
+from pair_jax.errors import ConfigError
 
 
 @struct.dataclass
@@ -50,6 +56,9 @@ class Trainer:
 
     sharded_fields: tuple[str, ...] = ("env_state",)
     """fields of the state split on the data axis (their leading axis is a batch)"""
+    derive: Callable[[TrainConfig], "Trainer"] | None = None
+    """``derive(cfg)``: the trainer of ``cfg`` with this one's env and networks (set by
+    ``trainers.parts.build``; what ``variant`` rebuilds a sweep's parts with)"""
 
     def __init__(self, cfg: TrainConfig, env: GoalEnv, nets: Any, optimizer: Any = None):
         self.cfg = cfg
@@ -61,6 +70,14 @@ class Trainer:
         """PPO's optimiser (``ppo.make_optimizer``; given: the one the online learner uses)"""
         self.steps_per_iteration = algorithms.round_size(cfg)
         self.num_seeds = cfg.run.num_seeds
+        """seeds of every variant"""
+        self.variants = sweep.variants(cfg.run.sweep)
+        """``run.sweep``'s variants (``[{}]``: no sweep)"""
+        self.lanes = sweep.lanes(cfg)
+        """the state's lanes (variant, seed), in the order of its leading axis"""
+        self.num_lanes = len(self.lanes)
+        self.stacked = self.num_lanes > 1
+        """the state has a leading lane axis (several seeds or variants)"""
         # the data axis: batch fields of the state split over the devices, the rest
         # replicated; the jits are built on first use, once the state's shapes are known
         self.mesh = sharding.make_mesh(cfg)
@@ -79,12 +96,13 @@ class Trainer:
         self.train_call = sharding.MeshJit(self.mesh, self.train_step,
                                            lambda: state_in_out(False))
         """``train_step`` compiled"""
-        # the run's state: one seed as is, several on a leading axis (run.num_seeds)
-        self.init_seeds = sharding.MeshJit(self.mesh, self.init_seeds_state,
-                                           lambda: {"out_shardings": self.state_sharding(True)})
+        # the run's state: one lane as is, several on a leading axis (seeds x variants)
+        self.init_seeds = sharding.MeshJit(
+            self.mesh, self.init_seeds_state,
+            lambda: {"in_shardings": (rep, rep), "out_shardings": self.state_sharding(True)})
         """``init_seeds_state`` compiled"""
         self.seeds_call = sharding.MeshJit(self.mesh, self.seeds_step,
-                                           lambda: state_in_out(True, (rep,), (rep,)))
+                                           lambda: state_in_out(True, (rep, rep), (rep,)))
         """``seeds_step`` compiled"""
         evaluate = make_evaluate(env, nets, cfg.run.eval_episodes)
         self.evaluate = jax.jit(evaluate, static_argnames="task")
@@ -104,9 +122,28 @@ class Trainer:
         resume from a portable file starts from (PPO: ``fresh``)."""
         return self.fresh(rng)
 
-    def init_seeds_state(self, keys: jax.Array) -> Any:
-        """``init_state`` of every seed's key ``[S]``, stacked."""
-        return jax.vmap(self.init_state)(keys)
+    def init_seeds_state(self, keys: jax.Array, values: dict[str, jax.Array]) -> Any:
+        """``init_state`` of every lane's key ``[L]``, stacked; ``values``: the lanes' swept
+        values (field -> ``[L]``, ``lane_values``)."""
+        return jax.vmap(lambda k, v: self.variant(v).init_state(k))(keys, values)
+
+    def variant(self, values: dict[str, Any]) -> "Trainer":
+        """The trainer of this config with ``values`` (field -> scalar, traced in a
+        compiled step) in its swept fields: built anew by ``derive`` (the same env and
+        networks); this trainer itself without values."""
+        if not values:
+            return self
+        if self.derive is None:
+            raise ConfigError("run.sweep: this trainer was not built by "
+                              "pair_jax.trainers.parts.build, which can rebuild it per variant")
+        return self.derive(sweep.with_values(self.cfg, values))
+
+    def lane_values(self) -> dict[str, jax.Array]:
+        """Every lane's value of each swept field: ``{field: float32 [L]}`` (empty without
+        a sweep); the traced inputs of ``init_seeds`` and ``seeds_call``."""
+        return {name: jnp.asarray([self.variants[lane.variant][name] for lane in self.lanes],
+                                  jnp.float32)
+                for name in sweep.swept_fields(self.cfg)}
 
     def train_step(self, state):
         """What one compiled call does: ``(state, metrics)``."""
@@ -134,14 +171,15 @@ class Trainer:
             curriculum=cur_state,
         ))
 
-    def seeds_step(self, ts, total_env_steps: jax.Array):
-        """``train_step`` of every seed at once (``vmap``); a seed that has already spent
-        ``total_env_steps`` keeps its state, so each seed stops where its own run would.
+    def seeds_step(self, ts, total_env_steps: jax.Array, values: dict[str, jax.Array]):
+        """``train_step`` of every lane at once (``vmap``), each with its swept ``values``
+        (``lane_values``); a lane that has already spent ``total_env_steps`` keeps its
+        state, so each lane stops where its own run would.
 
-        Returns ``(state, metrics [S], advanced [S])``.
+        Returns ``(state, metrics [L], advanced [L])``.
         """
         advanced = ts.env_steps < total_env_steps
-        new, metrics = jax.vmap(self.train_step)(ts)
+        new, metrics = jax.vmap(lambda s, v: self.variant(v).train_step(s))(ts, values)
 
         def keep(n, o):
             return jnp.where(advanced.reshape(advanced.shape + (1,) * (n.ndim - 1)), n, o)
@@ -150,37 +188,39 @@ class Trainer:
 
     # ------------------------------------------------------- the run's state
     def seed_keys(self) -> jax.Array:
-        """PRNG keys of the run's seeds ``run.seed + k``: one key, or ``[num_seeds]``."""
-        seed = self.cfg.run.seed
-        if self.num_seeds == 1:
-            return jax.random.PRNGKey(seed)
-        return jnp.stack([jax.random.PRNGKey(seed + k) for k in range(self.num_seeds)])
+        """PRNG keys of the run's lanes, ``PRNGKey(lane.seed)``: one key, or ``[L]``."""
+        if not self.stacked:
+            return jax.random.PRNGKey(self.cfg.run.seed)
+        return jnp.stack([jax.random.PRNGKey(lane.seed) for lane in self.lanes])
 
     def init_run(self) -> Any:
-        """A fresh run's state: ``init`` of each seed, stacked when ``num_seeds > 1``.
+        """A fresh run's state: ``init`` of each lane, stacked when there are several.
 
-        Seed ``k`` of the stack is the state a one-seed run with seed ``run.seed + k``
-        starts from, and ``run_call`` moves it as that run's ``train_call`` would.
+        Lane ``(v, s)`` of the stack is the state a one-seed run of variant ``v`` alone
+        (``sweep.variant_config``) with seed ``s`` starts from, and ``run_call`` moves it as
+        that run's ``train_call`` would.
         """
-        init = self.init if self.num_seeds == 1 else self.init_seeds
-        return init(self.seed_keys())
+        if not self.stacked:
+            return self.init(self.seed_keys())
+        return self.init_seeds(self.seed_keys(), self.lane_values())
 
     def run_call(self, ts, total_env_steps: int):
         """One compiled call of the run: ``(state, metrics, advanced)`` on the host, the
-        metrics and ``advanced`` with a leading seed axis (length 1 for one seed)."""
-        if self.num_seeds == 1:
+        metrics and ``advanced`` with a leading lane axis (length 1 for one lane)."""
+        if not self.stacked:
             ts, metrics = self.train_call(ts)
             metrics = jax.tree.map(lambda x: np.asarray(x)[None], jax.device_get(metrics))
             return ts, metrics, np.ones(1, bool)
-        ts, metrics, advanced = self.seeds_call(ts, jnp.asarray(total_env_steps, jnp.int32))
+        ts, metrics, advanced = self.seeds_call(ts, jnp.asarray(total_env_steps, jnp.int32),
+                                                self.lane_values())
         return ts, jax.device_get(metrics), np.asarray(advanced)
 
     def evaluate_run(self, ts, rng_offset: int, task: str | None = None,
                      task_params: Any = None) -> np.ndarray:
-        """Success rate ``[num_seeds]`` of every seed (fresh tasks, drawn from
-        ``task_params`` if given, or the named ``task``), each seed drawing its tasks
-        from ``fold_in(its rng, rng_offset)``."""
-        if self.num_seeds == 1:
+        """Success rate ``[L]`` of every lane (fresh tasks, drawn from ``task_params`` if
+        given, or the named ``task``), each lane drawing its tasks from ``fold_in(its
+        rng, rng_offset)``."""
+        if not self.stacked:
             ev = self.evaluate(ts.params, jax.random.fold_in(ts.rng, rng_offset), task=task,
                                task_params=task_params)
             return np.asarray(ev["success"])[None]
@@ -189,8 +229,8 @@ class Trainer:
                                               task_params=task_params)["success"])
 
     def seed_state(self, ts, k: int) -> Any:
-        """Seed ``k``'s state of a run's state (the state itself for one seed)."""
-        return ts if self.num_seeds == 1 else jax.tree.map(lambda x: x[k], ts)
+        """Lane ``k``'s state of a run's state (the state itself for one lane)."""
+        return ts if not self.stacked else jax.tree.map(lambda x: x[k], ts)
 
     def one_seed_abstract(self) -> Any:
         """``jax.eval_shape`` of ``init_state`` (one seed), computed once."""
@@ -199,18 +239,19 @@ class Trainer:
         return self._abstract
 
     def state_sharding(self, seeds: bool = False) -> Any:
-        """Shardings of the state (``seeds``: of the several-seed state) on ``self.mesh``."""
+        """Shardings of the state (``seeds``: of the several-lane state) on ``self.mesh``."""
         abstract = self.one_seed_abstract()
         if seeds:
             abstract = jax.tree.map(
-                lambda a: jax.ShapeDtypeStruct((self.num_seeds, *a.shape), a.dtype), abstract)
+                lambda a: jax.ShapeDtypeStruct((self.num_lanes, *a.shape), a.dtype), abstract)
         return sharding.state_shardings(self.mesh, abstract, self.sharded_fields,
                                         axis=1 if seeds else 0)
 
     def abstract_state(self) -> Any:
         """Shapes and shardings of the run's state (what a checkpoint holds, restored
         onto this run's devices whatever devices wrote it)."""
-        seeds = self.num_seeds > 1
-        init = self.init_seeds_state if seeds else self.init_state
-        abstract = jax.eval_shape(init, self.seed_keys())
-        return sharding.with_shardings(abstract, self.state_sharding(seeds))
+        if self.stacked:
+            abstract = jax.eval_shape(self.init_seeds_state, self.seed_keys(), self.lane_values())
+        else:
+            abstract = jax.eval_shape(self.init_state, self.seed_keys())
+        return sharding.with_shardings(abstract, self.state_sharding(self.stacked))

@@ -1,0 +1,146 @@
+"""Hyperparameter variants in one program (``run.sweep``): scalar settings that change no
+shape and no loop length, trained side by side with the seeds.
+
+``run.sweep`` holds entries ``FIELD=v1,v2,...`` (``FIELD`` a dotted config path, ``-`` or
+``_``); the run's *variants* are the grid of their values, the first entry varying
+slowest. The run's state has one *lane* per variant and seed on its leading axis: lane
+``v * run.num_seeds + k`` is variant ``v`` with seed ``run.seed + k``, and moves as a
+run of ``variant_config(cfg, variants(cfg)[v])`` with that seed would (the values reach
+the compiled step as traced inputs: ``pair_jax.trainers.base.Trainer.variant``).
+
+Only the fields of ``SWEEPABLE`` may be swept: each is read by arithmetic alone inside
+the compiled step (no Python branch, no shape). A field that sizes an array or a loop
+(``ppo.num_envs``, ``pair.online_steps``, ...) or switches a block on or off is refused
+with one line naming it.
+
+This module knows nothing of ``TrainConfig`` but its field names (it sits below
+``pair_jax.config``, whose ``validate`` checks every variant).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from typing import Any
+
+from pair_jax.errors import ConfigError
+
+SWEEPABLE: dict[str, str] = {
+    "ppo.learning_rate": "PPO's Adam learning rate",
+    "ppo.adam_eps": "PPO's Adam epsilon",
+    "ppo.max_grad_norm": "PPO's global-norm clip",
+    "ppo.gamma": "discount",
+    "ppo.gae_lambda": "GAE lambda",
+    "ppo.clip_eps": "policy ratio clip",
+    "ppo.value_clip_eps": "value clip",
+    "ppo.value_coef": "value loss weight",
+    "ppo.entropy_coef": "entropy bonus weight",
+    "ppo.intrinsic_alpha": "scale of the value-difference intrinsic reward",
+    "pair.sl_coef": "SIL / SIR: weight of the SL loss",
+    "pair.sl_value_coef": "SIL / SIR: weight of the SL value loss",
+    "pair.bc.beta": "BC weight temperature",
+    "pair.bc.weight_clip": "BC weight clip",
+    "pair.bc.ent_coef": "BC entropy bonus",
+    "pair.bc.log_prob_floor": "BC log-probability floor",
+    "pair.bc.learning_rate": "BC's Adam learning rate",
+    "pair.bc.max_grad_norm": "BC's global-norm clip",
+    "pair.reduction.cem.init_std": "CEM's first-population noise (fraction of the box)",
+    "pair.awac.actor_lr": "AWAC actor learning rate",
+    "pair.awac.critic_lr": "AWAC critic learning rate",
+    "pair.awac.tau": "AWAC target Polyak rate",
+    "pair.awac.temperature": "AWAC weight temperature",
+    "pair.awac.weight_clip": "AWAC weight clip",
+    "curriculum.current_prob": "probability of the current level",
+    "curriculum.advance_threshold": "success that advances the level",
+    "curriculum.offline_threshold": "success below which advancing switches offline",
+    "curriculum.level_threshold_cap": "cap of the code variant's per-level threshold",
+}
+"""the fields ``run.sweep`` may vary, with what each is"""
+
+
+@dataclasses.dataclass(frozen=True)
+class Lane:
+    """One entry of a run's leading state axis: a variant and a seed."""
+
+    variant: int
+    """index into ``variants(cfg)``"""
+    seed: int
+    """the seed (``run.seed + k``)"""
+
+
+def _field(name: str) -> str:
+    return name.strip().replace("-", "_")
+
+
+def parse(entries: tuple[str, ...]) -> tuple[tuple[str, tuple[float, ...]], ...]:
+    """``run.sweep``'s entries as ``((field, values), ...)``; ``ConfigError`` naming the
+    entry that is malformed, names a field ``SWEEPABLE`` lacks, has fewer than two
+    values, or repeats a field."""
+    out: list[tuple[str, tuple[float, ...]]] = []
+    for entry in entries:
+        name, eq, rest = entry.partition("=")
+        name = _field(name)
+        if not eq or not name or not rest.strip():
+            raise ConfigError(f"run.sweep: {entry!r} is not FIELD=v1,v2,... "
+                              "(e.g. ppo.intrinsic-alpha=0,0.5)")
+        if name not in SWEEPABLE:
+            raise ConfigError(
+                f"run.sweep: {name} cannot be swept (only scalars that change no shape, loop "
+                f"length or switch are); sweepable: {', '.join(sorted(SWEEPABLE))}")
+        try:
+            values = tuple(float(v) for v in rest.split(","))
+        except ValueError:
+            raise ConfigError(f"run.sweep: {entry!r}: the values must be numbers") from None
+        if len(values) < 2 or not all(math.isfinite(v) for v in values):
+            raise ConfigError(f"run.sweep: {entry!r}: give two or more finite values (one "
+                              f"value: set --{name.replace('_', '-')} instead)")
+        if name in (n for n, _ in out):
+            raise ConfigError(f"run.sweep: {name} is swept twice; give its values in one entry")
+        out.append((name, values))
+    return tuple(out)
+
+
+def variants(entries: tuple[str, ...]) -> list[dict[str, float]]:
+    """The variants of ``run.sweep``'s entries: the grid of their values, the first entry
+    varying slowest (``[{}]``: no sweep)."""
+    parsed = parse(entries)
+    names = [n for n, _ in parsed]
+    return [dict(zip(names, combo)) for combo in itertools.product(*(v for _, v in parsed))]
+
+
+def lanes(cfg: Any) -> list[Lane]:
+    """Every lane of ``cfg``'s run, in the order of its state's leading axis."""
+    seeds = range(cfg.run.seed, cfg.run.seed + cfg.run.num_seeds)
+    return [Lane(v, s) for v in range(len(variants(cfg.run.sweep))) for s in seeds]
+
+
+def swept_fields(cfg: Any) -> list[str]:
+    """The fields ``cfg``'s sweep varies (empty without one)."""
+    return [name for name, _ in parse(cfg.run.sweep)]
+
+
+def _replace(obj: Any, dotted: str, value: Any) -> Any:
+    head, _, rest = dotted.partition(".")
+    if not rest:
+        return dataclasses.replace(obj, **{head: value})
+    return dataclasses.replace(obj, **{head: _replace(getattr(obj, head), rest, value)})
+
+
+def with_values(cfg: Any, values: dict[str, Any]) -> Any:
+    """``cfg`` with ``values`` (field -> number, or a traced scalar inside a compiled
+    step) in its fields; ``run.sweep`` is kept."""
+    for name, value in values.items():
+        cfg = _replace(cfg, name, value)
+    return cfg
+
+
+def variant_config(cfg: Any, values: dict[str, float]) -> Any:
+    """The config of one variant on its own: ``values`` set, no sweep (what a separate run
+    of that variant would be given)."""
+    return _replace(with_values(cfg, values), "run.sweep", ())
+
+
+def label(values: dict[str, float]) -> str:
+    """``field=value`` of a variant, comma separated (``""``: no sweep)."""
+    return ",".join(f"{name}={value:g}" for name, value in values.items())
