@@ -4,6 +4,7 @@ Usage (from the repository root; re-running the same command resumes):
   python experiments/run.py --list                            # the experiments and their runs
   python experiments/run.py push-fig5 --time-budget 540       # GPU: Figure 5, 3 seeds a run
   python experiments/run.py antmaze-fig7 --runs pair ppo      # some runs of an experiment
+  python experiments/run.py stacking-table1 --no-group        # every run its own program
   python experiments/run.py push-fig5 --scale cpu --total-env-steps 4096 --seeds 1  # CPU smoke
   python experiments/run.py push-fig5 --report-only           # CSV + PNG of what exists
   python experiments/run.py stacking-table1 -- --env-options variant=arm   # extra train flags
@@ -17,20 +18,37 @@ every ``eval_every`` calls and at the end of every stage (deterministic policy o
 ``run.eval_episodes`` fresh tasks, the env's named tasks, and a curriculum's top level).
 A run stops at ``total_env_steps`` or once its seeds' mean evaluation success has been at
 least ``stop_success`` for ``stop_after`` evaluations in a row. No stage starts that
-would pass ``--time-budget`` seconds (judged from the last stage of the same run, or, for
-a run's first stage, from the time already spent); the next command continues where
-this one stopped (same machine: the run directories are the state). On a fresh machine,
-``--resume-from DIR`` continues every run from ``DIR/<run>.pair``: after every stage the
-runner leaves each run's portable file (pair_jax.run.portable: parameters, optimisers,
-counters, RNG, config and its metrics CSV so far; no env states or stores) in
-``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each on a fresh
-machine, each given the previous command's ``ckpt/`` folder.
+would pass ``--time-budget`` seconds (judged from the last stage of the same program, or,
+for a program's first stage, from the time already spent); the next command continues
+where this one stopped (same machine: the run directories are the state). On a fresh
+machine, ``--resume-from DIR`` continues every program from ``DIR/<label>.pair``: after
+every stage the runner leaves each program's portable file (pair_jax.run.portable:
+parameters, optimisers, counters, RNG, config and its metrics CSV so far; no env states
+or stores) in ``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each
+on a fresh machine, each given the previous command's ``ckpt/`` folder.
+
+Groups: runs whose configs are equal but in ``pair_jax.sweep.SWEEPABLE`` fields (and their
+name), with ``pair_no_rint`` read as ``pair`` with ``ppo.intrinsic_alpha`` 0 (the same
+numbers), train as one program, a sweep (``run.sweep``) with one variant per run, when
+they are a full grid of the values they vary (``plan``; ``--list`` shows the groups:
+Table 1's PAIR with PAIR w/o r_int and SIR with SIR w/o r_int, Fig. 8's PAIR with PAIR
+w/o r_int). A group's members are named in the experiment's order, ``a+b``: its
+directory ``<runs-dir>/<experiment>/a+b/`` (metrics.csv with ``variant`` and the swept
+fields' columns, and ``group.json``: each member's variant) and its portable file
+``<out>/ckpt/a+b.pair``; it trains where its first member stands, until every member is
+done. ``--runs`` trains the selected members of a group only (one selected: the plain
+run, in its own directory); ``--no-group`` trains every run on its own. A group is split
+into its runs on a machine where it has not started and one of its runs has (that run
+goes on), or where its program would not fit the device's memory (the estimate of
+``pair_jax.run.memory``: lanes are variants x seeds; e.g. Fig. 8's PAIR pair on an H100).
 
 After every stage the runner rewrites, under ``--out`` (``experiments/results``):
-- ``<experiment>.csv``: one row per evaluation and seed: experiment, run, algo, seed,
-  env_steps, wall_s (training wall-clock of that run so far, compilation included),
-  samples_per_s (of that seed; its seeds train together, so the program's throughput is
-  the sum over seeds), eval_success, ``eval_success_<task>`` for each named task, and the
+- ``<experiment>.csv``: one row per evaluation and seed of each run (the members of a
+  group under their own labels and algorithms; a run's rows come from its furthest-trained
+  copy, its own directory or a group's): experiment, run, algo, seed, env_steps, wall_s
+  (training wall-clock of that run's program so far, compilation included), samples_per_s
+  (of that seed; its seeds, and a group's runs, train together, so the program's
+  throughput is the sum over them), eval_success, ``eval_success_<task>`` for each named task, and the
   curriculum's columns where the env has one: per level n, ``eval_success_level_<n>``
   (deterministic policy, fresh tasks of level n) beside ``train_success_level_<n>`` (the
   stochastic policy's success over its last 500 training episodes at level n, the
@@ -189,10 +207,163 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
     ])
 
 
+@dataclasses.dataclass(frozen=True)
+class Group:
+    """Runs trained as one program: one run, or runs whose configs differ only in
+    ``pair_jax.sweep.SWEEPABLE`` fields, trained as one sweep (``run.sweep``)."""
+
+    runs: tuple[Run, ...]
+    """the members, in training order"""
+    sweep: tuple[str, ...] = ()
+    """the program's ``run.sweep`` entries (empty: one run)"""
+    variant_of: tuple[int, ...] = ()
+    """each member's variant (index into ``pair_jax.sweep.variants(sweep)``)"""
+
+    @property
+    def label(self) -> str:
+        """the program's name: its directory and portable file (``a+b`` for a group)"""
+        return "+".join(r.label for r in self.runs)
+
+
+GROUP_FILE = "group.json"
+"""in a group's directory: its members' labels and variants (what the report reads)"""
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def comparable(cfg):
+    """``cfg`` with an algorithm that differs from another only by lacking the intrinsic
+    reward written as that one with ``ppo.intrinsic_alpha`` 0 (``pair_no_rint``: ``pair``;
+    ``algorithms.intrinsic_alpha`` is the only reader of ``Algorithm.intrinsic``): the
+    same numbers, and a config a sweep can hold beside the other's."""
+    from pair_jax import algorithms, config
+
+    mine = algorithms.ALGORITHMS[cfg.algo]
+    if mine.intrinsic:
+        return cfg
+    for other in algorithms.ALGORITHMS.values():
+        if other.intrinsic and dataclasses.replace(mine, name=other.name, intrinsic=True) == other:
+            return config.replace(cfg, algo=other.name, **{"ppo.intrinsic_alpha": 0.0})
+    return cfg
+
+
+def sweep_group(runs: list[Run], cfgs: list) -> Group | None:
+    """The runs as one sweep, given their ``comparable`` configs (equal but in sweepable
+    fields and ``run.name``): the fields they vary, each member one point of the grid of
+    those fields' values; None where they vary none or are not a full grid."""
+    import math
+
+    from pair_jax import sweep
+
+    flat = [_flatten(c.to_dict()) for c in cfgs]
+    fields = [f for f in sweep.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
+    values = {f: list(dict.fromkeys(float(fl[f]) for fl in flat)) for f in fields}
+    points = [tuple(float(fl[f]) for f in fields) for fl in flat]
+    if not fields or len(set(points)) != len(runs) \
+            or len(runs) != math.prod(len(v) for v in values.values()):
+        return None
+    entries = tuple(f"{f}={','.join(repr(v) for v in values[f])}" for f in fields)
+    grid = [tuple(v[f] for f in fields) for v in sweep.variants(entries)]
+    return Group(tuple(runs), entries, tuple(grid.index(p) for p in points))
+
+
+def plan(name: str, exp: Experiment, runs: list[Run], args, extra: list[str]) -> list[Group]:
+    """The programs that train ``runs`` (a selection of the experiment's, in training
+    order): those whose ``comparable`` configs are equal but in sweepable fields (and
+    ``run.name``) and form a full grid of the values they vary are one group (its members
+    in the experiment's order, which names it), trained where its first selected member
+    stands; every other run on its own (all of them with ``--no-group``)."""
+    from pair_jax import sweep
+
+    if getattr(args, "no_group", False):
+        return [Group((r,)) for r in runs]
+    cfgs = {r.label: comparable(run_config(name, exp, r, args, extra)) for r in runs}
+    buckets: dict[tuple, list[Run]] = {}
+    for r in sorted(runs, key=list(exp.runs).index):
+        flat = _flatten(cfgs[r.label].to_dict())
+        if flat["run.sweep"]:  # a run that sweeps already trains on its own
+            buckets[("alone", r.label)] = [r]
+            continue
+        key = tuple(sorted((k, repr(v)) for k, v in flat.items()
+                           if k not in sweep.SWEEPABLE and k != "run.name"))
+        buckets.setdefault(key, []).append(r)
+    groups = []
+    for members in buckets.values():
+        g = sweep_group(members, [cfgs[r.label] for r in members]) if len(members) > 1 else None
+        groups.extend([g] if g else [Group((r,)) for r in members])
+    return sorted(groups, key=lambda g: min(runs.index(r) for r in g.runs))
+
+
+def group_config(name: str, exp: Experiment, group: Group, args, extra: list[str]):
+    """The ``TrainConfig`` of a group's program: its one run's, or the first member's
+    ``comparable`` config with the group's ``run.sweep`` under the group's label."""
+    from pair_jax import config
+
+    cfg = run_config(name, exp, group.runs[0], args, extra)
+    if len(group.runs) == 1:
+        return cfg
+    return config.replace(comparable(cfg), **{"run.sweep": group.sweep,
+                                               "run.name": group.label})
+
+
+def started(runs_dir: str, label: str, resume_from: str) -> bool:
+    """A program of this label has state to continue: its directory's metrics, or its
+    portable file in ``--resume-from``."""
+    from pair_jax.run import portable
+
+    return os.path.exists(os.path.join(runs_dir, label, "metrics.csv")) or bool(
+        resume_from and os.path.exists(os.path.join(resume_from, label + portable.SUFFIX)))
+
+
+def settle(name: str, exp: Experiment, group: Group, args, extra: list[str]
+           ) -> tuple[list[Group], str]:
+    """The programs a planned group trains as on this machine, and why it is split (``""``:
+    it is not): a group that has not started is split where one of its members has
+    started on its own (that run goes on) or where its program would not fit the
+    device's memory (``pair_jax.run.memory``; the runs on their own may)."""
+    from pair_jax.run import memory
+    from pair_jax.run.build import make_trainer
+
+    if len(group.runs) == 1:
+        return [group], ""
+    runs_dir = os.path.join(args.runs_dir, name)
+    alone = [Group((r,)) for r in group.runs]
+    if started(runs_dir, group.label, args.resume_from):
+        return [group], ""
+    begun = [r.label for r in group.runs if started(runs_dir, r.label, args.resume_from)]
+    if begun:
+        return alone, f"{', '.join(begun)} started on its own"
+    problem = memory.problem(make_trainer(group_config(name, exp, group, args, extra),
+                                          check_memory=False))
+    return ([group], "") if problem is None else (alone, problem.split(";")[0])
+
+
+def variant_rows(rows: list[dict], variant: int) -> list[dict]:
+    """The metrics rows of one variant of a sweep's program."""
+    return [r for r in rows if r.get("variant") not in (None, "")
+            and int(float(r["variant"])) == variant]
+
+
+def member_rows(group: Group, run: Run, rows: list[dict]) -> list[dict]:
+    """The metrics rows of one member of a group's program (all of them for a run on its
+    own)."""
+    if len(group.runs) == 1:
+        return rows
+    return variant_rows(rows, group.variant_of[group.runs.index(run)])
+
+
 def read_metrics(run_dir: str, name: str = "metrics.csv") -> list[dict]:
     """A run's metrics.csv rows (empty for a run not started); with ``levels.csv``
     (curriculum envs) its per-level evaluations are joined to the row of the same
-    seed and env steps as ``eval_success_level_<n>``."""
+    variant (a group's), seed and env steps as ``eval_success_level_<n>``."""
     def rows_of(path):
         if not os.path.exists(path):
             return []
@@ -200,9 +371,12 @@ def read_metrics(run_dir: str, name: str = "metrics.csv") -> list[dict]:
             return list(csv.DictReader(f))
 
     rows = rows_of(os.path.join(run_dir, name))
-    levels = {(r["seed"], r["env_steps"]): r for r in rows_of(os.path.join(run_dir, LEVELS))}
+    def key(r):
+        return r.get("variant") or "0", r.get("seed") or "0", r["env_steps"]
+
+    levels = {key(r): r for r in rows_of(os.path.join(run_dir, LEVELS))}
     for r in rows:
-        r.update({k: v for k, v in levels.get((r.get("seed") or "0", r["env_steps"]), {}).items()
+        r.update({k: v for k, v in levels.get(key(r), {}).items()
                   if k.startswith("eval_success_level_")})
     return rows
 
@@ -212,25 +386,30 @@ LEVELS = "levels.csv"
 
 
 def evaluate_levels(trainer, ts, run_dir: str) -> None:
-    """Appends every seed's success on fresh tasks of each curriculum level (the
-    trainer's own evaluation) to ``run_dir/levels.csv``, keyed by seed and env steps."""
+    """Appends every lane's success on fresh tasks of each curriculum level (the
+    trainer's own evaluation) to ``run_dir/levels.csv``, keyed by seed (and variant, for a
+    group's sweep) and env steps."""
     import jax
     import numpy as np
 
+    from pair_jax import sweep
+
     n = trainer.curriculum.n_levels
     steps = np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))
-    # the seed column as in metrics.csv: absent (read as 0) for a one-seed run
-    seeds = [trainer.cfg.run.seed + k for k in range(len(steps))] if len(steps) > 1 else [0]
+    swept = len(trainer.variants) > 1
+    # the seed column as in metrics.csv: absent (read as 0) for a one-lane run
+    lanes = trainer.lanes if len(steps) > 1 else [sweep.Lane(0, 0)]
     success = {f"eval_success_level_{lv}": trainer.evaluate_run(
         ts, 100 + lv, task_params=jax.nn.one_hot(lv - 1, n)) for lv in range(1, n + 1)}
     path = os.path.join(run_dir, LEVELS)
     new = not os.path.exists(path)
     with open(path, "a", newline="") as f:
-        w = csv.DictWriter(f, ["seed", "env_steps", *success])
+        w = csv.DictWriter(f, [*(["variant"] if swept else []), "seed", "env_steps", *success])
         if new:
             w.writeheader()
-        for k, seed in enumerate(seeds):
-            w.writerow({"seed": seed, "env_steps": int(steps[k]),
+        for k, lane in enumerate(lanes):
+            w.writerow({**({"variant": lane.variant} if swept else {}), "seed": lane.seed,
+                        "env_steps": int(steps[k]),
                         **{c: float(v[k]) for c, v in success.items()}})
 
 
@@ -302,17 +481,59 @@ def should_stop(exp: Experiment, rows: list[dict], total: int) -> bool:
     return all(m >= exp.stop_success for _, m in means[-exp.stop_after:])
 
 
+def copies(runs_dir: str, label: str) -> list[tuple[str, int | None]]:
+    """Where a run's metrics may be: ``(its own directory, None)``, then ``(directory,
+    variant)`` of every group directory whose ``group.json`` lists it."""
+    out: list[tuple[str, int | None]] = [(os.path.join(runs_dir, label), None)]
+    for d in sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else ():
+        path = os.path.join(runs_dir, d, GROUP_FILE)
+        if os.path.exists(path):
+            with open(path) as f:
+                variants = json.load(f)["variants"]
+            if label in variants:
+                out.append((os.path.join(runs_dir, d), int(variants[label])))
+    return out
+
+
+def run_metrics(runs_dir: str, label: str) -> tuple[list[dict], str | None]:
+    """A run's metrics rows from its furthest-trained copy (``copies``; a tie goes to
+    the first) and that copy's group directory (None: its own directory)."""
+    best, best_steps, where = [], -1, None
+    for path, variant in copies(runs_dir, label):
+        rows = read_metrics(path)
+        if variant is not None:
+            rows = variant_rows(rows, variant)
+        steps = max((int(float(r["env_steps"])) for r in rows), default=-1)
+        if rows and steps > best_steps:
+            best, best_steps, where = rows, steps, (path if variant is not None else None)
+    return best, where
+
+
 def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str]:
-    """Rewrites the experiment's CSV, PNG and JSON summary; returns their paths."""
+    """Rewrites the experiment's CSV, PNG and JSON summary; returns their paths. Each run's
+    rows come from its furthest-trained copy (``run_metrics``: its own directory or a
+    group's)."""
+    import tempfile
+
     from pair_jax import plotting
 
     runs_dir = os.path.join(args.runs_dir, name)
-    rows, per_run = [], {}
+    rows, per_run, curves = [], {}, {}
+    split = tempfile.TemporaryDirectory()  # a group member's rows, as a CSV of its own
     for run in exp.runs:
-        r = evaluation_rows(name, run, read_metrics(os.path.join(runs_dir, run.label)))
+        metrics, group_dir = run_metrics(runs_dir, run.label)
+        r = evaluation_rows(name, run, metrics)
         if r:
             per_run[run.label] = r
             rows.extend(r)
+            curves[run.label] = os.path.join(runs_dir, run.label)
+            if group_dir is not None:
+                curves[run.label] = os.path.join(split.name, run.label + ".csv")
+                with open(curves[run.label], "w", newline="") as f:
+                    w = csv.DictWriter(f, list(dict.fromkeys(k for m in metrics for k in m)),
+                                       restval="")
+                    w.writeheader()
+                    w.writerows(metrics)
     os.makedirs(args.out, exist_ok=True)
     columns = list(BASE_FIELDS) + sorted({k for r in rows for k in r} - set(BASE_FIELDS))
     csv_path = os.path.join(args.out, f"{name}.csv")
@@ -323,13 +544,14 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
     png_path = None
     success_columns = [c for c in columns if c.startswith("eval_success")]
     train_columns = [c for c in columns if c.startswith(TRAIN_LEVEL)]
-    dirs = [os.path.join(runs_dir, label) for label in per_run]
+    dirs = list(curves.values())
     if dirs:
         try:
             png_path = plotting.plot_panels(dirs, os.path.join(args.out, f"{name}.png"),
                                             success_columns, title=f"{name} ({exp.env})")
         except (plotting.MissingDependency, ValueError) as e:
             print(f"[{name}] no plot: {e}", file=sys.stderr)
+    split.cleanup()
     json_path = os.path.join(args.out, f"{name}.json")
     with open(json_path, "w") as f:
         json.dump(summary(name, exp, per_run, success_columns + train_columns), f, indent=2)
@@ -368,22 +590,44 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
             "runs": runs}
 
 
-def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
-              deadline: float, first_stage_s: float = 0.0) -> tuple[str, float]:
-    """Trains one run in stages until it is done or the deadline; returns ``('done' or
-    'stopped', seconds of its first stage)``. ``first_stage_s``: what the first stage
-    (compilation included) is expected to take, e.g. the last run's."""
+def write_group_file(group: Group, run_dir: str) -> None:
+    """``group.json`` in a group's directory: its sweep and each member's variant."""
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, GROUP_FILE), "w") as f:
+        json.dump({"sweep": list(group.sweep),
+                   "variants": {r.label: v for r, v in zip(group.runs, group.variant_of)}},
+                  f, indent=2)
+
+
+def group_done(exp: Experiment, group: Group, metrics: list[dict], name: str,
+               total: int) -> bool:
+    """Every member of the program has trained to its end (``should_stop``)."""
+    for run in group.runs:
+        rows = evaluation_rows(name, run, member_rows(group, run, metrics))
+        if not rows or not should_stop(exp, rows, total):
+            return False
+    return True
+
+
+def train_group(name: str, exp: Experiment, group: Group, args, extra: list[str],
+                deadline: float, first_stage_s: float = 0.0) -> tuple[str, float]:
+    """Trains one program (a run, or a group's sweep) in stages until every member is done
+    or the deadline; returns ``('done' or 'stopped', seconds of its first stage)``.
+    ``first_stage_s``: what the first stage (compilation included) is expected to take,
+    e.g. the last program's."""
     from pair_jax import config
     from pair_jax.run.build import make_trainer
     from pair_jax.run import loop
     from pair_jax.run import portable
 
-    cfg = run_config(name, exp, run, args, extra)
+    cfg = group_config(name, exp, group, args, extra)
     cfg.validate()
     total = cfg.run.total_env_steps
     run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
-    source = os.path.join(args.resume_from, run.label + portable.SUFFIX) if args.resume_from \
-        else ""
+    if len(group.runs) > 1:
+        write_group_file(group, run_dir)
+    source = os.path.join(args.resume_from, group.label + portable.SUFFIX) \
+        if args.resume_from else ""
     if source and os.path.exists(source):  # a run directory's checkpoint wins over the file
         header, _ = portable.load(source)
         portable.check_config(source, header, cfg)
@@ -394,13 +638,15 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
                                      else max(total // 2, 1))
     trainer, last_stage, first = None, first_stage_s, None
     while True:
-        rows = evaluation_rows(name, run, read_metrics(run_dir))
-        if rows and should_stop(exp, rows, total):
+        metrics = read_metrics(run_dir)
+        if group_done(exp, group, metrics, name, total):
             return "done", first or first_stage_s
         now = time.time()
         if now + 1.2 * last_stage > deadline or now >= deadline:
             return "stopped", first or first_stage_s
-        target = min(total, max((r["env_steps"] for r in rows), default=0) + stage)
+        done = max((int(float(r["env_steps"])) for r in metrics
+                    if r.get("eval_success") not in (None, "")), default=0)
+        target = min(total, done + stage)
         if trainer is None:
             trainer = make_trainer(cfg)
         t0 = time.time()
@@ -411,7 +657,7 @@ def train_run(name: str, exp: Experiment, run: Run, args, extra: list[str],
         last_stage = time.time() - t0
         if trainer.curriculum is not None:
             evaluate_levels(trainer, ts, run_dir)
-        export_stage(cfg, run, ts, result["calls"], run_dir, args.out)
+        export_stage(cfg, group.label, ts, result["calls"], run_dir, args.out)
         first = first or last_stage
         write_report(name, exp, args)
 
@@ -420,16 +666,17 @@ CKPT = "ckpt"
 """the folder under --out of the runs' portable files (one ``<run>.pair`` each)"""
 
 
-def export_stage(cfg, run: Run, ts, calls: int, run_dir: str, out: str) -> str:
-    """Writes the run's portable file (with its metrics.csv / levels.csv so far) to
-    ``<out>/ckpt/<run>.pair``, what ``--resume-from <out>/ckpt`` continues from."""
+def export_stage(cfg, label: str, ts, calls: int, run_dir: str, out: str) -> str:
+    """Writes the program's portable file (with its metrics.csv / levels.csv so far) to
+    ``<out>/ckpt/<label>.pair`` (a run's label, or a group's ``a+b``), what
+    ``--resume-from <out>/ckpt`` continues from."""
     import jax
     import numpy as np
 
     from pair_jax.run import portable
 
     steps = [int(x) for x in np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))]
-    path = os.path.join(out, CKPT, run.label + portable.SUFFIX)
+    path = os.path.join(out, CKPT, label + portable.SUFFIX)
     portable.export(path, ts, cfg, {"calls": calls, "env_steps": min(steps),
                                     "seed_env_steps": steps}, run_dir)
     return path
@@ -441,7 +688,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("experiment", nargs="?", help="a name from --list")
     p.add_argument("--list", action="store_true", help="list the experiments and exit")
     p.add_argument("--runs", nargs="+", default=None,
-                   help="only these runs (labels), trained in this order")
+                   help="only these runs (labels), trained in this order (a group trains "
+                        "its selected members only)")
+    p.add_argument("--no-group", action="store_true",
+                   help="train every run as its own program (no grouping of runs that "
+                        "differ only in sweepable fields into one sweep)")
     p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"), help="preset scale")
     p.add_argument("--seeds", type=int, default=0, help="seeds per run (0: the experiment's)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
@@ -468,7 +719,13 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     if args.list or not args.experiment:
         for name, exp in EXPERIMENTS.items():
-            print(f"{name:<16} {exp.env:<9} {', '.join(r.label for r in exp.runs)}")
+            if args.list:  # the programs: a group as [a + b] (its sweep)
+                names = [g.runs[0].label if len(g.runs) == 1 else
+                         f"[{' + '.join(r.label for r in g.runs)}: {' '.join(g.sweep)}]"
+                         for g in plan(name, exp, list(exp.runs), args, extra)]
+            else:
+                names = [r.label for r in exp.runs]
+            print(f"{name:<16} {exp.env:<9} {', '.join(names)}")
         return 0 if args.list else 2
     if args.experiment not in EXPERIMENTS:
         print(f"error: experiment: unknown {args.experiment!r}; known: {sorted(EXPERIMENTS)}",
@@ -495,17 +752,34 @@ def main(argv: list[str] | None = None) -> int:
     status, first_stage_s = {}, 0.0
     if not args.report_only:
         by_label = {r.label: r for r in exp.runs}
-        for run in [by_label[label] for label in args.runs] if args.runs else exp.runs:
+        runs = [by_label[label] for label in args.runs] if args.runs else list(exp.runs)
+        try:
+            groups = plan(args.experiment, exp, runs, args, extra)
+        except config.ConfigError as e:
+            print(f"error: invalid config: {e}", file=sys.stderr)
+            return 2
+        programs = []
+        for planned in groups:
             try:
-                status[run.label], first_stage_s = train_run(
-                    args.experiment, exp, run, args, extra, deadline, first_stage_s)
+                settled, why = settle(args.experiment, exp, planned, args, extra)
             except config.ConfigError as e:
-                print(f"error: {run.label}: invalid config: {e}", file=sys.stderr)
+                print(f"error: {planned.label}: invalid config: {e}", file=sys.stderr)
+                return 2
+            if why:
+                print(f"[{args.experiment}] {planned.label}: each run on its own ({why})",
+                      flush=True)
+            programs.extend(settled)
+        for group in programs:
+            try:
+                status[group.label], first_stage_s = train_group(
+                    args.experiment, exp, group, args, extra, deadline, first_stage_s)
+            except config.ConfigError as e:
+                print(f"error: {group.label}: invalid config: {e}", file=sys.stderr)
                 return 2
             except (checkpoint.CheckpointError, loop.NonFiniteError) as e:
-                print(f"error: {run.label}: {e}", file=sys.stderr)
+                print(f"error: {group.label}: {e}", file=sys.stderr)
                 return 1
-            print(f"[{args.experiment}] {run.label}: {status[run.label]}", flush=True)
+            print(f"[{args.experiment}] {group.label}: {status[group.label]}", flush=True)
     paths = write_report(args.experiment, exp, args)
     print("wrote " + ", ".join(p for p in paths if p))
     if any(s != "done" for s in status.values()):

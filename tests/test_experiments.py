@@ -237,3 +237,197 @@ def test_stacking_experiment_runs_the_arm_beside_the_gripper(tmp_path):
         gripper = runner.run_config("stacking-table1", exp, by_label["pair"], args, [])
         assert arm.env_options == (*cubes, "variant=arm") and gripper.env_options == cubes
         assert arm.algo == gripper.algo == "pair"
+
+
+# --- grouping runs that differ only in sweepable fields into one sweep program ---------
+
+def _plan(name, labels=None, **kw):
+    exp = runner.EXPERIMENTS[name]
+    by_label = {r.label: r for r in exp.runs}
+    runs = [by_label[x] for x in labels] if labels else list(exp.runs)
+    args = _args(scale="cpu", **kw)
+    return runner.plan(name, exp, runs, args, []), exp, args
+
+
+def _assert_members_are_variants(name, exp, args, group):
+    """Each member's variant of the group's config is the member's own config (the
+    pair_no_rint algorithm written as pair with ppo.intrinsic_alpha 0), name aside."""
+    from pair_jax import config, sweep
+
+    cfg = runner.group_config(name, exp, group, args, [])
+    cfg.validate()
+    assert cfg.run.sweep == group.sweep and cfg.run_name() == group.label
+    variants = sweep.variants(cfg.run.sweep)
+    assert sorted(group.variant_of) == list(range(len(variants)))
+    for run, v in zip(group.runs, group.variant_of, strict=True):
+        own = runner.comparable(runner.run_config(name, exp, run, args, []))
+        mine = sweep.variant_config(cfg, variants[v])
+        assert config.replace(mine, **{"run.name": ""}) == config.replace(own, **{"run.name": ""})
+
+
+def test_stacking_groups_the_r_int_ablations():
+    """Table 1: PAIR with PAIR w/o r_int and SIR with SIR w/o r_int are one program each;
+    SIL (another algorithm) and the arm (another env) train on their own."""
+    groups, exp, args = _plan("stacking-table1")
+    assert [[r.label for r in g.runs] for g in groups] == [
+        ["pair", "pair_no_rint"], ["sir", "sir_no_rint"], ["sil"], ["pair-arm"]]
+    assert [g.label for g in groups] == ["pair+pair_no_rint", "sir+sir_no_rint", "sil", "pair-arm"]
+    for g in groups[:2]:
+        assert len(g.sweep) == 1 and g.sweep[0].startswith("ppo.intrinsic_alpha=")
+        assert g.sweep[0].endswith(",0.0") and g.variant_of == (0, 1)
+        _assert_members_are_variants("stacking-table1", exp, args, g)
+    assert groups[2].sweep == groups[3].sweep == ()
+
+
+def test_antmaze_groups_form_where_only_sweepable_fields_differ():
+    groups, exp, args = _plan("antmaze-fig8")
+    assert [g.label for g in groups] == ["pair+pair_no_rint", "pair_no_reduction",
+                                         "pair_no_relabel", "pair-online-x4", "pair-online-x0.25"]
+    _assert_members_are_variants("antmaze-fig8", exp, args, groups[0])
+    # pair-ent0 differs from the others in the log-std bounds too (not sweepable)
+    groups, _, _ = _plan("antmaze-explore")
+    assert [len(g.runs) for g in groups] == [1, 1, 1]
+
+
+def test_no_group_and_runs_select_the_members():
+    groups, _, _ = _plan("stacking-table1", no_group=True)
+    assert [g.label for g in groups] == [r.label for r in runner.EXPERIMENTS["stacking-table1"].runs]
+    # a selection trains its members of a group (named in the experiment's order) where
+    # the first selected stands; a group of one is the plain run
+    groups, _, _ = _plan("stacking-table1", ["sil", "pair_no_rint", "sir", "pair"])
+    assert [g.label for g in groups] == ["sil", "pair+pair_no_rint", "sir"]
+    assert [len(g.runs) for g in groups] == [1, 2, 1] and groups[2].sweep == ()
+    assert runner.group_config("stacking-table1", runner.EXPERIMENTS["stacking-table1"],
+                               groups[2], _args(scale="cpu"), []).run.sweep == ()
+
+
+def _grid_experiment(points):
+    """PPO on Push, one run per (learning rate, entropy) point."""
+    return runner.Experiment("push", tuple(
+        runner.Run(f"r{i}", "ppo", ("--ppo.learning-rate", str(lr), "--ppo.entropy-coef", str(e)))
+        for i, (lr, e) in enumerate(points)), total_env_steps=1024, stage_env_steps=512)
+
+
+def test_a_group_is_a_full_grid_of_its_fields():
+    args = _args(scale="cpu")
+    full = _grid_experiment([(1e-3, 0.0), (1e-3, 0.01), (3e-4, 0.0), (3e-4, 0.01)])
+    (g,) = runner.plan("grid", full, list(full.runs), args, [])
+    assert g.sweep == ("ppo.learning_rate=0.001,0.0003", "ppo.entropy_coef=0.0,0.01")
+    assert g.variant_of == (0, 1, 2, 3)
+    _assert_members_are_variants("grid", full, args, g)
+    shuffled = runner.Experiment("push", tuple(full.runs[i] for i in (3, 0, 2, 1)), 1024, 512)
+    (g,) = runner.plan("grid", shuffled, list(shuffled.runs), args, [])
+    assert [r.label for r in g.runs] == ["r3", "r0", "r2", "r1"]
+    _assert_members_are_variants("grid", shuffled, args, g)
+    # three corners of the 2 x 2 grid, or two runs of one config: every run on its own
+    for points in ([(1e-3, 0.0), (1e-3, 0.01), (3e-4, 0.0)], [(1e-3, 0.0), (1e-3, 0.0)]):
+        exp = _grid_experiment(points)
+        assert [len(g.runs) for g in runner.plan("grid", exp, list(exp.runs), args, [])] \
+            == [1] * len(points)
+
+
+def test_list_shows_the_groups(capsys):
+    assert runner.main(["--list", "--scale", "cpu"]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("stacking-table1"))
+    assert "[pair + pair_no_rint: ppo.intrinsic_alpha=" in line
+    assert "[sir + sir_no_rint: " in line and line.endswith(", sil, pair-arm")
+    assert runner.main(["--list", "--no-group", "--scale", "cpu"]) == 0
+    assert "[" not in capsys.readouterr().out
+
+
+def test_report_splits_a_group_into_its_runs(tmp_path):
+    """A group directory's rows (a variant column) reach the experiment's CSV under the
+    original runs' labels and algorithms; each run's furthest-trained copy is reported."""
+    pytest.importorskip("matplotlib")
+    exp = runner.EXPERIMENTS["stacking-table1"]
+    groups, _, _ = _plan("stacking-table1", ["pair", "pair_no_rint"])
+    exp_dir = tmp_path / "runs" / "stacking-table1"
+    runner.write_group_file(groups[0], str(exp_dir / "pair+pair_no_rint"))
+    _write_metrics(str(exp_dir / "pair+pair_no_rint"), [
+        {"env_steps": 100 * (i + 1), "seed": 0, "variant": v, "ppo.intrinsic_alpha": a,
+         "wall_s": 10.0 * (i + 1), "eval_success": 0.1 * i + v / 2}
+        for i in range(3) for v, a in ((0, 0.5), (1, 0.0))])
+    _write_metrics(str(exp_dir / "pair"), [  # an older copy of pair on its own: behind
+        {"env_steps": 100, "wall_s": 3.0, "eval_success": 0.9}])
+    args = _args(runs_dir=str(tmp_path / "runs"), out=str(tmp_path / "out"))
+    csv_path, png, json_path = runner.write_report("stacking-table1", exp, args)
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["run"], r["algo"], r["env_steps"]) for r in rows] == [
+        ("pair", "pair", "100"), ("pair", "pair", "200"), ("pair", "pair", "300"),
+        ("pair_no_rint", "pair_no_rint", "100"), ("pair_no_rint", "pair_no_rint", "200"),
+        ("pair_no_rint", "pair_no_rint", "300")]
+    assert [float(r["eval_success"]) for r in rows[3:]] == pytest.approx([0.5, 0.6, 0.7])
+    assert png and os.path.getsize(png) > 1000
+    final = json.load(open(json_path))["runs"]
+    assert final["pair"]["eval_success"]["mean"] == pytest.approx(0.2)
+    assert final["pair_no_rint"]["eval_success"]["mean"] == pytest.approx(0.7)
+
+
+def test_a_group_already_begun_apart_or_too_big_trains_apart(tmp_path):
+    args = _args(scale="cpu", runs_dir=str(tmp_path), resume_from="")
+    exp = _grid_experiment([(1e-3, 0.0), (1e-3, 0.01)])
+    (g,) = runner.plan("grid", exp, list(exp.runs), args, [])
+    assert runner.settle("grid", exp, g, args, []) == ([g], "")
+    programs, why = runner.settle("grid", exp, g, args, ["--run.memory-limit-gb", "1e-6"])
+    assert [p.label for p in programs] == ["r0", "r1"] and why.startswith("memory: ")
+    _write_metrics(str(tmp_path / "grid" / "r1"), [{"env_steps": 1, "wall_s": 1.0}])
+    programs, why = runner.settle("grid", exp, g, args, [])  # r1 goes on on its own
+    assert [p.label for p in programs] == ["r0", "r1"] and why == "r1 started on its own"
+    _write_metrics(str(tmp_path / "grid" / "r0+r1"), [{"env_steps": 1, "wall_s": 1.0}])
+    assert runner.settle("grid", exp, g, args, []) == ([g], "")  # the group goes on
+
+
+def test_tiny_grouped_run_end_to_end_and_resume(tmp_path, monkeypatch):
+    """Two PPO runs on Push that differ in the entropy bonus train as one sweep program
+    (CPU preset, one seed, two stages), their rows reach the CSV under their own labels,
+    and the same command with a larger budget continues the group."""
+    exp = runner.Experiment("push", (runner.Run("ppo", "ppo"), runner.Run(
+        "ppo-ent0", "ppo", ("--ppo.entropy-coef", "0"))), total_env_steps=1024,
+        stage_env_steps=512)
+    monkeypatch.setitem(runner.EXPERIMENTS, "tiny-sweep", exp)
+    out = tmp_path / "out"
+    common = ["tiny-sweep", "--scale", "cpu", "--seeds", "1", "--stage-env-steps", "512",
+              "--runs-dir", str(tmp_path / "runs"), "--out", str(out),
+              "--", "--run.eval-episodes", "8", "--run.iterations-per-call", "1",
+              "--ppo.num-envs", "32", "--ppo.unroll-length", "16",  # 512 samples a call
+              # (400, 300) layers: the two-lane init hung on this 2-core CPU (2026-12-17)
+              "--network.policy-hidden", "32", "32", "--network.value-hidden", "32", "32"]
+    cut = common.index("--")
+
+    def run(total):
+        assert runner.main(common[:cut] + ["--total-env-steps", str(total)]
+                           + common[cut:]) == 0
+        with open(out / "tiny-sweep.csv", newline="") as f:
+            return list(csv.DictReader(f))
+
+    rows = run(1024)
+    assert [(r["run"], r["algo"], int(r["env_steps"])) for r in rows] == [
+        ("ppo", "ppo", 512), ("ppo", "ppo", 1024),
+        ("ppo-ent0", "ppo", 512), ("ppo-ent0", "ppo", 1024)]
+    group_dir = tmp_path / "runs" / "tiny-sweep" / "ppo+ppo-ent0"
+    assert sorted(os.listdir(tmp_path / "runs" / "tiny-sweep")) == ["ppo+ppo-ent0"]
+    assert json.load(open(group_dir / runner.GROUP_FILE))["variants"] == {"ppo": 0,
+                                                                          "ppo-ent0": 1}
+    assert os.listdir(out / "ckpt") == ["ppo+ppo-ent0.pair"]
+    with open(group_dir / "metrics.csv", newline="") as f:
+        metrics = list(csv.DictReader(f))
+    assert {(r["variant"], r["ppo.entropy_coef"]) for r in metrics} == {("0", "0.01"),
+                                                                       ("1", "0.0")}
+    rows = run(1536)
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024, 1536] * 2
+    summary = json.load(open(out / "tiny-sweep.json"))
+    assert set(summary["runs"]) == {"ppo", "ppo-ent0"}
+    assert summary["runs"]["ppo-ent0"]["env_steps"] == 1536
+    # a fresh machine: the group's portable file alone goes along
+    os.replace(out / "ckpt", tmp_path / "carried")
+    common[common.index(str(tmp_path / "runs"))] = str(tmp_path / "runs2")
+    common[cut:cut] = ["--resume-from", str(tmp_path / "carried")]
+    cut = common.index("--")
+    rows = run(2048)
+    assert [int(r["env_steps"]) for r in rows] == [512, 1024, 1536, 2048] * 2
+    with open(tmp_path / "runs2" / "tiny-sweep" / "ppo+ppo-ent0" / "metrics.csv",
+              newline="") as f:
+        metrics = list(csv.DictReader(f))
+    assert [r["resumed_from"] for r in metrics][-2:] == ["ppo+ppo-ent0.pair"] * 2
