@@ -113,8 +113,10 @@ class CurriculumState:
 
 
 def init(cfg: CurriculumConfig) -> CurriculumState:
-    """The curriculum at ``start_level`` with empty windows."""
-    cfg.validate()
+    """The curriculum at ``start_level`` with empty windows (``cfg`` validated first, unless
+    a sweep traces some of its thresholds: ``TrainConfig.validate`` checked each variant)."""
+    if not any(isinstance(v, jax.Array) for v in vars(cfg).values()):
+        cfg.validate()
     false = jnp.zeros((), bool)
     return CurriculumState(
         level=jnp.asarray(cfg.start_level, jnp.int32),

@@ -209,12 +209,14 @@ def _per_seed(x) -> list[int]:
 
 
 def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The progress line's row of a several-seed call: values averaged over the seeds,
-    steps/s summed (the program's throughput), counters as integers."""
+    """The progress line's row of a several-lane call: numbers averaged over the lanes,
+    steps/s summed (the program's throughput), counters as integers; anything else
+    (``resumed_from``) the first lane's."""
     out = {}
     for key in rows[0]:
         values = [r[key] for r in rows if key in r]
-        out[key] = sum(values) / len(values)
+        numeric = all(isinstance(v, (int, float)) for v in values)
+        out[key] = sum(values) / len(values) if numeric else values[0]
     out["steps_per_s"] = sum(r["steps_per_s"] for r in rows)
     for key in ("env_steps", "iteration", "phase"):
         if key in out:
