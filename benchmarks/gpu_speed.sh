@@ -14,6 +14,8 @@
 #   phase_push      Push GPU preset's PAIR phase split (relabeling only, as the preset)
 #   brax            brax's PPO beside ours, AntMaze 4096 envs x 64, 10 x 32, 256-256
 #   seeds           Push, run.num_seeds 1 / 2 / 4 at 4096 envs per seed
+#   sweep           Push, 3 seeds at 4096 envs per seed, alone and with 2 run.sweep variants
+#                   (issue 29: the pair's call over the single one's, goal < 1.5x)
 # Each part writes one JSON into $OUT; at the end they are merged into
 # $OUT/speed-all.json ({file name: record}; split it with
 #   python3 -c "import json,sys; [json.dump(r, open(f'benchmarks/results/{k}','w'), indent=2)
@@ -25,12 +27,12 @@
 # DRY_RUN=1 only writes the commands into log.txt (tests/test_benchmarks_speed.py parses them).
 # Estimates (H100, from the README's compile times and steps/s plus the CPU runs'
 # program counts): breakdown_push ~60 s, levers ~25 s per lever, breakdown_ant ~70 s,
-# phase_ant ~150 s, phase_push ~70 s, brax ~150 s, seeds ~70 s: all of them need about
+# phase_ant ~150 s, phase_push ~70 s, brax ~150 s, seeds ~70 s, sweep ~100 s: all of them need about
 # two runs of this script (the second with PARTS="phase_push brax seeds" or what was cut).
 set -u
 OUT=${OUT:-/tmp/speed-out}
 BUDGET=${BUDGET:-540}
-PARTS=${PARTS:-"breakdown_push levers_push breakdown_ant phase_ant phase_push brax seeds"}
+PARTS=${PARTS:-"breakdown_push levers_push breakdown_ant phase_ant phase_push brax seeds sweep"}
 LEVERS=${LEVERS:-"unroll64 bf16 flatten_adam fuse_policy_value donate minibatch_gather code_levers xla_no_command_buffer xla_latency_hiding"}
 mkdir -p "$OUT"
 PY=${PYTHON:-python3}
@@ -79,6 +81,9 @@ run brax 200 $PY "$HERE/brax_ppo.py" --env antmaze --num-envs 4096 --unroll 64 \
     --minibatches 32 --epochs 10 --hidden 256 256 --iterations 3 --out "$OUT"
 run seeds 100 $TP --env push --num-envs 4096 --unroll 16 --minibatches 32 --epochs 10 \
     --hidden 400 300 --iterations 2 --repeats 2 --seeds 1 2 4 --point-timeout 60 --out "$OUT"
+run sweep 170 $TP --env push --num-envs 4096 --unroll 16 --minibatches 32 --epochs 10 \
+    --hidden 400 300 --iterations 2 --repeats 3 --seeds 3 --sweep ppo.intrinsic-alpha=0,0.5 \
+    --point-timeout 80 --out "$OUT"
 # one JSON for all parts (keyed by each record's usual file name, so that the lead can
 # write them to benchmarks/results/), to stay within the files that come back
 $PY - "$OUT" <<'PYEOF' >>"$LOG" 2>&1

@@ -13,7 +13,9 @@ The modes of ``benchmarks/throughput.py`` (``--breakdown``, ``--levers``, ``--se
 - **levers**: the end-to-end training call (``run.iterations_per_call`` iterations)
   with one change against the default (``LEVERS``): steps/s, compile s, peak memory.
 - **seeds**: the training call of ``run.num_seeds`` = k seeds vmapped at a fixed
-  per-seed batch (``Trainer.seeds_call``): total env steps/s.
+  per-seed batch (``Trainer.seeds_call``): total env steps/s; with ``--sweep`` each k
+  also with the sweep's variants beside the seeds (``run.sweep``: variants x k lanes),
+  and the wall-clock of that call over the one without (``over_no_sweep``).
 """
 
 from __future__ import annotations
@@ -91,8 +93,10 @@ def timed_part(fn, args: tuple, repeats: int):
     return compile_s, statistics.median(times), out
 
 
-def make_config(bench: dict, changes: dict | None = None, num_seeds: int = 1):
-    """``workers.bench_config`` of ``bench`` with ``changes`` (dotted config fields)."""
+def make_config(bench: dict, changes: dict | None = None, num_seeds: int = 1,
+                sweep: tuple[str, ...] = ()):
+    """``workers.bench_config`` of ``bench`` with ``changes`` (dotted config fields), the
+    seeds and ``sweep``'s variants (``run.sweep``)."""
     from pair_jax import config
 
     cfg = bench_config(bench["env"], bench["num_envs"], bench["unroll"], bench["iterations"],
@@ -102,6 +106,8 @@ def make_config(bench: dict, changes: dict | None = None, num_seeds: int = 1):
     changes = dict(changes or {})
     if num_seeds != 1:
         changes["run.num_seeds"] = num_seeds
+    if sweep:
+        changes["run.sweep"] = tuple(sweep)
     return config.replace(cfg, **changes).validate() if changes else cfg
 
 
@@ -215,27 +221,29 @@ def e2e(cfg, repeats: int, donate: bool = False) -> dict:
 
 
 def seeds_point(cfg, repeats: int) -> dict:
-    """Total env steps/s of one call of ``run.num_seeds`` seeds at once."""
+    """Total env steps/s of one call of every lane (``run.num_seeds`` seeds x
+    ``run.sweep``'s variants) at once."""
     import jax.numpy as jnp
 
     from pair_jax.run.build import make_trainer
 
     trainer = make_trainer(cfg)
     ts = trainer.init_run()
-    k = cfg.run.num_seeds
-    if k == 1:
+    k = trainer.num_lanes
+    if not trainer.stacked:
         compiled, compile_s = _compile(trainer.train_call, ts)
         fn = compiled
     else:
-        total = jnp.asarray(2**31 - 1, jnp.int32)
-        compiled, compile_s = _compile(trainer.seeds_call, ts, total)
+        total, values = jnp.asarray(2**31 - 1, jnp.int32), trainer.lane_values()
+        compiled, compile_s = _compile(trainer.seeds_call, ts, total, values)
 
         def fn(t):
-            return compiled(t, total)[:2]
+            return compiled(t, total, values)[:2]
     seconds, _ = _median_steady(fn, ts, repeats)
     steps = k * trainer.steps_per_iteration * cfg.run.iterations_per_call
     return {"steps_per_s": steps / seconds, "steps_per_s_per_seed": steps / seconds / k,
-            "seconds_per_call": seconds, "compile_s": compile_s}
+            "seconds_per_call": seconds, "compile_s": compile_s, "lanes": k,
+            "variants": len(trainer.variants), "sweep": list(cfg.run.sweep)}
 
 
 def run_spec(spec: dict) -> dict:
@@ -247,7 +255,8 @@ def run_spec(spec: dict) -> dict:
     if lever.get("unroll"):  # same samples per call, same Adam steps per iteration
         bench["iterations"] = max(1, bench["iterations"] * bench["unroll"] // lever["unroll"])
         bench["unroll"] = lever["unroll"]
-    cfg = make_config(bench, lever.get("changes"), spec.get("num_seeds", 1))
+    cfg = make_config(bench, lever.get("changes"), spec.get("num_seeds", 1),
+                      tuple(spec.get("sweep", ())))
     mode = spec["mode"]
     if mode == "breakdown":
         row = breakdown(cfg, spec["repeats"], spec.get("physics", True), spec.get("profile_dir"))
@@ -376,28 +385,39 @@ def _write_levers(args, rows: list[dict], n: int, quiet: bool = False) -> None:
 
 def main_seeds(args) -> int:
     rows, n = [], args.num_envs[0]
-    for k in args.seeds:
+    sweeps = [()] + ([tuple(args.sweep)] if args.sweep else [])
+    points = [(k, sweep) for k in args.seeds for sweep in sweeps]
+    for k, sweep in points:
         spec = {"mode": "seeds", "num_seeds": k, "bench": _bench_of(args, n),
-                "repeats": args.repeats}
-        row = _measure(args, spec, f"num_seeds={k}")
+                "repeats": args.repeats, "sweep": list(sweep)}
+        row = _measure(args, spec, f"num_seeds={k}" + (f" sweep {' '.join(sweep)}" if sweep else ""))
         if row is None:
             continue
         rows.append(row)
-        print(f"{k} seeds x {n} envs | {row['steps_per_s']:>12,.0f} steps/s in all, "
-              f"{row['steps_per_s_per_seed']:>12,.0f} per seed | compile "
+        variants = f" x {row.get('variants', 1)} variants" if sweep else ""
+        print(f"{k} seeds{variants} x {n} envs | {row['steps_per_s']:>12,.0f} steps/s in all, "
+              f"{row['steps_per_s_per_seed']:>12,.0f} per lane | "
+              f"{row.get('seconds_per_call', 0):.3f} s a call | compile "
               f"{row['compile_s']:5.1f} s", flush=True)
         _write_seeds(args, rows, n, quiet=True)  # a part cut by its timeout keeps these
     _write_seeds(args, rows, n)
-    return 0 if len(rows) == len(args.seeds) else 1
+    return 0 if len(rows) == len(points) else 1
 
 
 def _write_seeds(args, rows: list[dict], n: int, quiet: bool = False) -> None:
-    one = next((r for r in rows if r["num_seeds"] == 1), None)
+    plain = [r for r in rows if not r.get("sweep")]
+    one = next((r for r in plain if r["num_seeds"] == 1), None)
     for r in rows:
         if one:
             r["over_one_seed"] = r["steps_per_s"] / one["steps_per_s"]
-    _write(_record("seeds_throughput", args, rows, {"num_envs_per_seed": n}), args,
-           f"seeds-{args.env}", quiet)
+        alone = next((p for p in plain if p["num_seeds"] == r["num_seeds"]), None)
+        if r.get("sweep") and alone and "seconds_per_call" in r:
+            # the sweep's call against the same seeds' call without it: the wall-clock a
+            # figure's rows cost together over what one row costs (goal: < 1.5)
+            r["over_no_sweep"] = r["seconds_per_call"] / alone["seconds_per_call"]
+    _write(_record("seeds_throughput", args, rows, {"num_envs_per_seed": n,
+                                                    "sweep": list(args.sweep or ())}),
+           args, f"seeds-{args.env}", quiet)
 
 
 def main(args) -> int:

@@ -138,6 +138,9 @@ def add_speed_arguments(p: argparse.ArgumentParser) -> None:
                         "the first --num-envs (no names: every lever of speed.LEVERS)")
     g.add_argument("--seeds", type=int, nargs="+", default=None, metavar="K",
                    help="steps/s of run.num_seeds = K at a fixed per-seed batch (first --num-envs)")
+    g.add_argument("--sweep", action="append", default=None, metavar="FIELD=V1,V2",
+                   help="with --seeds: each K also with these run.sweep variants beside the "
+                        "seeds (repeatable), and its call's wall-clock over the one without")
     g.add_argument("--point-timeout", type=float, default=None, metavar="S",
                    help="seconds after which one worker (point, lever) is given up")
 

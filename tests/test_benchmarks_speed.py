@@ -388,7 +388,7 @@ def test_gpu_script_commands_parse(tmp_path):
         if script == "throughput.py" and args.levers is not None:
             assert set(args.levers) <= set(speed.LEVERS)
         seen.add(script)
-    assert len(commands) == 7 and seen == set(parsers)
+    assert len(commands) == 8 and seen == set(parsers)
 
 
 def test_measuring_parent_takes_no_gpu_memory_from_its_workers(monkeypatch, tmp_path):
@@ -413,3 +413,16 @@ def test_measuring_parent_takes_no_gpu_memory_from_its_workers(monkeypatch, tmp_
     probe.write_text("import json, os\n"
                      "print('RESULT ' + json.dumps(os.environ.get('XLA_PYTHON_CLIENT_PREALLOCATE')))\n")
     assert throughput.run_worker(str(probe), [], "env probe") == "true"
+
+
+@pytest.mark.slow  # two worker processes, ~60-120 s on a busy 2-core CPU
+def test_sweep_rows(tmp_path):
+    """The GPU queue's sweep part (issue 29): K seeds alone, then with two variants."""
+    assert speed.main(_args(tmp_path, "--seeds", "1", "--sweep", "ppo.intrinsic-alpha=0,0.5")) == 0
+    rec = _record(tmp_path, "seeds-chain")
+    alone, swept = rec["rows"]
+    assert (alone["lanes"], alone["variants"], alone["sweep"]) == (1, 1, [])
+    assert (swept["lanes"], swept["variants"]) == (2, 2)
+    assert swept["sweep"] == ["ppo.intrinsic-alpha=0,0.5"]
+    assert swept["over_no_sweep"] == pytest.approx(
+        swept["seconds_per_call"] / alone["seconds_per_call"])
