@@ -197,42 +197,53 @@ def cmd_train(argv: list[str]) -> int:
     return 0
 
 
+def _variant_flag(p: argparse.ArgumentParser, what: str) -> None:
+    """``--variant V``: a sweep run's (``run.sweep``) variant V, doing ``what`` with it."""
+    p.add_argument("--variant", type=int, default=None, metavar="V",
+                   help=f"a sweep run's variant V (0, 1, ...: the 'variant' column of its "
+                        f"metrics.csv) only: {what}")
+
+
 def cmd_evaluate(argv: list[str]) -> int:
     from pair_jax.run import restore
 
     p = Parser(prog="pair-jax evaluate",
-               description="Success of a run's latest checkpoint on fresh tasks.")
+               description="Success of a run's latest checkpoint on fresh tasks, for every "
+                           "seed (and every variant of a sweep).")
     p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0, or a portable "
                    "file (pair-jax export)")
     p.add_argument("--episodes", type=int, default=256, help="episodes (freshly sampled tasks)")
     p.add_argument("--task", default=None, help="a named task of the env (e.g. 'hard')")
     p.add_argument("--seed", type=int, default=12345, help="seed of the evaluation tasks")
+    _variant_flag(p, "its seeds are evaluated (default: every variant)")
     args = p.parse_args(argv)
     if args.episodes < 1:
         raise UsageError("pair-jax evaluate: --episodes must be >= 1")
-    # not a run directory (ConfigError): exit 2; no or a damaged checkpoint, an unreadable
-    # portable file (CheckpointError): exit 1 (main)
+    # not a run directory, no such --variant (ConfigError): exit 2; no or a damaged
+    # checkpoint, an unreadable portable file (CheckpointError): exit 1 (main)
     trainer, params, meta = restore.load_policy(args.run_dir,
                                                 **{"run.eval_episodes": args.episodes})
-    _evaluate_params(args, trainer, params, meta)
+    lanes = restore.variant_lanes(trainer.cfg, args.variant)
+    _evaluate_params(args, trainer, params, meta, lanes)
     return 0
 
 
-def _evaluate_params(args, trainer, all_params, meta) -> None:
-    """Prints the success of every seed's ``all_params`` on sampled and named tasks."""
+def _evaluate_params(args, trainer, all_params, meta, lanes: list[int]) -> None:
+    """Prints the success of the ``lanes`` of ``all_params`` (every lane's parameters) on
+    sampled and named tasks; each lane is named (``loop.lane_name``) when there are
+    several."""
     import jax
 
-    from pair_jax.run.loop import seed_numbers
+    from pair_jax.run.loop import lane_name
 
     cfg = trainer.cfg
     tasks = [args.task] if args.task else [None, *sorted(trainer.env.tasks)]
-    seeds = seed_numbers(cfg)
-    for k, seed in enumerate(seeds):
+    for k in lanes:
         params = trainer.seed_state(all_params, k)
-        of_seed = f" (seed {seed})" if len(seeds) > 1 else ""
+        of_lane = f" ({lane_name(trainer, k)})" if trainer.stacked else ""
         for task in tasks:
             res = jax.device_get(trainer.evaluate(params, jax.random.PRNGKey(args.seed), task=task))
-            print(f"{cfg.env}{of_seed} {task or 'sampled tasks'}: success "
+            print(f"{cfg.env}{of_lane} {task or 'sampled tasks'}: success "
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
                   f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
 
@@ -241,6 +252,7 @@ def cmd_export(argv: list[str]) -> int:
     import jax
     import numpy as np
 
+    from pair_jax import sweep
     from pair_jax.run import portable, restore
 
     p = Parser(
@@ -251,16 +263,29 @@ def cmd_export(argv: list[str]) -> int:
                     "evaluate / render it.")
     p.add_argument("run_dir", help="a run directory, e.g. runs/push-ppo-s0")
     p.add_argument("-o", "--output", default=None,
-                   help="the file to write (default: <run_dir>/<name>.pair)")
+                   help="the file to write (default: <run_dir>/<name>.pair, with --variant "
+                        "<run_dir>/<name>-variant<V>.pair)")
+    _variant_flag(p, "the file holds its seeds as a run of that variant alone (its values "
+                     "set, no sweep), to resume or evaluate as such (default: the whole run)")
     args = p.parse_args(argv)
+    if args.variant is not None:  # refused before the checkpoint is read or anything written
+        restore.variant_lanes(restore.run_config(args.run_dir), args.variant)
     trainer, ts, meta = restore.load_state(args.run_dir)
     cfg = trainer.cfg
     out = args.output or portable.run_file(cfg)
     counters = {k: meta[k] for k in ("calls", "env_steps", "seed_env_steps") if k in meta}
     counters.setdefault("seed_env_steps", [int(x) for x in np.atleast_1d(
         np.asarray(jax.device_get(ts.env_steps)))])
-    size = portable.export(out, ts, cfg, counters, args.run_dir)
-    print(f"wrote {out} ({size / 1e6:.2f} MB) at {meta['env_steps']:,} env steps")
+    logs, of = portable.read_logs(args.run_dir), ""
+    if args.variant is not None:  # the variant as a run of its own
+        values = trainer.variants[args.variant]
+        cfg, ts, counters, logs = restore.one_variant(cfg, ts, counters, logs, args.variant)
+        if args.output is None:
+            root, ext = os.path.splitext(out)
+            out = f"{root}-variant{args.variant}{ext}"
+        of = f" of variant {args.variant} alone ({sweep.label(values)}, no sweep)"
+    size = portable.export(out, ts, cfg, counters, logs=logs)
+    print(f"wrote {out} ({size / 1e6:.2f} MB){of} at {counters['env_steps']:,} env steps")
     return 0
 
 

@@ -4,9 +4,13 @@
 (also ``python experiments/plot.py ...``).
 
 Each argument is a run directory (``runs/<name>/``) or a metrics CSV. Runs whose
-names differ only by a trailing ``-s<seed>`` are one curve: the mean over seeds
-with a min-max band; so are the seeds of one several-seed run (``run.num_seeds``:
-its CSV has a ``seed`` column). Needs matplotlib: ``pip install -e '.[plot]'``.
+names differ only by a trailing ``-s<seed>`` (and what follows it) are one curve: the
+mean over seeds with a min-max band; so are the seeds of one several-seed run
+(``run.num_seeds``: its CSV has a ``seed`` column). A sweep run (``run.sweep``: its
+CSV has a ``variant`` column and one per swept field) gives one curve per variant,
+the mean over that variant's seeds, labelled with its values (``pair_jax.sweep.label``,
+e.g. ``ppo.learning_rate=0.0003``; after the run's name when the runs plotted are of
+several names). Needs matplotlib: ``pip install -e '.[plot]'``.
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ import os
 import re
 from collections import defaultdict
 from typing import Any
+
+from pair_jax import sweep
 
 
 class MissingDependency(ImportError):
@@ -52,52 +58,75 @@ def load(path: str, metric: str) -> tuple[list[float], list[float]]:
 
 
 def load_seeds(path: str, metric: str) -> list[tuple[list[float], list[float]]]:
-    """``load`` per seed: one ``(env_steps, metric)`` per seed of a CSV with a ``seed``
-    column (a several-seed run), else the one curve of the file."""
+    """``load`` per lane: one ``(env_steps, metric)`` per seed (and variant) of a CSV with
+    a ``seed`` column (a several-seed or sweep run), else the one curve of the file."""
+    return [(xs, ys) for _, _, xs, ys in load_lanes(path, metric)]
+
+
+def load_lanes(path: str, metric: str) -> list[tuple[int, str, list[float], list[float]]]:
+    """``(variant, label, env_steps, metric)`` per lane of one run, by variant then seed:
+    a sweep run's CSV (a ``variant`` column) gives each lane its variant's index and
+    label (``sweep.label`` of the row's swept-field columns; ``variant V`` if it has
+    none of ``sweep.SWEEPABLE``); any other run has variant 0 and label ``""``, one lane
+    per seed (a ``seed`` column) or the file's one curve."""
     csv_path = os.path.join(path, "metrics.csv") if os.path.isdir(path) else path
     if not os.path.exists(csv_path):
-        return [load(path, metric)]
+        return [(0, "", *load(path, metric))]
     with open(csv_path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows or "seed" not in rows[0]:
-        return [load(path, metric)]
-    by_seed: dict[str, tuple[list[float], list[float]]] = {}
+        return [(0, "", *load(path, metric))]
+    swept = "variant" in rows[0]
+    fields = [c for c in rows[0] if c in sweep.SWEEPABLE] if swept else []
+    lanes: dict[tuple[int, float], tuple[str, list[float], list[float]]] = {}
     for row in rows:
-        xs, ys = by_seed.setdefault(row["seed"], ([], []))
+        variant = int(float(row["variant"])) if swept else 0
+        label = sweep.label({c: float(row[c]) for c in fields}) or \
+            (f"variant {variant}" if swept else "")
+        _, xs, ys = lanes.setdefault((variant, float(row["seed"])), (label, [], []))
         if row.get(metric) not in (None, ""):
             xs.append(float(row["env_steps"]))
             ys.append(float(row[metric]))
-    return [by_seed[k] for k in sorted(by_seed, key=float)]
+    return [(key[0], *lanes[key]) for key in sorted(lanes)]
 
 
 def curves(paths: list[str], metric: str) -> dict[str, dict[str, Any]]:
-    """One curve per group of runs (``label_of``) and its seeds: ``{label: {'x', 'mean',
-    'min', 'max', 'seeds'}}``. Seeds are interpolated onto the first seed's env steps
-    (PAIR's phases end at different sample counts), over the range they all cover."""
+    """One curve per group of runs (``label_of``; a sweep run: per variant of the group)
+    and its seeds: ``{label: {'x', 'mean', 'min', 'max', 'seeds'}}``, by group then
+    variant. A variant's label is its values (``sweep.label``), after the group's name
+    when ``paths`` are of several groups. Seeds are interpolated onto the first seed's
+    env steps (PAIR's phases end at different sample counts), over the range they all
+    cover."""
     import numpy as np
 
-    groups: dict[str, list[tuple[list[float], list[float]]]] = defaultdict(list)
-    for p in paths:
-        groups[label_of(p)].extend(load_seeds(p, metric))
+    lanes = [(label_of(p), *lane) for p in paths for lane in load_lanes(p, metric)]
+    one_group = len({group for group, *_ in lanes}) == 1
+    groups: dict[tuple[str, str], list[tuple[list[float], list[float]]]] = defaultdict(list)
+    order: dict[tuple[str, str], tuple[str, int]] = {}
+    for group, variant, label, xs, ys in lanes:
+        groups[(group, label)].append((xs, ys))
+        order[(group, label)] = min(order.get((group, label), (group, variant)), (group, variant))
     out = {}
-    for label, runs in sorted(groups.items()):
+    for (group, label), runs in sorted(groups.items(), key=lambda kv: (*order[kv[0]], kv[0][1])):
         runs = [r for r in runs if r[0]]
         if not runs:
             continue
         x = np.asarray(runs[0][0])
         x = x[x <= min(r[0][-1] for r in runs)]
         ys = np.asarray([np.interp(x, r[0], r[1]) for r in runs])
-        out[label] = {"x": x, "mean": ys.mean(0), "min": ys.min(0), "max": ys.max(0),
-                      "seeds": len(runs)}
+        name = group if not label else label if one_group else f"{group} {label}"
+        out[name] = {"x": x, "mean": ys.mean(0), "min": ys.min(0), "max": ys.max(0),
+                     "seeds": len(runs)}
     return out
 
 
 def label_of(path: str) -> str:
-    """The curve a run belongs to: its name without a trailing ``-s<seed>``."""
-    name = os.path.basename(os.path.normpath(path))
-    name = re.sub(r"\.csv$", "", name)
-    return re.sub(r"-s\d+(-.*)?$", "", name) if name != "metrics" else os.path.basename(
-        os.path.dirname(os.path.normpath(path)))
+    """The curve a run belongs to: its name (a ``metrics.csv``'s: its directory's) without
+    a trailing ``-s<seed>`` and what follows it (``-s3-4``, ``-s0-x2``)."""
+    name = re.sub(r"\.csv$", "", os.path.basename(os.path.normpath(path)))
+    if name == "metrics":
+        name = os.path.basename(os.path.dirname(os.path.normpath(path)))
+    return re.sub(r"-s\d+(-.*)?$", "", name)
 
 
 def plot(paths: list[str], out: str, metric: str = "eval_success", title: str | None = None,

@@ -1,6 +1,9 @@
 """Videos of a trained policy on sampled (or named) tasks, drawn by MuJoCo's renderer.
 
-``pair-jax render CHECKPOINT_OR_RUN_DIR [-o video.mp4] [--episodes 4] [--task hard]``
+``pair-jax render RUN_DIR_OR_FILE [-o video.mp4] [--episodes 4] [--task hard] [--variant V]``
+
+A several-seed run shows its first seed; a sweep run (``run.sweep``) its first variant's,
+or with ``--variant V`` variant V's first seed.
 
 The episodes run as one jitted program on the run's env (the policy's mode unless
 ``--stochastic``); the ``mjx.Data`` of every step comes back to the host, goes into
@@ -343,12 +346,15 @@ def resolve(path: str) -> tuple[str, int | None]:
                       "checkpoints (runs/<name>/checkpoints/<step>)")
 
 
-def load_policy(path: str):
+def load_policy(path: str, variant: int | None = None):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``) or a portable
-    file, by ``pair_jax.run.restore.load_policy``; a several-seed run (``run.num_seeds``)
-    shows its first seed."""
+    file, by ``pair_jax.run.restore.load_policy``; a several-lane run (``run.num_seeds``
+    seeds, a sweep's variants) shows its first lane, or with ``variant`` that variant's
+    first seed (``pick_lane``). ``meta["lane"]`` is the lane shown, ``meta["lane_name"]``
+    it in words (``""`` for a one-lane run)."""
     from pair_jax.run import portable, restore
     from pair_jax.run.checkpoint import CheckpointError
+    from pair_jax.run.loop import lane_name
 
     if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
         run_dir, step = path, None
@@ -358,24 +364,37 @@ def load_policy(path: str):
         trainer, params, meta = restore.load_policy(run_dir, step)
     except CheckpointError as e:  # PortableError too
         raise RenderError(str(e)) from None
-    return trainer, trainer.seed_state(params, 0), meta
+    k = pick_lane(trainer.cfg, variant)
+    name = lane_name(trainer, k) if trainer.stacked else ""
+    return trainer, trainer.seed_state(params, k), {**meta, "lane": k, "lane_name": name}
+
+
+def pick_lane(cfg, variant: int | None) -> int:
+    """The lane ``render`` shows: the first (``variant`` None), else the first seed of
+    ``variant``; ``ConfigError`` naming ``--variant`` and its range when the run has no
+    such variant (``pair_jax.run.restore.variant_lanes``)."""
+    from pair_jax.run import restore
+
+    return restore.variant_lanes(cfg, variant)[0]
 
 
 def render(path: str, out: str | None = None, episodes: int = 4, task: str | None = None,
            seed: int = 0, max_steps: int | None = None, width: int = 320, height: int = 240,
            camera: str | None = None, fps: float | None = None, hold: int = 10,
            deterministic: bool = True, marker: str = "auto", backend: str | None = None,
-           log=None) -> dict:
+           log=None, variant: int | None = None) -> dict:
     """Renders a run's policy on ``episodes`` tasks to a video; returns what it did.
 
-    ``out`` defaults to ``<run_dir>/render-<env_steps>.mp4``. The result has
-    ``path``, ``frames`` (written), ``lengths``, ``success`` and ``fps``.
+    ``variant``: of a sweep run, the variant whose first seed is shown (``load_policy``).
+    ``out`` defaults to ``<run_dir>/render-<env_steps>.mp4`` (``-variant<V>`` before the
+    suffix with ``variant``). The result has ``path``, ``frames`` (written), ``lengths``,
+    ``success``, ``fps`` and ``lane`` (the lane of the run's state shown).
     """
     import jax
 
     log = log or sys.stdout
     select_gl(backend)  # before mujoco's renderer is first used
-    trainer, params, meta = load_policy(path)
+    trainer, params, meta = load_policy(path, variant)
     env = trainer.env
     if task is not None and task not in env.tasks:
         raise RenderError(f"env {env.name!r} has no task {task!r}; known: {sorted(env.tasks)}")
@@ -384,15 +403,17 @@ def render(path: str, out: str | None = None, episodes: int = 4, task: str | Non
     frames = draw(env, eps, width, height, camera, marker, hold, backend)
     fps = fps or (1.0 / env.dt if getattr(env, "dt", None) else 20.0)
     if out is None:
-        out = os.path.join(meta["run_dir"], f"render-{int(meta['env_steps'])}.mp4")
+        of_variant = "" if variant is None else f"-variant{variant}"
+        out = os.path.join(meta["run_dir"], f"render-{int(meta['env_steps'])}{of_variant}.mp4")
     written = write_video(frames, out, fps)
     for i, (n, ok) in enumerate(zip(eps.lengths, eps.success)):
         print(f"episode {i}: {'success' if ok else 'failure'} after {int(n)} steps", file=log)
-    print(f"wrote {written} ({len(frames)} frames at {fps:g} fps; {env.name} "
+    of_lane = f" {meta['lane_name']}" if meta["lane_name"] else ""
+    print(f"wrote {written} ({len(frames)} frames at {fps:g} fps; {env.name}{of_lane} "
           f"{task or 'sampled tasks'}; checkpoint {meta['step']} at {int(meta['env_steps']):,} "
           f"env steps)", file=log)
     return {"path": written, "frames": len(frames), "lengths": eps.lengths.tolist(),
-            "success": eps.success.tolist(), "fps": fps}
+            "success": eps.success.tolist(), "fps": fps, "lane": meta["lane"]}
 
 
 def build_parser(prog: str = "pair-jax render"):
@@ -418,6 +439,9 @@ def build_parser(prog: str = "pair-jax render"):
     p.add_argument("--stochastic", action="store_true", help="sample actions instead of the mode")
     p.add_argument("--marker", default="auto", choices=("auto", "site", "scene"),
                    help="how the goal is drawn: the model's goal site, or a sphere in the scene")
+    p.add_argument("--variant", type=int, default=None, metavar="V",
+                   help="a sweep run's variant V (0, 1, ...: the 'variant' column of its "
+                        "metrics.csv): its first seed is shown (default: the run's first lane)")
     p.add_argument("--gl", default=None, choices=GL_BACKENDS,
                    help="MuJoCo OpenGL backend (default: $MUJOCO_GL, else egl with an NVIDIA "
                         "device, else osmesa)")
@@ -436,12 +460,16 @@ def main(argv: list[str] | None = None, prog: str = "pair-jax render") -> int:
     except RenderError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    from pair_jax.errors import ConfigError
     from pair_jax.run.checkpoint import CheckpointError
 
     try:
         render(args.path, args.out, args.episodes, args.task, args.seed, args.max_steps,
                args.width, args.height, args.camera, args.fps, max(args.hold, 0),
-               not args.stochastic, args.marker, args.gl)
+               not args.stochastic, args.marker, args.gl, variant=args.variant)
+    except ConfigError as e:  # bad input (a --variant the run lacks): nothing written
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     except (RenderError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -17,6 +17,7 @@ of header and payload, so a truncated or foreign file is refused with
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import io
 import json
@@ -101,11 +102,36 @@ def read_logs(run_dir: str) -> dict[str, str]:
     return out
 
 
+def variant_logs(logs: dict[str, str], variant: int, fields: list[str], seed_column: bool
+                 ) -> dict[str, str]:
+    """A sweep run's logs (``read_logs``) as a run of variant ``variant`` alone writes
+    them: a CSV with a ``variant`` column keeps that variant's rows, without the
+    ``variant`` column and the swept ``fields`` (and without ``seed`` unless
+    ``seed_column``: the variant has several seeds); other logs are kept as they are."""
+    out = {}
+    for name, text in logs.items():
+        rows = list(csv.DictReader(io.StringIO(text)))
+        if not rows or "variant" not in rows[0]:
+            out[name] = text
+            continue
+        drop = {"variant", *fields, *(() if seed_column else ("seed",))}
+        columns = [c for c in rows[0] if c not in drop]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, columns, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(r for r in rows if int(float(r["variant"])) == variant)
+        out[name] = buf.getvalue()
+    return out
+
+
 def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
-           run_dir: str | None = None) -> int:
+           run_dir: str | None = None, logs: dict[str, str] | None = None) -> int:
     """Writes the portable file of ``state`` to ``path`` (atomically: a temporary file
-    renamed); ``run_dir``: whose logs it carries. Returns its size in bytes."""
-    data = dumps(state, cfg, counters, read_logs(run_dir) if run_dir else None)
+    renamed); it carries ``logs`` (name -> text), else ``run_dir``'s. Returns its size in
+    bytes."""
+    if logs is None and run_dir:
+        logs = read_logs(run_dir)
+    data = dumps(state, cfg, counters, logs)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -205,7 +231,7 @@ def is_portable(path: str) -> bool:
 
 
 def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
-    """The parameters of every seed that a portable file's ``leaves`` hold, shaped and
+    """The parameters of every lane that a portable file's ``leaves`` hold, shaped and
     placed like ``trainer``'s (``PortableError`` naming the first missing one);
     ``pair_jax.run.restore.load_policy`` reads a file with it."""
     abstract = trainer.abstract_state().params
@@ -231,4 +257,5 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
     return written
 
 
-__all__ = ["PortableError", "dumps", "export", "load", "params_of", "resume_state"]
+__all__ = ["PortableError", "dumps", "export", "load", "params_of", "resume_state",
+           "variant_logs"]
