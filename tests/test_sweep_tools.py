@@ -87,7 +87,8 @@ def test_a_variant_the_run_lacks_is_one_line_and_writes_nothing(sweep_run, tmp_p
     run, _ = sweep_run
     before = sorted(os.listdir(run))
     for command in (["evaluate", run, "--episodes", "4"], ["export", run],
-                    ["export", run, "-o", str(tmp_path / "x.pair")]):
+                    ["export", run, "-o", str(tmp_path / "x.pair")], ["render", run],
+                    ["render", run, "-o", str(tmp_path / "x.mp4")]):
         assert cli.main([*command, "--variant", "5"]) == 2
         err = capsys.readouterr().err
         assert err == (f"error: --variant 5: out of range; this run's sweep has variants 0 to 1 "
