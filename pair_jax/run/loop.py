@@ -169,11 +169,6 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
             tb.close()
 
 
-def seed_numbers(cfg: TrainConfig) -> list[int]:
-    """The seeds of a run: ``run.seed, run.seed + 1, ...`` (``run.num_seeds`` of them)."""
-    return [cfg.run.seed + k for k in range(cfg.run.num_seeds)]
-
-
 def lane_name(trainer: Trainer, k: int) -> str:
     """Lane ``k`` in words: ``seed 3``, or with a sweep ``variant 1 (ppo.intrinsic_alpha=0.5)
     seed 3``."""
