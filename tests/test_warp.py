@@ -95,7 +95,7 @@ def test_overflow_is_a_stop_naming_the_option():
     loop.check_finite(good, 3)
     loop.check_finite({**good, "finite_contacts": True, "finite_rows": True}, 3)
     with pytest.raises(physics.CapacityError, match="raise env option warp_contacts") as e:
-        loop.check_finite({**good, "finite_contacts": False, "finite_rows": True}, 3, seed=1)
+        loop.check_finite({**good, "finite_contacts": False, "finite_rows": True}, 3, lane="seed 1")
     assert "\n" not in str(e.value) and "seed 1" in str(e.value)
     with pytest.raises(physics.CapacityError, match="raise env option warp_njmax"):
         loop.check_finite({**good, "finite_contacts": True, "finite_rows": False}, 3)

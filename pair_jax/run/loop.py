@@ -45,30 +45,24 @@ class NonFiniteError(FloatingPointError):
     """NaN or inf appeared in observations, losses or parameters."""
 
 
-def check_capacity(metrics: dict[str, Any], iteration: int, seed: int | str | None = None
-                   ) -> None:
+def check_capacity(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
     """Raises ``envs_mjx.physics.CapacityError`` (one line naming the env option to raise)
     when an impl=warp env's physics overflowed MuJoCo Warp's capacities (its
     ``finite_contacts`` / ``finite_rows`` flags); nothing is saved from that call."""
     bits = (CONTACTS * (not bool(metrics.get("finite_contacts", True)))
             | ROWS * (not bool(metrics.get("finite_rows", True))))
     if bits:
-        of_seed = "" if seed is None else f" ({_lane_words(seed)})"
-        raise CapacityError(f"{overflow_message(bits)}{of_seed}, during the call ending at "
+        of_lane = "" if lane is None else f" ({lane})"
+        raise CapacityError(f"{overflow_message(bits)}{of_lane}, during the call ending at "
                             f"iteration {iteration}; stopping without saving")
 
 
-def _lane_words(seed: int | str) -> str:
-    return f"seed {seed}" if isinstance(seed, int) else seed
-
-
-def check_finite(metrics: dict[str, Any], iteration: int, seed: int | str | None = None
-                 ) -> None:
+def check_finite(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
     """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
-    ``seed`` (of a several-lane run: the seed, or ``lane_name``) is named in the message.
+    ``lane`` (of a several-lane run: ``lane_name``, e.g. ``seed 3``) is named in the message.
     A Warp capacity overflow is checked first (``check_capacity``): it is what makes the
     physics go wrong."""
-    check_capacity(metrics, iteration, seed)
+    check_capacity(metrics, iteration, lane)
     where = []
     if not bool(metrics["finite_obs"]):
         where.append("observations (the physics produced NaN/inf)")
@@ -78,9 +72,9 @@ def check_finite(metrics: dict[str, Any], iteration: int, seed: int | str | None
     if not bool(metrics["finite_params"]):
         where.append("parameters")
     if where:
-        of_seed = "" if seed is None else f" of {_lane_words(seed)}"
+        of_lane = "" if lane is None else f" of {lane}"
         raise NonFiniteError(
-            f"NaN/inf in {' and '.join(where)}{of_seed} during the call ending at iteration "
+            f"NaN/inf in {' and '.join(where)}{of_lane} during the call ending at iteration "
             f"{iteration}; "
             "stopping without saving: the last good checkpoint is kept."
         )
@@ -240,7 +234,7 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
         for k, lane in enumerate(lanes):
             if advanced[k]:
                 check_finite({key: v[k] for key, v in metrics.items()}, iterations[k],
-                             (lane_name(trainer, k) if swept else lane.seed) if many else None)
+                             lane_name(trainer, k) if many else None)
         final = min(env_steps) >= total
         evaluate = cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final)
         if evaluate:
