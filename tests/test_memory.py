@@ -60,6 +60,9 @@ def test_parts_match_the_state_of_a_run():
     np.testing.assert_allclose(parts[PARAMS], (4 * n_params + 3 * n_policy) * 4, rtol=0.03)
     four = memory.estimate(config.replace(cfg, **{"run.num_seeds": 4}))
     assert four == {k: 4 * v for k, v in parts.items()}
+    # a sweep's lanes: variants x seeds
+    sweep = {"run.num_seeds": 2, "run.sweep": ("ppo.intrinsic_alpha=0,0.5",)}
+    assert memory.estimate(config.replace(cfg, **sweep)) == four
     ppo_parts = memory.estimate(config.replace(cfg, algo="ppo"))
     assert DEMOS not in ppo_parts and CEM not in ppo_parts
 
@@ -106,6 +109,10 @@ def test_absurd_config_is_refused_naming_the_fields(monkeypatch):
     seeds = config.replace(presets.preset("antmaze", "gpu"), algo="pair", **{"run.num_seeds": 8})
     with pytest.raises(config.ConfigError, match="for run.num_seeds = 8 seeds"):
         make_trainer(seeds)
+    swept = config.replace(seeds, **{"run.num_seeds": 4, "run.sweep": ("pair.bc.beta=1,2",)})
+    with pytest.raises(config.ConfigError, match="for run.num_seeds = 4 seeds x 2 run.sweep "
+                                                 "variants"):
+        make_trainer(swept)
     # a configured cap replaces the device's limit (here: a larger one)
     make_trainer(config.replace(huge, **{"run.memory_limit_gb": 10_000.0}))
 
