@@ -197,6 +197,8 @@ import envs_mjx
 from tests.probe_env import LineReach
 envs_mjx.registry.setdefault("line_reach", LineReach)
 from pair_jax import config
+from pair_jax.run import loop
+from pair_jax.run.build import make_trainer
 cfg = config.TrainConfig.from_dict(json.loads(sys.argv[1]))
 trainer = make_trainer(cfg)
 loop.train(cfg, out=sys.stdout, trainer=trainer)
@@ -207,14 +209,14 @@ print("train_call programs", trainer.train_call._cache_size())
 @pytest.mark.slow
 def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     per_call = 8 * 32 * 32
-    first = probe_cfg(tmp_path / "one", **{"run.total_env_steps": 2 * per_call,
-                                           "run.export_every": 1})
+    first = probe_cfg(tmp_path / "one", algo="ppo", **{"run.total_env_steps": 2 * per_call,
+                                                        "run.export_every": 1})
     loop.train(first, out=io.StringIO())
     path = portable.run_file(first)
     assert os.path.getsize(path) < 1e6
     moved = str(tmp_path / "moved.pair")
     os.replace(path, moved)  # "another machine": only the file goes along
-    second = probe_cfg(tmp_path / "two", **{"run.resume_from": moved})
+    second = probe_cfg(tmp_path / "two", algo="ppo", **{"run.resume_from": moved})
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
     res = subprocess.run([sys.executable, "-c", DRIVER, json.dumps(second.to_dict())],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
