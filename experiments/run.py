@@ -40,7 +40,8 @@ done. ``--runs`` trains the selected members of a group only (one selected: the 
 run, in its own directory); ``--no-group`` trains every run on its own. A group is split
 into its runs on a machine where it has not started and one of its runs has (that run
 goes on), or where its program would not fit the device's memory (the estimate of
-``pair_jax.run.memory``: lanes are variants x seeds; e.g. Fig. 8's PAIR pair on an H100).
+``pair_jax.run.memory``, lanes being variants x seeds: Fig. 8's pair + pair_no_rint at the
+GPU scale needs about 92 GiB, so on an 80 GiB H100 its runs train apart).
 
 After every stage the runner rewrites, under ``--out`` (``experiments/results``):
 - ``<experiment>.csv``: one row per evaluation and seed of each run (the members of a
@@ -48,8 +49,9 @@ After every stage the runner rewrites, under ``--out`` (``experiments/results``)
   copy, its own directory or a group's): experiment, run, algo, seed, env_steps, wall_s
   (training wall-clock of that run's program so far, compilation included), samples_per_s
   (of that seed; its seeds, and a group's runs, train together, so the program's
-  throughput is the sum over them), eval_success, ``eval_success_<task>`` for each named task, and the
-  curriculum's columns where the env has one: per level n, ``eval_success_level_<n>``
+  throughput is the sum over them), eval_success, ``eval_success_<task>`` for each named
+  task, and the curriculum's columns where the env has one: per level n,
+  ``eval_success_level_<n>``
   (deterministic policy, fresh tasks of level n) beside ``train_success_level_<n>`` (the
   stochastic policy's success over its last 500 training episodes at level n, the
   authors' ``eval_stack_<n>``: the number Table 1 reports);
@@ -527,11 +529,12 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
             per_run[run.label] = r
             rows.extend(r)
             curves[run.label] = os.path.join(runs_dir, run.label)
-            if group_dir is not None:
+            if group_dir is not None:  # no variant column: one curve, named by the file
                 curves[run.label] = os.path.join(split.name, run.label + ".csv")
+                columns = [k for k in dict.fromkeys(k for m in metrics for k in m)
+                           if k != "variant"]
                 with open(curves[run.label], "w", newline="") as f:
-                    w = csv.DictWriter(f, list(dict.fromkeys(k for m in metrics for k in m)),
-                                       restval="")
+                    w = csv.DictWriter(f, columns, restval="", extrasaction="ignore")
                     w.writeheader()
                     w.writerows(metrics)
     os.makedirs(args.out, exist_ok=True)
@@ -719,7 +722,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     if args.list or not args.experiment:
         for name, exp in EXPERIMENTS.items():
-            if args.list:  # the programs: a group as [a + b] (its sweep)
+            if args.list:  # the programs: a group as [a + b: its sweep]
                 names = [g.runs[0].label if len(g.runs) == 1 else
                          f"[{' + '.join(r.label for r in g.runs)}: {' '.join(g.sweep)}]"
                          for g in plan(name, exp, list(exp.runs), args, extra)]

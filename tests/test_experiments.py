@@ -201,6 +201,27 @@ def test_per_level_evaluation_joins_the_metrics_rows(tmp_path):
     assert out[0]["eval_success_level_3"] == "0.0"
 
 
+def test_per_level_evaluation_of_a_sweep_keys_the_variant(tmp_path):
+    """A group's (sweep's) per-level evaluations carry the variant, and each joins the
+    metrics row of its own variant."""
+    from pair_jax import config
+    from tests.test_curriculum_train import level_cfg
+
+    trainer = make_trainer(config.replace(level_cfg(tmp_path, easy=2), algo="ppo", **{
+        "run.eval_episodes": 16, "run.sweep": ("ppo.entropy-coef=0.01,0",)}))
+    ts = trainer.init_run()
+    run_dir = str(tmp_path / "lv")
+    _write_metrics(run_dir, [{"env_steps": 0, "seed": 0, "variant": v, "wall_s": 1.0,
+                              "eval_success": 0.5} for v in (0, 1)])
+    runner.evaluate_levels(trainer, ts, run_dir)
+    with open(os.path.join(run_dir, runner.LEVELS), newline="") as f:
+        levels = list(csv.DictReader(f))
+    assert [(r["variant"], r["seed"]) for r in levels] == [("0", "0"), ("1", "0")]
+    rows = runner.read_metrics(run_dir)
+    assert [r["eval_success_level_3"] for r in rows] == ["0.0", "0.0"]
+    assert [r["eval_success_level_1"] for r in rows] == ["1.0", "1.0"]
+
+
 def test_per_level_training_success_beside_the_evaluation(tmp_path):
     """Table 1's number (the authors' eval_stack_n: the last 500 stochastic training
     episodes of level n) reaches the experiment's CSV and summary as
@@ -291,7 +312,8 @@ def test_antmaze_groups_form_where_only_sweepable_fields_differ():
 
 def test_no_group_and_runs_select_the_members():
     groups, _, _ = _plan("stacking-table1", no_group=True)
-    assert [g.label for g in groups] == [r.label for r in runner.EXPERIMENTS["stacking-table1"].runs]
+    labels = [r.label for r in runner.EXPERIMENTS["stacking-table1"].runs]
+    assert [g.label for g in groups] == labels
     # a selection trains its members of a group (named in the experiment's order) where
     # the first selected stands; a group of one is the plain run
     groups, _, _ = _plan("stacking-table1", ["sil", "pair_no_rint", "sir", "pair"])
@@ -336,7 +358,7 @@ def test_list_shows_the_groups(capsys):
     assert "[" not in capsys.readouterr().out
 
 
-def test_report_splits_a_group_into_its_runs(tmp_path):
+def test_report_splits_a_group_into_its_runs(tmp_path, monkeypatch):
     """A group directory's rows (a variant column) reach the experiment's CSV under the
     original runs' labels and algorithms; each run's furthest-trained copy is reported."""
     pytest.importorskip("matplotlib")
@@ -351,7 +373,18 @@ def test_report_splits_a_group_into_its_runs(tmp_path):
     _write_metrics(str(exp_dir / "pair"), [  # an older copy of pair on its own: behind
         {"env_steps": 100, "wall_s": 3.0, "eval_success": 0.9}])
     args = _args(runs_dir=str(tmp_path / "runs"), out=str(tmp_path / "out"))
+    from pair_jax import plotting
+
+    plotted = []
+    plot_panels = plotting.plot_panels
+
+    def recording(paths, *a, **kw):  # the curves, read before the split CSVs go
+        plotted.append(list(plotting.curves(paths, "eval_success")))
+        return plot_panels(paths, *a, **kw)
+
+    monkeypatch.setattr(plotting, "plot_panels", recording)
     csv_path, png, json_path = runner.write_report("stacking-table1", exp, args)
+    assert plotted == [["pair", "pair_no_rint"]]
     with open(csv_path, newline="") as f:
         rows = list(csv.DictReader(f))
     assert [(r["run"], r["algo"], r["env_steps"]) for r in rows] == [
