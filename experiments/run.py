@@ -1,7 +1,7 @@
 """One runner for the paper's figures and tables: a named experiment is a list of runs.
 
 Usage (from the repository root; re-running the same command resumes):
-  python experiments/run.py --list                            # the experiments and their runs
+  python experiments/run.py --list                            # the experiments, runs, groups
   python experiments/run.py push-fig5 --time-budget 540       # GPU: Figure 5, 3 seeds a run
   python experiments/run.py antmaze-fig7 --runs pair ppo      # some runs of an experiment
   python experiments/run.py stacking-table1 --no-group        # every run its own program
