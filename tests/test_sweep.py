@@ -204,3 +204,27 @@ def test_pair_no_rint_is_the_alpha_0_variant_of_pair(tmp_path):
     assert {r["ppo.intrinsic_alpha"] for r in got} == {"0.0", "0.5"}
     assert all(float(r["reward/intrinsic"]) == 0 for r in got if r["variant"] == "0")
     assert any(float(r["reward/intrinsic"]) != 0 for r in got if r["variant"] == "1")
+
+
+def _primitives(jaxpr):
+    """Every equation of ``jaxpr`` and of the jaxprs inside its equations (maps, scans)."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            inner = getattr(value, "jaxpr", None)
+            if inner is not None:
+                yield from _primitives(getattr(inner, "jaxpr", inner))
+
+
+def test_the_lanes_start_one_after_another_without_a_batched_qr():
+    """A run's start (orthogonal initialisers: QR) maps over the lanes instead of vmapping:
+    a batched LAPACK ``geqrf`` on XLA's CPU thread pool never returned on 2 cores (a
+    two-seed Push run with 400-300 networks hung before its first call)."""
+    cfg = config.replace(tiny_push("runs"), **{"network.policy_hidden": (400, 300),
+                                               "network.value_hidden": (400, 300),
+                                               "run.sweep": ("ppo.entropy_coef=0,0.01",),
+                                               "run.num_seeds": 2})
+    trainer = make_trainer(cfg)
+    jaxpr = jax.make_jaxpr(trainer.init_seeds_state)(trainer.seed_keys(), trainer.lane_values())
+    qr = [e for e in _primitives(jaxpr.jaxpr) if e.primitive.name in ("geqrf", "qr")]
+    assert qr and all(v.aval.ndim == 2 for e in qr for v in e.invars)

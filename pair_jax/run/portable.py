@@ -23,6 +23,7 @@ import io
 import json
 import os
 import struct as _struct
+from functools import partial
 from typing import Any
 
 import jax
@@ -193,7 +194,7 @@ def fresh_state_fn(trainer):
     if not trainer.stacked:
         return sharding.MeshJit(trainer.mesh, lambda k: strong_types(trainer.initial_state(k)),
                                 lambda: {"out_shardings": trainer.state_sharding()})
-    fn = jax.vmap(lambda k, v: strong_types(trainer.variant(v).initial_state(k)))
+    fn = partial(trainer.map_lanes, lambda t, k: strong_types(t.initial_state(k)))
     jitted = sharding.MeshJit(trainer.mesh, fn,
                               lambda: {"out_shardings": trainer.state_sharding(True)})
     return lambda keys: jitted(keys, trainer.lane_values())

@@ -124,8 +124,17 @@ class Trainer:
 
     def init_seeds_state(self, keys: jax.Array, values: dict[str, jax.Array]) -> Any:
         """``init_state`` of every lane's key ``[L]``, stacked; ``values``: the lanes' swept
-        values (field -> ``[L]``, ``lane_values``)."""
-        return jax.vmap(lambda k, v: self.variant(v).init_state(k))(keys, values)
+        values (field -> ``[L]``, ``lane_values``). See ``map_lanes``."""
+        return self.map_lanes(lambda t, k: t.init_state(k), keys, values)
+
+    def map_lanes(self, fn: Callable[["Trainer", jax.Array], Any], keys: jax.Array,
+                  values: dict[str, jax.Array]) -> Any:
+        """``fn(trainer of lane l's variant, keys[l])`` of every lane, stacked, one lane after
+        another (``lax.map``, not ``vmap``): what a run's start computes once. Each lane's
+        start is then the one-lane program's, and no batched LAPACK call (the orthogonal
+        initialisers' QR) runs on XLA's CPU thread pool, where on 2 cores it never returns
+        (the hang of ``envs_mjx.cpu_linalg``, for ``geqrf``)."""
+        return jax.lax.map(lambda kv: fn(self.variant(kv[1]), kv[0]), (keys, values))
 
     def variant(self, values: dict[str, Any]) -> "Trainer":
         """The trainer of this config with ``values`` (field -> scalar, traced in a
