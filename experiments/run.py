@@ -267,6 +267,8 @@ def sweep_group(runs: list[Run], cfgs: list) -> Group | None:
 
     flat = [_flatten(c.to_dict()) for c in cfgs]
     fields = [f for f in sweep.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
+    if any(fl[f] is None for fl in flat for f in fields):  # None (no clip) is no number
+        return None
     values = {f: list(dict.fromkeys(float(fl[f]) for fl in flat)) for f in fields}
     points = [tuple(float(fl[f]) for f in fields) for fl in flat]
     if not fields or len(set(points)) != len(runs) \

@@ -346,6 +346,10 @@ def test_a_group_is_a_full_grid_of_its_fields():
         exp = _grid_experiment(points)
         assert [len(g.runs) for g in runner.plan("grid", exp, list(exp.runs), args, [])] \
             == [1] * len(points)
+    # a field set to None (no clip) in one run is no number to sweep
+    clips = runner.Experiment("push", (runner.Run("a", "pair"), runner.Run(
+        "b", "pair", ("--pair.bc.weight-clip", "2.0"))), total_env_steps=1024, stage_env_steps=512)
+    assert [len(g.runs) for g in runner.plan("clips", clips, list(clips.runs), args, [])] == [1, 1]
 
 
 def test_list_shows_the_groups(capsys):
