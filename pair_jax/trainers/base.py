@@ -58,7 +58,7 @@ class Trainer:
     """fields of the state split on the data axis (their leading axis is a batch)"""
     derive: Callable[[TrainConfig], "Trainer"] | None = None
     """``derive(cfg)``: the trainer of ``cfg`` with this one's env and networks (set by
-    ``trainers.parts.build``; what ``variant`` rebuilds a sweep's parts with)"""
+    ``trainers.parts.compose``; what ``variant`` rebuilds a sweep's parts with)"""
 
     def __init__(self, cfg: TrainConfig, env: GoalEnv, nets: Any, optimizer: Any = None):
         self.cfg = cfg
@@ -144,7 +144,7 @@ class Trainer:
             return self
         if self.derive is None:
             raise ConfigError("run.sweep: this trainer was not built by "
-                              "pair_jax.trainers.parts.build, which can rebuild it per variant")
+                              "pair_jax.trainers.parts (build or compose), which rebuild it per variant")
         return self.derive(sweep.with_values(self.cfg, values))
 
     def lane_values(self) -> dict[str, jax.Array]:
