@@ -143,8 +143,8 @@ class Trainer:
         if not values:
             return self
         if self.derive is None:
-            raise ConfigError("run.sweep: this trainer was not built by "
-                              "pair_jax.trainers.parts (build or compose), which rebuild it per variant")
+            raise ConfigError("run.sweep: this trainer was not built by pair_jax.trainers."
+                              "parts (build or compose), which rebuild it per variant")
         return self.derive(sweep.with_values(self.cfg, values))
 
     def lane_values(self) -> dict[str, jax.Array]:
