@@ -390,7 +390,8 @@ def main_seeds(args) -> int:
     for k, sweep in points:
         spec = {"mode": "seeds", "num_seeds": k, "bench": _bench_of(args, n),
                 "repeats": args.repeats, "sweep": list(sweep)}
-        row = _measure(args, spec, f"num_seeds={k}" + (f" sweep {' '.join(sweep)}" if sweep else ""))
+        label = f"num_seeds={k}" + (f" sweep {' '.join(sweep)}" if sweep else "")
+        row = _measure(args, spec, label)
         if row is None:
             continue
         rows.append(row)

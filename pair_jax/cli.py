@@ -157,7 +157,8 @@ def train_config(argv: list[str]):
     default = presets.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (
         f"Train on {known.env!r} from its paper preset at scale {scale!r} "
-        f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale {{{','.join(_SCALES)}}}). "
+        f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale "
+        f"{{{','.join(_SCALES)}}}). "
         "--sweep FIELD=v1,v2,... (repeatable; run.sweep) trains the grid of the values as "
         "variants beside the seeds in one program."
     )
