@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pair_jax import cli, config, presets
+from pair_jax import cli, config, presets, sweep
 from pair_jax.run import logs
 from pair_jax.run import loop
 
@@ -102,6 +102,9 @@ class _FakeTrainer:
 
     env = SimpleNamespace(tasks={})
     curriculum = None
+    lanes = [sweep.Lane(variant=0, seed=0)]
+    variants = [{}]
+    num_seeds = 1
 
     def __init__(self, clock):
         self.clock = clock
