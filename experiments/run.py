@@ -231,16 +231,6 @@ GROUP_FILE = "group.json"
 """in a group's directory: its members' labels and variants (what the report reads)"""
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def comparable(cfg):
     """``cfg`` with an algorithm that differs from another only by lacking the intrinsic
     reward written as that one with ``ppo.intrinsic_alpha`` 0 (``pair_no_rint``: ``pair``;
@@ -264,8 +254,9 @@ def sweep_group(runs: list[Run], cfgs: list) -> Group | None:
     import math
 
     from pair_jax import sweep
+    from pair_jax.run.checkpoint import flat_config
 
-    flat = [_flatten(c.to_dict()) for c in cfgs]
+    flat = [flat_config(c.to_dict()) for c in cfgs]
     fields = [f for f in sweep.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
     if any(fl[f] is None for fl in flat for f in fields):  # None (no clip) is no number
         return None
@@ -286,13 +277,14 @@ def plan(name: str, exp: Experiment, runs: list[Run], args, extra: list[str]) ->
     in the experiment's order, which names it), trained where its first selected member
     stands; every other run on its own (all of them with ``--no-group``)."""
     from pair_jax import sweep
+    from pair_jax.run.checkpoint import flat_config
 
     if getattr(args, "no_group", False):
         return [Group((r,)) for r in runs]
     cfgs = {r.label: comparable(run_config(name, exp, r, args, extra)) for r in runs}
     buckets: dict[tuple, list[Run]] = {}
     for r in sorted(runs, key=list(exp.runs).index):
-        flat = _flatten(cfgs[r.label].to_dict())
+        flat = flat_config(cfgs[r.label].to_dict())
         if flat["run.sweep"]:  # a run that sweeps already trains on its own
             buckets[("alone", r.label)] = [r]
             continue

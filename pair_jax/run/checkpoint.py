@@ -80,12 +80,14 @@ def _short(e: BaseException, limit: int = 300) -> str:
     return text if len(text) <= limit else text[:limit] + " ..."
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A config's nested dict (``TrainConfig.to_dict``) as ``{dotted field: value}``, lists
+    as tuples."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
+            out.update(flat_config(v, key + "."))
         else:
             out[key] = tuple(v) if isinstance(v, list) else v
     return out
@@ -97,8 +99,8 @@ def config_differences(saved: dict[str, Any], current: TrainConfig) -> list[str]
     A field the saved config lacks (added to pair-jax after the checkpoint was
     written) counts as its default value, so older runs resume while it is unused.
     """
-    a, b = _flatten(saved), _flatten(current.to_dict())
-    defaults = _flatten(TrainConfig().to_dict())
+    a, b = flat_config(saved), flat_config(current.to_dict())
+    defaults = flat_config(TrainConfig().to_dict())
     lines = []
     for key in sorted(set(a) | set(b)):
         if key in RESUMABLE_FIELDS:
