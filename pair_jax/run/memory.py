@@ -247,7 +247,8 @@ def problem(trainer) -> str | None:
     variants = len(sweep.variants(cfg.run.sweep))
     seeds = f" for run.num_seeds = {cfg.run.num_seeds} seeds" if cfg.run.num_seeds > 1 else ""
     if variants > 1:
-        seeds += f"{'' if seeds else ' for'} x {variants} run.sweep variants"
+        seeds += f" x {variants}" if seeds else f" for {variants}"
+        seeds += " run.sweep variants"
     if len(devices) > 1:
         seeds += f" per device of {len(devices)}"
     return (f"memory: the config needs about {_gib(total)}{seeds}, more than {where} "
