@@ -57,12 +57,6 @@ def load(path: str, metric: str) -> tuple[list[float], list[float]]:
     return xs, ys
 
 
-def load_seeds(path: str, metric: str) -> list[tuple[list[float], list[float]]]:
-    """``load`` per lane: one ``(env_steps, metric)`` per seed (and variant) of a CSV with
-    a ``seed`` column (a several-seed or sweep run), else the one curve of the file."""
-    return [(xs, ys) for _, _, xs, ys in load_lanes(path, metric)]
-
-
 def load_lanes(path: str, metric: str) -> list[tuple[int, str, list[float], list[float]]]:
     """``(variant, label, env_steps, metric)`` per lane of one run, by variant then seed:
     a sweep run's CSV (a ``variant`` column) gives each lane its variant's index and
