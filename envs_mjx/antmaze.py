@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 from collections import deque
 from dataclasses import dataclass
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -141,6 +142,13 @@ def free_cells_connected(layout=MAZE_LAYOUT) -> bool:
     return len(seen) == len(maze_free_cells(layout))
 
 
+def torso_up_z(quat: jax.Array) -> jax.Array:
+    """World z of the body's up axis for orientation quaternion ``quat [..., 4]``
+    (MuJoCo's ``w, x, y, z``): 1 upright, -1 upside down."""
+    _, x, y, _ = jnp.moveaxis(quat, -1, 0)
+    return 1.0 - 2.0 * (x * x + y * y)
+
+
 # ------------------------------------------------ sampling and projection (jnp)
 def sample_in_rectangles(rng: jax.Array, rects: jax.Array) -> jax.Array:
     """A point uniform over the union of disjoint boxes ``rects [K, 4]``: ``[2]``."""
@@ -174,6 +182,7 @@ class MazeEnv(GoalEnv):
     goal_size = 2
     start_size = 2
     action_bins = None
+    distance_bands = (4.0, 8.0, 16.0)
 
     def _setup(self, config, mj_model) -> None:
         """Keeps ``config`` (``episode_length``, ``success_threshold``, ``action_scale``,
@@ -277,6 +286,10 @@ class AntMazeConfig(physics.BackendOptions):
     """half width (rad) of the uniform noise on the 8 initial joint angles"""
     velocity_noise: float = 0.1
     """standard deviation of the Gaussian noise on the 14 initial velocities"""
+    reward: Literal["sparse", "dense"] = "sparse"
+    """'dense' adds each step's progress toward the goal (m) to the sparse reward: a
+    diagnosis setting for PPO on the CPU (does the ant learn at all?), never a preset;
+    the algorithms that relabel or reduce tasks assume the sparse reward and refuse it"""
 
 
 class AntMaze(MazeEnv):
@@ -292,6 +305,9 @@ class AntMaze(MazeEnv):
             raise ValueError("AntMazeConfig.substeps and episode_length must be >= 1")
         if config.action_scale <= 0:
             raise ValueError("AntMazeConfig.action_scale must be > 0")
+        if config.reward not in ("sparse", "dense"):
+            raise ValueError(f"AntMazeConfig.reward must be 'sparse' or 'dense', got "
+                             f"{config.reward!r}")
         mj_model = mujoco.MjModel.from_xml_path(_ASSET)
         if mj_model.nu != 8 or mj_model.nq != 15:
             raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
@@ -319,3 +335,21 @@ class AntMaze(MazeEnv):
         d = state.pipeline_state
         qpos = jnp.concatenate([jnp.asarray(subgoal, d.qpos.dtype), d.qpos[2:]])
         return self._obs(qpos, d.qvel, state.info["goal"])
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """The maze's step; with ``reward="dense"`` the reward adds the step's progress
+        toward the goal (m; success and done stay the sparse ones)."""
+        next_state = super().step(state, action)
+        if self.config.reward == "sparse":
+            return next_state
+        goal = state.info["goal"]
+        progress = (self.goal_distance(state.info["achieved_goal"], goal)
+                    - self.goal_distance(next_state.info["achieved_goal"], goal))
+        return next_state.replace(reward=next_state.reward + progress)
+
+    def episode_diagnostics(self, obs, achieved_goal):
+        """The base's ``goal_distance`` and ``upside_down`` (1.0 when the torso's up axis
+        points below the horizon: nothing rights a flipped ant)."""
+        return {**super().episode_diagnostics(obs, achieved_goal),
+                "upside_down": (torso_up_z(obs[3:7]) < 0.0).astype(jnp.float32)}
+

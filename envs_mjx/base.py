@@ -96,6 +96,9 @@ class GoalEnv(Env, abc.ABC):
     success_threshold: float = 0.0
     #: named tasks: name -> (start, goal) as nested tuples of floats
     tasks: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+    #: start-goal distances (``goal_distance``) that split the evaluation's success into
+    #: bands (edges, increasing; the last band is open); () for none
+    distance_bands: tuple[float, ...] = ()
 
     # ----------------------------------------------------------------- brax API
     @property
@@ -184,6 +187,20 @@ class GoalEnv(Env, abc.ABC):
         returns that task's; a restored state keeps its task's limit.
         """
         return jnp.asarray(self.episode_length, jnp.int32)
+
+    def desired_goal(self, obs: jax.Array) -> jax.Array:
+        """The desired goal that observations ``obs [..., O]`` hold: their last
+        ``goal_size`` entries (the convention ``relabel`` writes)."""
+        return obs[..., -self.goal_size:]
+
+    def episode_diagnostics(self, obs: jax.Array, achieved_goal: jax.Array
+                            ) -> dict[str, jax.Array]:
+        """What tells a learning policy from a stalled one, read where an episode ends
+        with observation ``obs`` and ``achieved_goal`` (unbatched): floats by name, averaged
+        over ended episodes in the metrics (``ended/<name>``, ``eval_ended/<name>``).
+        Default: ``goal_distance`` to the desired goal; an env adds its own (AntMaze:
+        ``upside_down``)."""
+        return {"goal_distance": self.goal_distance(achieved_goal, self.desired_goal(obs))}
 
     def relabel(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""

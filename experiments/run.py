@@ -126,6 +126,19 @@ _FIG6 = (
     Run("dt-warm", "phasic_dt", ("--pair.bc.batch-size", "256", "--pair.warm-start.enabled")),
 )
 
+_MEAN_ENTROPY = ("--ppo.entropy-reduction", "mean")
+_AUTHORS = ("--network.activation", "relu", *_MEAN_ENTROPY)
+
+
+def _log_std(init: float, low: float, high: float) -> tuple[str, ...]:
+    """Flags of a Gaussian policy's initial log-std and its clamp."""
+    return ("--network.init-log-std", str(init), "--network.log-std-bounds", str(low), str(high))
+
+
+# std 0.37 at most (1.1 m of travel in an episode of zero-mean noise, no ant flipped)
+_CLAMP1 = (*_MEAN_ENTROPY, *_log_std(-1, -5, -1))
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     "push-fig5": Experiment(
         "push", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo"), Run("gcsl", "gcsl"),
@@ -164,18 +177,23 @@ EXPERIMENTS: dict[str, Experiment] = {
         note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
              "matters; phases must not switch too often"),
     "antmaze-explore": Experiment(
-        # log 30 = 3.40: the authors' MLP policy has log-std 0 clamped to [-5, 0] on raw
-        # torques in [-30, 30] (policies/mlp.py line 134); here actions are in [-1, 1] x 30
-        "antmaze", (Run("pair-authors-noise", "pair",
-                        ("--network.init-log-std", "-3.4",
-                         "--network.log-std-bounds", "-8.4", "-3.4")),
-                    Run("pair-noise-capped", "pair", ("--network.log-std-bounds", "-5", "-0.5")),
-                    Run("pair-ent0", "pair", ("--ppo.entropy-coef", "0"))),
+        # the authors' MLP Gaussian (policies/mlp.py of their onpolicy_algorithm): ReLU,
+        # mean layer gain 0.01, log-std initialised to -1 and clamped to [-5, 0], entropy
+        # averaged over action dimensions; in their units, on policy actions in [-1, 1]
+        # ("scaled": ScaleActionWrapper) or on raw torques in [-30, 30] (log 30 = 3.40
+        # lower here, "raw"); which one their AntMaze used is not public
+        # the pairs that differ only in the entropy weight train as one sweep program
+        "antmaze", (Run("pair-clamp1-mean", "pair", _CLAMP1),
+                    Run("pair-clamp1-ent0", "pair", (*_CLAMP1, "--ppo.entropy-coef", "0")),
+                    Run("pair-authors-scaled", "pair", _AUTHORS + _log_std(-1, -5, 0)),
+                    Run("pair-noise-capped", "pair", _log_std(-0.5, -5, -0.5)),
+                    Run("pair-ent0", "pair", (*_log_std(-0.5, -5, -0.5), "--ppo.entropy-coef", "0")),
+                    Run("pair-authors-raw", "pair", _AUTHORS + _log_std(-4.4, -8.4, -3.4))),
         total_env_steps=30_000_000, stage_env_steps=10_000_000, seeds=1,
         cpu_total_env_steps=8192,
         note="diagnosis, not a paper figure: with the preset's exploration (log-std -0.5, "
-             "unclamped, entropy 0.01) PAIR's entropy rose from 8.0 to 12.1 in 1e8 samples "
-             "and success stayed at 0.08 (H100, 2026-12-17)"),
+             "unclamped, entropy 0.01 summed over the 8 dimensions) PAIR's entropy rose from "
+             "8.0 to 12.1 in 1e8 samples and success stayed at 0.08 (H100, 2026-12-17)"),
     "stacking-table1": Experiment(
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),
@@ -396,7 +414,7 @@ def evaluate_levels(trainer, ts, run_dir: str) -> None:
     # the seed column as in metrics.csv: absent (read as 0) for a one-lane run
     lanes = trainer.lanes if len(steps) > 1 else [sweep.Lane(0, 0)]
     success = {f"eval_success_level_{lv}": trainer.evaluate_run(
-        ts, 100 + lv, task_params=jax.nn.one_hot(lv - 1, n)) for lv in range(1, n + 1)}
+        ts, 100 + lv, task_params=jax.nn.one_hot(lv - 1, n))["success"] for lv in range(1, n + 1)}
     path = os.path.join(run_dir, LEVELS)
     new = not os.path.exists(path)
     with open(path, "a", newline="") as f:

@@ -249,6 +249,10 @@ def _evaluate_params(args, trainer, all_params, meta, lanes: list[int]) -> None:
             print(f"{cfg.env}{of_lane} {task or 'sampled tasks'}: success "
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
                   f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
+            detail = [f"{k} {float(v):.3f}" for k, v in res.items()
+                      if k.startswith("ended/") or k.endswith("/success")]
+            if detail:
+                print(f"  {', '.join(detail)}")
 
 
 def cmd_export(argv: list[str]) -> int:

@@ -168,6 +168,10 @@ class PPOConfig:
     """weight of the value loss"""
     entropy_coef: float = 0.01
     """weight of the entropy bonus"""
+    entropy_reduction: Literal["sum", "mean"] = "sum"
+    """a Gaussian policy's entropy in the bonus: summed over action dimensions, or their
+    mean (the authors' ``Normal(...).entropy().mean()``: 1/action_dims of the sum);
+    discrete heads always sum over heads (as the authors')"""
     max_grad_norm: float = 0.5
     """global-norm gradient clipping"""
     normalize_advantages: bool = True
@@ -607,6 +611,7 @@ class TrainConfig:
         if r.export_every < 0:
             raise ConfigError(f"run.export_every: must be >= 0 (0 = off), got {r.export_every}")
         batch = p.num_envs * p.unroll_length
+        _one_of(p, "entropy_reduction", ("sum", "mean"), "ppo")
         if p.minibatch_gather not in ("epoch", "minibatch"):
             raise ConfigError(f"ppo.minibatch_gather: must be 'epoch' or 'minibatch', got "
                               f"{p.minibatch_gather!r}")
@@ -629,7 +634,9 @@ class TrainConfig:
             if _get(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
         n.validate("network")
-        env_overrides(self)
+        if env_overrides(self).get("reward", "sparse") != "sparse" and self.algo != "ppo":
+            raise ConfigError(f"env_options: reward=dense is a diagnosis setting for --algo ppo; "
+                              f"{self.algo} relabels or reduces tasks under the sparse reward")
         if self.curriculum.enabled:
             try:
                 self.curriculum.validate()

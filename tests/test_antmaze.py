@@ -26,6 +26,7 @@ from envs_mjx.antmaze import (
     free_rectangles,
     maze_free_cells,
     maze_walls,
+    torso_up_z,
     xy_to_cell,
 )
 from envs_mjx.base import Snapshot
@@ -434,6 +435,61 @@ def test_flipped_ant_stays_finite(env, fns):
         assert _no_active_contact_dropped(state)
     z = np.asarray(state.pipeline_state.qpos[:, 2])
     assert np.all(z > MIN_CLEARANCE) and np.all(z < 2.0)  # on the floor
+
+
+def test_torso_up_z_is_mujocos_rotated_z_axis():
+    rng = np.random.default_rng(0)
+    for q in [(1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 0), *rng.normal(size=(20, 4))]:
+        q = np.asarray(q, np.float64) / np.linalg.norm(q)
+        np.testing.assert_allclose(torso_up_z(jnp.asarray(q, jnp.float32)), _zaxis(q)[2],
+                                   atol=1e-6)
+
+
+def test_episode_diagnostics_tell_a_flipped_ant(env, fns):
+    """``upside_down`` is 1 for ants laid on their backs and left to settle (zero torque),
+    0 for upright ones; ``goal_distance`` is the torso's distance to the goal."""
+    xy = np.array([[0.0, 0.0], [8.0, 0.0], [16.0, 0.0], [16.0, 8.0]] * 2, np.float32)
+    up, down = _snapshot_batch(xy), _snapshot_batch(xy, quat=(0.0, 1.0, 0.0, 0.0), z=0.6)
+    flipped = np.arange(B) % 2 == 1
+    snap = Snapshot(qpos=jnp.where(flipped[:, None], down.qpos, up.qpos), qvel=up.qvel)
+    state = fns.restore(snap, jnp.asarray(xy + np.array([3.0, 4.0], np.float32)))
+    for _ in range(20):
+        state = fns.step(state, jnp.zeros((B, 8)))
+    diag = jax.vmap(env.episode_diagnostics)(state.obs, state.info["achieved_goal"])
+    np.testing.assert_array_equal(diag["upside_down"], flipped.astype(np.float32))
+    torso = _torso_xy(state)
+    np.testing.assert_allclose(diag["goal_distance"],
+                               np.linalg.norm(torso - (xy + [3.0, 4.0]), axis=-1), rtol=1e-5)
+    assert np.all(np.abs(diag["goal_distance"] - 5.0) < 1.0)  # they stayed where they were
+
+
+def test_dense_reward_adds_the_progress_toward_the_goal():
+    """``reward=dense`` (a diagnosis setting): the reward is the sparse success plus the
+    step's progress toward the goal; success and done stay the sparse ones. PPO only."""
+    from pair_jax import config, presets
+    from pair_jax.errors import ConfigError
+
+    dense = envs_mjx.make("antmaze", reward="dense")
+    step = jax.jit(dense.step)
+    goal = jnp.array([2.5, 0.0])
+    state = jax.jit(dense.reset_task)(jax.random.PRNGKey(0), jnp.zeros(2), goal)
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (12, 8), minval=-1.0, maxval=1.0)
+    progress = []
+    for a in actions:
+        before = np.linalg.norm(np.asarray(state.info["achieved_goal"]) - goal)
+        state = step(state, a)
+        after = np.linalg.norm(np.asarray(state.info["achieved_goal"]) - goal)
+        success = float(dense.reward(state.info["achieved_goal"], goal))
+        assert float(state.info["success"]) == success == float(state.done) * success
+        np.testing.assert_allclose(float(state.reward), success + before - after, atol=1e-5)
+        progress.append(before - after)
+    assert np.abs(progress).max() > 1e-3  # the ant moved: the test is not passed by zeros
+    with pytest.raises(ValueError, match="reward"):
+        envs_mjx.make("antmaze", reward="shaped")
+    cfg = config.replace(presets.preset("antmaze", "cpu"), env_options=("reward=dense",))
+    with pytest.raises(ConfigError, match="env_options: reward=dense .* --algo ppo"):
+        cfg.validate()
+    config.replace(cfg, algo="ppo").validate()
 
 
 def _push_into_walls(env, fns, steps: int, force: float, seed: int, max_sink=MAX_SINK):

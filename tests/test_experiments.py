@@ -305,9 +305,15 @@ def test_antmaze_groups_form_where_only_sweepable_fields_differ():
     assert [g.label for g in groups] == ["pair+pair_no_rint", "pair_no_reduction",
                                          "pair_no_relabel", "pair-online-x4", "pair-online-x0.25"]
     _assert_members_are_variants("antmaze-fig8", exp, args, groups[0])
-    # pair-ent0 differs from the others in the log-std bounds too (not sweepable)
-    groups, _, _ = _plan("antmaze-explore")
-    assert [len(g.runs) for g in groups] == [1, 1, 1]
+    # the exploration candidates: the pairs equal but in the entropy weight train as one
+    # sweep; the authors' recipes differ in the network (not sweepable)
+    groups, exp, args = _plan("antmaze-explore")
+    assert [g.label for g in groups] == ["pair-clamp1-mean+pair-clamp1-ent0",
+                                         "pair-authors-scaled", "pair-noise-capped+pair-ent0",
+                                         "pair-authors-raw"]
+    for g in (groups[0], groups[2]):
+        assert g.sweep and g.sweep[0].startswith("ppo.entropy_coef=")
+        _assert_members_are_variants("antmaze-explore", exp, args, g)
 
 
 def test_no_group_and_runs_select_the_members():

@@ -45,8 +45,10 @@ def test_parts_match_the_state_of_a_run():
     trainer = make_trainer(cfg)
     state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     parts = memory.estimate(cfg)
-    # line_reach: obs 2, goal 1, one int32 action bin, 30-step episodes, value MLP (16,)
-    assert parts[ROLLOUT] == 128 * ((2 * 2 * 4 + 4 + 4 + 20) + 2 * (8 + 4 + 24) + 2 * 16 * 4)
+    # line_reach: obs 2, goal 1, one int32 action bin, 30-step episodes, value MLP (16,);
+    # the transition's diagnostics: the goal distance where an episode ends (4 bytes)
+    assert parts[ROLLOUT] == 128 * ((2 * 2 * 4 + 4 + 4 + 20 + 4) + 2 * (8 + 4 + 24)
+                                    + 2 * 16 * 4)
     assert parts[ENVS] == 2 * _bytes(state.env_state)
     assert parts[CEM] == 8 * 32 * (2 * 2 + 2 * 16) * 4
     # the stores' parts are the stores (+ the dataset's BC weights and values, and the

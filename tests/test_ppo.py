@@ -108,6 +108,69 @@ def test_ppo_loss_hand_computed():
     np.testing.assert_allclose(m["clip_frac"], 0.5)
 
 
+@dataclass(frozen=True)
+class GaussianNets:
+    """Stands in for ``Networks``: a fixed Gaussian (state-independent log-std) and values."""
+
+    mean: jnp.ndarray
+    log_std: jnp.ndarray
+    dist: ActionDist
+
+    def policy_out(self, params, obs):
+        n = obs.shape[0]
+        return (jnp.broadcast_to(self.mean, (n,) + self.mean.shape),
+                jnp.broadcast_to(self.log_std * params["scale"], (n,) + self.log_std.shape))
+
+    def values(self, params, obs):
+        return jnp.zeros(obs.shape[0]), jnp.zeros(obs.shape[0])
+
+
+def test_entropy_reduction_mean_is_the_authors_bonus():
+    """ppo.entropy_reduction='mean': the bonus weighs the Gaussian's entropy averaged over
+    action dimensions (torch's ``Normal(...).entropy().mean()``), 1/4 of the sum for 4 dims;
+    the logged ``entropy`` stays the sum, and ``policy/std_<d>`` is each dimension's std
+    as used (clamped)."""
+    log_std = jnp.array([0.0, np.log(0.5), -1.0, -3.0])
+    nets = GaussianNets(jnp.zeros(4), log_std, ActionDist(4, None, (-2.0, 0.0)))
+    n = 3
+    batch = ppo.Batch(obs=jnp.zeros((n, 1)), action=jnp.zeros((n, 4)),
+                      log_prob=jnp.zeros(n), advantage=jnp.zeros(n),
+                      return_total=jnp.zeros(n), return_sparse=jnp.zeros(n),
+                      value_total=jnp.zeros(n), value_sparse=jnp.zeros(n))
+    used = [1.0, 0.5, np.exp(-1.0), np.exp(-2.0)]  # the last clamped at -2
+    ent = sum(0.5 * np.log(2 * np.pi * np.e * s**2) for s in used)
+    losses = {}
+    for reduction in ("sum", "mean"):
+        cfg = PPOConfig(entropy_coef=0.1, entropy_reduction=reduction, normalize_advantages=False)
+        loss, m = ppo.ppo_loss({"scale": 1.0}, nets, batch, cfg)
+        np.testing.assert_allclose(m["entropy"], ent, rtol=1e-5)
+        for d in range(4):
+            np.testing.assert_allclose(m[f"policy/std_{d}"], used[d], rtol=1e-5)
+        losses[reduction] = loss - (m["loss/policy"] + 0.5 * (m["loss/value"]
+                                                              + m["loss/value_sparse"]))
+    np.testing.assert_allclose(losses["sum"], -0.1 * ent, rtol=1e-5)
+    np.testing.assert_allclose(losses["mean"], -0.1 * ent / 4, rtol=1e-5)
+    # discrete heads: always the sum over heads, and no std metrics
+    disc = FixedNets(jnp.zeros((n, 1, 2)), jnp.zeros(n), jnp.zeros(n))
+    discrete = batch.replace(action=jnp.zeros((n, 1), jnp.int32))
+    for reduction in ("sum", "mean"):
+        _, m = ppo.ppo_loss({"scale": 1.0}, disc, discrete,
+                            PPOConfig(entropy_reduction=reduction, normalize_advantages=False))
+        np.testing.assert_allclose(m["entropy"], np.log(2.0), rtol=1e-5)
+        assert not any(k.startswith("policy/std") for k in m)
+
+
+def test_entropy_reduction_is_validated():
+    import pytest
+
+    from pair_jax import presets
+    from pair_jax.config import ConfigError, replace
+
+    cfg = presets.preset("push", "cpu")
+    with pytest.raises(ConfigError, match="ppo.entropy_reduction"):
+        replace(cfg, **{"ppo.entropy_reduction": "max"}).validate()
+
+
 def test_gaussian_log_prob_and_entropy():
     d = ActionDist(2, None)
     mean, log_std = jnp.array([0.1, -0.2]), jnp.array([0.0, np.log(2.0)])

@@ -16,7 +16,7 @@ from flax import struct
 
 from pair_jax.blocks.curriculum import LEVEL_KEY
 from pair_jax.blocks.episodes import EpisodeAssembler, EpisodeStore, record_env_step, route_finished
-from pair_jax.blocks.rollout import Transition, env_step
+from pair_jax.blocks.rollout import Transition, ended_diagnostics, env_step
 from pair_jax.nets.dt import DTNetworks, batch_context
 from pair_jax.nets.networks import Networks
 
@@ -91,7 +91,8 @@ def collect_dt(env, nets: DTNetworks, params, c: Collection, rng: jax.Array, len
                         success=info["success"], truncation=info["truncation"],
                         done=next_state.done, next_obs=next_ctx,
                         achieved_goal=info["final_achieved_goal"],
-                        level=env_state.info.get(LEVEL_KEY))
+                        level=env_state.info.get(LEVEL_KEY),
+                        ended=ended_diagnostics(env, next_state))
         return Collection(next_state, asm, demos, failures), tr
 
     return jax.lax.scan(body, c, jax.random.split(rng, length))

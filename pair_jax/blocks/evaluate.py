@@ -61,24 +61,59 @@ def play(env: GoalEnv, actor: Actor | Networks, params, state, rng, steps: int,
     return solved, length, recorded
 
 
+def distance_band_names(edges: tuple[float, ...]) -> list[str]:
+    """The bands ``edges`` cut start-goal distances into: ``['0_4', '4_8', '8_16',
+    '16_inf']`` for ``(4, 8, 16)``; none for no edges."""
+    if not edges:
+        return []
+    cuts = [0.0, *edges, float("inf")]
+    return [f"{lo:g}_{hi:g}" for lo, hi in zip(cuts[:-1], cuts[1:])]
+
+
+def band_success(env: GoalEnv, start_state, solved: jax.Array) -> dict[str, jax.Array]:
+    """Success by the start-goal distance of each episode's first state, in the bands of
+    ``env.distance_bands``: ``dist_<band>/success`` (0 where a band holds no episode) and
+    ``dist_<band>/tasks`` (its share of the episodes)."""
+    names = distance_band_names(env.distance_bands)
+    if not names:
+        return {}
+    dist = env.goal_distance(start_state.info["achieved_goal"], start_state.info["goal"])
+    band = jnp.searchsorted(jnp.asarray(env.distance_bands, dist.dtype), dist, side="right")
+    out = {}
+    for i, name in enumerate(names):
+        inside = band == i
+        count = inside.sum()
+        out[f"dist_{name}/success"] = (solved & inside).sum() / jnp.maximum(count, 1)
+        out[f"dist_{name}/tasks"] = count / dist.shape[0]
+    return out
+
+
 def make_evaluate(env: GoalEnv, nets, num_episodes: int, deterministic: bool = True):
-    """``evaluate(params, rng, task=None, task_params=None) -> {'success', 'episode_length'}``.
+    """``evaluate(params, rng, task=None, task_params=None) -> {'success', ...}``.
 
     Runs ``num_episodes`` episodes to their end (success or time limit) without
     auto-reset, the policy being ``actor_of(nets, deterministic)`` (every kind of
     network, phasic DT's included); ``task`` names one of ``env.tasks`` (every episode
     then starts on that task), ``None`` samples each episode's task afresh, from
     ``task_params`` (e.g. one curriculum level's one-hot probabilities) or the env's
-    default.
+    default. Returns the success rate, the mean ``episode_length``, the env's
+    ``episode_diagnostics`` where each episode ended, averaged (``ended/<name>``), and
+    success by start-goal distance (``band_success``).
     """
     actor = actor_of(nets, deterministic)
+
+    def diagnostics(state):
+        return jax.vmap(env.episode_diagnostics)(state.obs, state.info["achieved_goal"])
 
     def evaluate(params, rng, task: str | None = None, task_params=None):
         k_reset, k_run = jax.random.split(rng)
         state = start_states(env, k_reset, num_episodes, task, task_params)
-        solved, length, _ = play(env, actor, params, state, k_run, env.episode_length)
-        return {"success": solved.mean(), "episode_length": length.mean()}
+        solved, length, diag = play(env, actor, params, state, k_run, env.episode_length,
+                                    record=diagnostics)
+        last = jnp.maximum(length - 1, 0)  # each episode's last step
+        ended = {f"ended/{k}": jnp.take_along_axis(v, last[None], axis=0)[0].mean()
+                 for k, v in diag.items()}
+        return {"success": solved.mean(), "episode_length": length.mean(), **ended,
+                **band_success(env, state, solved)}
 
     return evaluate
-
-

@@ -137,7 +137,7 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
     loss = (
         policy_loss
         + cfg.value_coef * (value_loss + sparse_loss)
-        - cfg.entropy_coef * entropy_mean
+        - cfg.entropy_coef * bonus_entropy(nets.dist, entropy_mean, cfg.entropy_reduction)
     )
     metrics = {
         "loss/total": loss,
@@ -147,8 +147,27 @@ def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig):
         "entropy": entropy_mean,
         "approx_kl": ((ratio - 1.0) - jnp.log(ratio)).mean(),
         "clip_frac": (jnp.abs(ratio - 1.0) > cfg.clip_eps).mean(),
+        **policy_std_metrics(nets.dist, out),
     }
     return loss, metrics
+
+
+def bonus_entropy(dist, entropy, reduction: str) -> jax.Array:
+    """The entropy the bonus weighs: ``entropy`` (summed over action dimensions) as it is,
+    or, with ``reduction="mean"`` and a Gaussian policy, divided by the action dimensions
+    (the authors' mean over batch and dimensions)."""
+    if reduction == "mean" and dist.bins is None:
+        return entropy / dist.action_size
+    return entropy
+
+
+def policy_std_metrics(dist, out) -> dict[str, jax.Array]:
+    """A Gaussian policy's standard deviation per action dimension, as used (clamped),
+    averaged over the minibatch: ``policy/std_<d>``; none for a discrete policy."""
+    if dist.bins is not None:
+        return {}
+    std = jnp.exp(dist.gaussian(out)[1]).reshape(-1, dist.action_size).mean(axis=0)
+    return {f"policy/std_{d}": std[d] for d in range(dist.action_size)}
 
 
 def value_loss_fn(value, old_value, target, clip_eps):

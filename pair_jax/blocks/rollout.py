@@ -24,6 +24,8 @@ class Transition:
     state before the step, so an ended episode keeps its own), ``None`` for envs
     without one. ``physics_overflow`` is the physics' overflow bits of the step
     (``envs_mjx.physics``; ``None`` for envs whose physics cannot overflow, impl=jax).
+    ``ended`` is the env's ``episode_diagnostics`` of the step's true next observation
+    (``[B]`` each; read where ``done``).
     """
 
     obs: jax.Array
@@ -37,6 +39,18 @@ class Transition:
     achieved_goal: jax.Array
     level: jax.Array | None = None
     physics_overflow: jax.Array | None = None
+    ended: dict[str, jax.Array] | None = None
+
+
+ENDED = "ended/"
+"""prefix of the metrics averaged over the episodes that ended (``episode_stats``)"""
+
+
+def ended_diagnostics(env: AutoReset, next_state: State) -> dict[str, jax.Array]:
+    """The goal env's ``episode_diagnostics`` of a batch's step just taken, from the true
+    next observations and achieved goals (before any auto-reset): ``[B]`` each."""
+    info = next_state.info
+    return jax.vmap(env.env.episode_diagnostics)(info["final_obs"], info["final_achieved_goal"])
 
 
 def env_step(env: AutoReset, nets: Networks, params, state: State, rng, deterministic=False):
@@ -56,6 +70,7 @@ def env_step(env: AutoReset, nets: Networks, params, state: State, rng, determin
         achieved_goal=info["final_achieved_goal"],
         level=state.info.get(LEVEL_KEY),
         physics_overflow=info.get(OVERFLOW_KEY),
+        ended=ended_diagnostics(env, next_state),
     )
     return next_state, transition
 
@@ -70,13 +85,17 @@ def rollout(env: AutoReset, nets: Networks, params, state: State, rng, length: i
 
 
 def episode_stats(tr: Transition) -> dict[str, Sum | Flag]:
-    """Sums over a rollout: finished episodes, successes (``Sum``s), finite-observation
-    flag (a ``Flag``; ``next_obs`` may be a pytree, e.g. phasic DT's contexts); under
-    impl=warp also ``finite_contacts`` / ``finite_rows`` (``Flag``s): the physics stayed
-    within Warp's capacities (``run.loop.check_finite`` stops on them)."""
+    """Sums over a rollout: finished episodes, successes and, for each of the env's
+    ``episode_diagnostics``, its sum over the finished episodes (``ended/<name>``: the run
+    loop divides it by the episodes) (``Sum``s); a finite-observation flag (a ``Flag``;
+    ``next_obs`` may be a pytree, e.g. phasic DT's contexts); under impl=warp also
+    ``finite_contacts`` / ``finite_rows`` (``Flag``s): the physics stayed within Warp's
+    capacities (``run.loop.check_finite`` stops on them)."""
     stats = {
         "episodes": Sum(tr.done.sum()),
         "successes": Sum((tr.success * tr.done).sum()),
+        **{f"{ENDED}{name}": Sum((value * tr.done).sum())
+           for name, value in (tr.ended or {}).items()},
         "finite_obs": Flag(jnp.stack([jnp.isfinite(x).all() for x in jax.tree.leaves(tr.next_obs)
                                       if jnp.issubdtype(x.dtype, jnp.inexact)]).all()),
     }

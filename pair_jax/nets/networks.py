@@ -104,7 +104,8 @@ class ActionDist:
     """a Gaussian's log-std is clamped to this (min, max) before every use (its gradient is
     zero outside, as ``torch.clamp``'s in the authors' policy); None: no clamp"""
 
-    def _gaussian(self, out: Any) -> tuple[jax.Array, jax.Array]:
+    def gaussian(self, out: Any) -> tuple[jax.Array, jax.Array]:
+        """A Gaussian head's ``(mean, log_std)`` as used: the log-std clamped."""
         mean, log_std = out
         if self.log_std_bounds is not None:
             log_std = jnp.clip(log_std, *self.log_std_bounds)
@@ -112,7 +113,7 @@ class ActionDist:
 
     def sample(self, out: Any, rng: jax.Array) -> jax.Array:
         if self.bins is None:
-            mean, log_std = self._gaussian(out)
+            mean, log_std = self.gaussian(out)
             return mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape)
         return jax.random.categorical(rng, out, axis=-1).astype(jnp.int32)
 
@@ -124,7 +125,7 @@ class ActionDist:
     def log_prob(self, out: Any, action: jax.Array) -> jax.Array:
         """Log-probability summed over action dimensions: ``[...]``."""
         if self.bins is None:
-            mean, log_std = self._gaussian(out)
+            mean, log_std = self.gaussian(out)
             z = (action - mean) * jnp.exp(-log_std)
             return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
         logp = jax.nn.log_softmax(out, axis=-1)
@@ -133,7 +134,7 @@ class ActionDist:
     def entropy(self, out: Any) -> jax.Array:
         """Entropy summed over action dimensions: ``[...]``."""
         if self.bins is None:
-            _, log_std = self._gaussian(out)
+            _, log_std = self.gaussian(out)
             return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
         logp = jax.nn.log_softmax(out, axis=-1)
         return -jnp.sum(jnp.exp(logp) * logp, axis=(-2, -1))

@@ -215,7 +215,9 @@ def progress_line(row: dict[str, Any]) -> str:
     if "reduction_steps" in row and "reduction/env_steps" in row:
         parts.append(f"reduction {row['reduction/success_rate']:.2f} "
                      f"({int(row['reduction_steps']):,} steps)")
-    for key, fmt in (("loss/total", "loss {:.4f}"), ("loss/bc", "bc {:.4f}"),
+    for key, fmt in (("ended/goal_distance", "to goal {:.2f}"),
+                     ("ended/upside_down", "flipped {:.2f}"),
+                     ("loss/total", "loss {:.4f}"), ("loss/bc", "bc {:.4f}"),
                      ("entropy", "ent {:.3f}")):
         if key in row:
             parts.append(fmt.format(row[key]))

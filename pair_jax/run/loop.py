@@ -23,6 +23,7 @@ import numpy as np
 
 from envs_mjx.physics import CONTACTS, ROWS, CapacityError, overflow_message
 from pair_jax import sweep
+from pair_jax.blocks.rollout import ENDED
 from pair_jax.config import TrainConfig
 from pair_jax.run import compact, parallel, portable
 from pair_jax.run.build import make_trainer
@@ -197,6 +198,22 @@ def _per_seed(x) -> list[int]:
     return [int(v) for v in np.atleast_1d(np.asarray(jax.device_get(x)))]
 
 
+def row_metrics(m: dict[str, Any]) -> dict[str, float]:
+    """A lane's metrics of a call as its row holds them: an ``ended/`` sum (``blocks.
+    rollout.episode_stats``) as the mean over the episodes that ended in the call (left
+    out where none ended), every other metric as it is; the counts and checks left out."""
+    episodes = float(m["episodes"])
+    out = {}
+    for key, v in m.items():
+        if key in ("episodes", "successes") or key.startswith("finite"):
+            continue
+        if not key.startswith(ENDED):
+            out[key] = float(v)
+        elif episodes > 0:
+            out[key] = float(v) / episodes
+    return out
+
+
 def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The progress line's row of a several-lane call: numbers averaged over the lanes,
     steps/s summed (the program's throughput), counters as integers; anything else
@@ -238,13 +255,16 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
         final = min(env_steps) >= total
         evaluate = cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final)
         if evaluate:
-            evals = {"eval_success": trainer.evaluate_run(ts, 1)}
+            fresh = trainer.evaluate_run(ts, 1)  # and what tells a stalled policy
+            evals = {"eval_success": fresh["success"],
+                     **{f"eval_{k}": v for k, v in fresh.items()
+                        if k.startswith((ENDED, "dist_"))}}
             for task in sorted(trainer.env.tasks):
-                evals[f"eval_success_{task}"] = trainer.evaluate_run(ts, 2, task=task)
+                evals[f"eval_success_{task}"] = trainer.evaluate_run(ts, 2, task=task)["success"]
             if trainer.curriculum is not None:  # the hardest level's fresh tasks
                 top = trainer.curriculum.n_levels
                 evals[f"eval_success_level_{top}"] = trainer.evaluate_run(
-                    ts, 3, task_params=jax.nn.one_hot(top - 1, top))
+                    ts, 3, task_params=jax.nn.one_hot(top - 1, top))["success"]
         rows = []
         for k, lane in enumerate(lanes):
             if not advanced[k]:  # this lane had already finished: no new row
@@ -261,8 +281,7 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
                 "steps_per_s": (env_steps[k] - steps_before[k]) / dt,
                 "train_success": float(m["successes"]) / max(float(m["episodes"]), 1.0),
             })
-            row.update({key: float(v) for key, v in m.items()
-                        if key not in ("episodes", "successes") and not key.startswith("finite")})
+            row.update(row_metrics(m))
             if evaluate:
                 row.update({key: float(v[k]) for key, v in evals.items()})
             if resumed_from:  # rows after a resume from a portable file say so

@@ -83,11 +83,16 @@ def rollout_shape(trainer, state) -> Any:
 
     scalar = jax.ShapeDtypeStruct((t, b), jnp.float32)
     level = env_state.info.get(LEVEL_KEY)
+    env = trainer.env
+    ended = jax.eval_shape(env.episode_diagnostics,
+                           jax.ShapeDtypeStruct((env.observation_size,), jnp.float32),
+                           jax.ShapeDtypeStruct((env.goal_size,), jnp.float32))
     return Transition(
         obs=steps(obs), action=jax.ShapeDtypeStruct((t, b) + shape, dtype), log_prob=scalar,
         reward=scalar, success=scalar, truncation=scalar, done=scalar, next_obs=steps(obs),
         achieved_goal=jax.ShapeDtypeStruct((t, b, trainer.env.goal_size), jnp.float32),
-        level=None if level is None else steps(level))
+        level=None if level is None else steps(level),
+        ended={name: scalar for name in ended})
 
 
 def ppo_batch_shape(trainer, state, tr) -> Any:

@@ -225,17 +225,17 @@ class Trainer:
         return ts, jax.device_get(metrics), np.asarray(advanced)
 
     def evaluate_run(self, ts, rng_offset: int, task: str | None = None,
-                     task_params: Any = None) -> np.ndarray:
-        """Success rate ``[L]`` of every lane (fresh tasks, drawn from ``task_params`` if
-        given, or the named ``task``), each lane drawing its tasks from ``fold_in(its
-        rng, rng_offset)``."""
+                     task_params: Any = None) -> dict[str, np.ndarray]:
+        """The evaluation (``blocks.evaluate.make_evaluate``: ``success`` and the rest)
+        ``[L]`` of every lane (fresh tasks, drawn from ``task_params`` if given, or the
+        named ``task``), each lane drawing its tasks from ``fold_in(its rng, rng_offset)``."""
         if not self.stacked:
             ev = self.evaluate(ts.params, jax.random.fold_in(ts.rng, rng_offset), task=task,
                                task_params=task_params)
-            return np.asarray(ev["success"])[None]
+            return {k: np.asarray(v)[None] for k, v in jax.device_get(ev).items()}
         keys = jax.vmap(lambda k: jax.random.fold_in(k, rng_offset))(ts.rng)
-        return np.asarray(self.evaluate_seeds(ts.params, keys, task=task,
-                                              task_params=task_params)["success"])
+        ev = self.evaluate_seeds(ts.params, keys, task=task, task_params=task_params)
+        return {k: np.asarray(v) for k, v in jax.device_get(ev).items()}
 
     def seed_state(self, ts, k: int) -> Any:
         """Lane ``k``'s state of a run's state (the state itself for one lane)."""
