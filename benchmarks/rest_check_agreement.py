@@ -136,8 +136,12 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=2, help="rollout calls")
     p.add_argument("--horizon", type=int, default=32, help="control steps per call")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-cubes", type=int, default=None,
+                   help="cubes in the scene (default: the env's 6; the towers need 4)")
     args = p.parse_args(argv)
-    print(json.dumps(measure(args.batch, args.chunks, args.horizon, args.seed), indent=1))
+    options = {} if args.n_cubes is None else {"n_cubes": args.n_cubes}
+    print(json.dumps(measure(args.batch, args.chunks, args.horizon, args.seed, **options),
+                     indent=1))
     return 0
 
 

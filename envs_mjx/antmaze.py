@@ -313,6 +313,7 @@ class AntMaze(MazeEnv):
             raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
         self._setup(config, mj_model)  # the motors' ctrlrange (the XML's [-30, 30])
         self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
+        self.sparse_reward = config.reward == "sparse"
 
     @property
     def action_size(self) -> int:

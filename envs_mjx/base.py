@@ -96,6 +96,9 @@ class GoalEnv(Env, abc.ABC):
     success_threshold: float = 0.0
     #: named tasks: name -> (start, goal) as nested tuples of floats
     tasks: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {}
+    #: the reward is the sparse 0/1 success (what relabeling and task reduction assume);
+    #: False for a shaped diagnosis reward (AntMaze's ``reward="dense"``): PPO only
+    sparse_reward: bool = True
     #: start-goal distances (``goal_distance``) that split the evaluation's success into
     #: bands (edges, increasing; the last band is open); () for none
     distance_bands: tuple[float, ...] = ()

@@ -137,6 +137,9 @@ def _log_std(init: float, low: float, high: float) -> tuple[str, ...]:
 
 # std 0.37 at most (1.1 m of travel in an episode of zero-mean noise, no ant flipped)
 _CLAMP1 = (*_MEAN_ENTROPY, *_log_std(-1, -5, -1))
+# the first GPU run's noise (log-std -0.5, entropy summed over the 8 dimensions) capped
+# at its start; every exploration field given, so that no preset change moves these runs
+_OLD_NOISE_CAPPED = ("--ppo.entropy-reduction", "sum", *_log_std(-0.5, -5, -0.5))
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -186,8 +189,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         "antmaze", (Run("pair-clamp1-mean", "pair", _CLAMP1),
                     Run("pair-clamp1-ent0", "pair", (*_CLAMP1, "--ppo.entropy-coef", "0")),
                     Run("pair-authors-scaled", "pair", _AUTHORS + _log_std(-1, -5, 0)),
-                    Run("pair-noise-capped", "pair", _log_std(-0.5, -5, -0.5)),
-                    Run("pair-ent0", "pair", (*_log_std(-0.5, -5, -0.5), "--ppo.entropy-coef", "0")),
+                    Run("pair-noise-capped", "pair", _OLD_NOISE_CAPPED),
+                    Run("pair-ent0", "pair", (*_OLD_NOISE_CAPPED, "--ppo.entropy-coef", "0")),
                     Run("pair-authors-raw", "pair", _AUTHORS + _log_std(-4.4, -8.4, -3.4))),
         total_env_steps=30_000_000, stage_env_steps=10_000_000, seeds=1,
         cpu_total_env_steps=8192,

@@ -634,9 +634,7 @@ class TrainConfig:
             if _get(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
         n.validate("network")
-        if env_overrides(self).get("reward", "sparse") != "sparse" and self.algo != "ppo":
-            raise ConfigError(f"env_options: reward=dense is a diagnosis setting for --algo ppo; "
-                              f"{self.algo} relabels or reduces tasks under the sparse reward")
+        env_overrides(self)
         if self.curriculum.enabled:
             try:
                 self.curriculum.validate()

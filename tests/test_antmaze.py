@@ -467,7 +467,7 @@ def test_dense_reward_adds_the_progress_toward_the_goal():
     """``reward=dense`` (a diagnosis setting): the reward is the sparse success plus the
     step's progress toward the goal; success and done stay the sparse ones. PPO only."""
     from pair_jax import config, presets
-    from pair_jax.errors import ConfigError
+    from pair_jax.trainers import checks
 
     dense = envs_mjx.make("antmaze", reward="dense")
     step = jax.jit(dense.step)
@@ -486,10 +486,11 @@ def test_dense_reward_adds_the_progress_toward_the_goal():
     assert np.abs(progress).max() > 1e-3  # the ant moved: the test is not passed by zeros
     with pytest.raises(ValueError, match="reward"):
         envs_mjx.make("antmaze", reward="shaped")
+    assert not dense.sparse_reward and envs_mjx.make("antmaze").sparse_reward
     cfg = config.replace(presets.preset("antmaze", "cpu"), env_options=("reward=dense",))
-    with pytest.raises(ConfigError, match="env_options: reward=dense .* --algo ppo"):
-        cfg.validate()
-    config.replace(cfg, algo="ppo").validate()
+    (problem,) = checks.problems(cfg.validate(), dense)
+    assert problem.startswith("env_options:") and "--algo ppo" in problem
+    assert checks.problems(config.replace(cfg, algo="ppo"), dense) == []
 
 
 def _push_into_walls(env, fns, steps: int, force: float, seed: int, max_sink=MAX_SINK):

@@ -125,3 +125,22 @@ def test_brax_ppo_script_on_push(tmp_path):
     (record,) = _records(tmp_path)
     assert {"benchmark", "device", "env", "ours_steps_per_s", "brax_steps_per_s",
             "ours_over_brax"} <= set(record)
+
+
+@pytest.mark.slow
+def test_rest_check_agreement_script(capsys):
+    """The two rest checks compared on a tiny batch (4 cubes, the towers' least): one JSON
+    object whose counts add up in every group."""
+    import rest_check_agreement
+
+    assert rest_check_agreement.main(["--batch", "4", "--chunks", "1", "--horizon", "2",
+                                      "--n-cubes", "4"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["batch"] == 4 and result["control_steps"] == 2
+    for name in (*rest_check_agreement.GROUPS, "all"):
+        for part in ("target", "target_decisive", "every_cube"):
+            c = result[name][part]
+            assert 0 <= c["vel_rest_sim_not"] + c["sim_rest_vel_not"] + c["both_rest"] <= c["states"]
+    # one env of each group, two control steps: the target cube is compared at each step
+    assert result["all"]["target"]["states"] == 4 * 2
+    assert sum(result[g]["target"]["states"] for g in rest_check_agreement.GROUPS) == 8

@@ -83,6 +83,16 @@ def phase_problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     return out
 
 
+def reward_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+    """Only PPO learns from a reward that is not the sparse success (``GoalEnv.
+    sparse_reward``): the other algorithms store, relabel or reduce episodes under it."""
+    if env.sparse_reward or cfg.algo == "ppo":
+        return None
+    return (f"env_options: env {cfg.env!r} with these options rewards more than success (a "
+            f"diagnosis setting, e.g. reward=dense) and {cfg.algo} stores, relabels or reduces "
+            "episodes under the sparse reward: use --algo ppo, or the sparse reward")
+
+
 def backend_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
     """MuJoCo Warp's call is not partitioned over devices (no ``shard_map`` here): an
     ``impl=warp`` env runs on one device of one process."""
@@ -99,5 +109,6 @@ def backend_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
 
 def problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     """Every problem of ``cfg`` with ``env`` (empty: it can be built)."""
-    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env), backend_problem(cfg, env)]
+    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env), reward_problem(cfg, env),
+             backend_problem(cfg, env)]
     return [p for p in found if p] + phase_problems(cfg, env)
