@@ -68,9 +68,17 @@ def _antmaze(scale: str) -> TrainConfig:
     # Paper: 64 workers x 4096 steps = 262144 transitions per PPO iteration, MLP 256-256,
     # Gaussian policy with state-independent log-std; N_online = 20 * 2^18 (20 PPO
     # iterations per phase); relabeling and task reduction (sub-goal = torso xy).
-    net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256))
+    # Exploration (issue 37, docs/departures.md): a Gaussian on [-1, 1] whose log-std
+    # starts at -1 and is clamped to [-5, -1] (std <= 0.37, 11 N m: an ant under zero-mean
+    # noise of that scale travels 1.1 m an episode and none flips), the entropy bonus
+    # averaged over the 8 action dimensions as in the authors' policy. The first GPU run's
+    # noise (log-std -0.5 unclamped, the bonus summed) grew until a quarter of the ants
+    # ended upside down, and PAIR stayed at chance.
+    net = NetworkConfig(policy_hidden=(256, 256), value_hidden=(256, 256), init_log_std=-1.0,
+                        log_std_bounds=(-5.0, -1.0))
+    explore = {"entropy_reduction": "mean"}
     if scale == "gpu":
-        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5)
+        ppo = PPOConfig(num_envs=4096, unroll_length=64, intrinsic_alpha=0.5, **explore)
         run = RunConfig(total_env_steps=200_000_000, iterations_per_call=4, eval_episodes=1024)
         # >= 5.2M / 500 = 10486 episodes per phase; reduction in 3 chunks of 4096 tasks
         pair = PAIRConfig(online_steps=20 * 2**18,
@@ -78,7 +86,7 @@ def _antmaze(scale: str) -> TrainConfig:
                           reduction=ReductionConfig(chunk=4096))
     else:
         ppo = PPOConfig(num_envs=16, unroll_length=64, num_minibatches=4, num_epochs=4,
-                        intrinsic_alpha=0.5)
+                        intrinsic_alpha=0.5, **explore)
         run = RunConfig(total_env_steps=20_480, iterations_per_call=2, eval_every=5,
                         eval_episodes=8)
         pair = PAIRConfig(online_steps=4 * 1024,
