@@ -2,7 +2,7 @@
 
 PPO with the AntMaze network on the dense diagnosis reward (``--env-options
 reward=dense``: each step's progress toward the goal added to the sparse success), 64
-envs x 64 steps, 1M samples, evaluated once at the end (deterministic policy, 128 fresh
+envs x 64 steps, 1.5M samples, evaluated once at the end (deterministic policy, 128 fresh
 tasks). With the preset's exploration the ant walks toward its goals; with the first GPU
 run's (log-std -0.5 unclamped, entropy 0.01 summed over the 8 dimensions) its noise
 flips ants and it stays at chance. Measured on this project's 2-core CPU (AMD EPYC),
@@ -20,7 +20,7 @@ import pytest
 from pair_jax import config, presets
 from pair_jax.run import loop
 
-SAMPLES = 1_000_000
+SAMPLES = 1_500_000
 OLD_EXPLORATION = {"network.init_log_std": -0.5, "network.log_std_bounds": None,
                    "ppo.entropy_reduction": "sum", "ppo.entropy_coef": 0.01}
 """the exploration of the first AntMaze GPU run (experiments/results/antmaze.md)"""
