@@ -246,13 +246,13 @@ def _evaluate_params(args, trainer, all_params, meta, lanes: list[int]) -> None:
         of_lane = f" ({lane_name(trainer, k)})" if trainer.stacked else ""
         for task in tasks:
             res = jax.device_get(trainer.evaluate(params, jax.random.PRNGKey(args.seed), task=task))
+            # and where the episodes ended, success by start-goal distance (the diagnostics)
+            detail = "".join(f" | {k} {float(v):.3f}" for k, v in res.items()
+                             if k.startswith("ended/") or k.endswith("/success"))
             print(f"{cfg.env}{of_lane} {task or 'sampled tasks'}: success "
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
-                  f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps")
-            detail = [f"{k} {float(v):.3f}" for k, v in res.items()
-                      if k.startswith("ended/") or k.endswith("/success")]
-            if detail:
-                print(f"  {', '.join(detail)}")
+                  f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps"
+                  f"{detail}")
 
 
 def cmd_export(argv: list[str]) -> int:

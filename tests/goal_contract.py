@@ -43,3 +43,11 @@ def assert_success_is_reward(env, states) -> None:
                                           env.reward(achieved, goal))
         np.testing.assert_array_equal(jax.vmap(env.success)(s, s.info["goal"]), s.info["success"])
         assert int(env.task_time_limit(s)) == env.episode_length
+
+
+def assert_imagine_moves_only_the_xy(env, state, subgoal) -> None:
+    """``imagine`` of a body whose observation starts with its xy (the achieved goal):
+    the sub-goal written there, every other entry as it was (batched ``state``)."""
+    img = jax.vmap(env.imagine)(state, subgoal)
+    np.testing.assert_array_equal(img[:, :2], subgoal)
+    np.testing.assert_array_equal(img[:, 2:], state.obs[:, 2:])

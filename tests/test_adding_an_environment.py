@@ -27,7 +27,12 @@ from pair_jax import cli, config, presets
 from pair_jax.env_options import env_overrides
 from pair_jax.errors import ConfigError
 from pair_jax.trainers import checks
-from tests.goal_contract import assert_success_is_reward, batched_fns, random_rollout
+from tests.goal_contract import (
+    assert_imagine_moves_only_the_xy,
+    assert_success_is_reward,
+    batched_fns,
+    random_rollout,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PAGE = os.path.join(ROOT, "docs", "adding-an-environment.md")
@@ -173,10 +178,7 @@ def test_the_toy_relabels_imagines_and_projects(env, fns, rollout):
     cols = list(env.relabel_columns())
     assert cols == [4, 5]
     np.testing.assert_array_equal(env.relabel(s.obs.at[:, cols].set(-1.0), goal), obs)
-    sub = jnp.tile(jnp.array([0.25, 0.75]), (B, 1))
-    img = jax.vmap(env.imagine)(s, sub)
-    np.testing.assert_array_equal(img[:, :2], sub)
-    np.testing.assert_array_equal(img[:, 2:], s.obs[:, 2:])
+    assert_imagine_moves_only_the_xy(env, s, jnp.tile(jnp.array([0.25, 0.75]), (B, 1)))
     low, high = env.subgoal_bounds(None)
     np.testing.assert_array_equal(low, [-1.0, -1.0])
     inside = jnp.array([0.2, 0.1])

@@ -22,7 +22,12 @@ from envs_mjx.pointmaze import PointMaze
 from pair_jax import config, presets
 from pair_jax.blocks.episodes import ONLINE, REDUCTION
 from pair_jax.run.build import make_trainer
-from tests.goal_contract import assert_success_is_reward, batched_fns, random_rollout
+from tests.goal_contract import (
+    assert_imagine_moves_only_the_xy,
+    assert_success_is_reward,
+    batched_fns,
+    random_rollout,
+)
 
 B = 8  # every jitted physics call in this file runs at this batch size
 OBS_SIZE = 6
@@ -258,10 +263,7 @@ def test_relabel_imagine_and_bounds(env, fns, rollout):
     np.testing.assert_array_equal(obs[:, -2:], achieved + 1.0)
     np.testing.assert_array_equal(env.reward(achieved, env.relabel(state.obs, achieved)[:, -2:]),
                                   1.0)
-    sub = jnp.tile(jnp.array([16.0, 8.0]), (B, 1))
-    img = jax.vmap(env.imagine)(state, sub)
-    np.testing.assert_array_equal(img[:, :2], sub)
-    np.testing.assert_array_equal(img[:, 2:], state.obs[:, 2:])
+    assert_imagine_moves_only_the_xy(env, state, jnp.tile(jnp.array([16.0, 8.0]), (B, 1)))
     low, high = env.subgoal_bounds(None)
     np.testing.assert_allclose(low, [-3.5, -3.5])
     np.testing.assert_allclose(high, [19.5, 19.5])
