@@ -51,3 +51,17 @@ def assert_imagine_moves_only_the_xy(env, state, subgoal) -> None:
     img = jax.vmap(env.imagine)(state, subgoal)
     np.testing.assert_array_equal(img[:, :2], subgoal)
     np.testing.assert_array_equal(img[:, 2:], state.obs[:, 2:])
+
+
+def tiny_pair_config(cfg, runs_dir, episode_length: int):
+    """An env preset's PAIR at tiny sizes: 8 envs, an online phase of two episodes of
+    ``episode_length`` steps each (the env option), 16-unit networks, small stores and CEM."""
+    from pair_jax import config
+
+    return config.replace(cfg, **{
+        "ppo.num_envs": 8, "ppo.unroll_length": episode_length, "ppo.num_minibatches": 2,
+        "ppo.num_epochs": 1, "network.policy_hidden": (16,), "network.value_hidden": (16,),
+        "pair.online_steps": 2 * 8 * episode_length, "pair.stores.demo_capacity": 64,
+        "pair.stores.failure_capacity": 16, "pair.reduction.cem.population": 32,
+        "pair.bc.epochs": 1, "pair.bc.batch_size": 32, "run.runs_dir": str(runs_dir),
+        "env_options": (f"episode_length={episode_length}",)})

@@ -32,6 +32,7 @@ from tests.goal_contract import (
     assert_success_is_reward,
     batched_fns,
     random_rollout,
+    tiny_pair_config,
 )
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -229,13 +230,7 @@ def test_ppo_trains_on_the_toy_through_pair_jax_train(toy, tmp_path):
 def test_a_pair_phase_reduces_the_toy_tasks(toy, tmp_path):
     from pair_jax.run.build import make_trainer
 
-    cfg = config.replace(presets.preset("toy_point", "cpu"), **{
-        "ppo.num_envs": 8, "ppo.unroll_length": 20, "ppo.num_minibatches": 2,
-        "ppo.num_epochs": 1, "network.policy_hidden": (16,), "network.value_hidden": (16,),
-        "pair.online_steps": 2 * 160, "pair.stores.demo_capacity": 64,
-        "pair.stores.failure_capacity": 16, "pair.reduction.cem.population": 32,
-        "pair.bc.epochs": 1, "pair.bc.batch_size": 32, "run.runs_dir": str(tmp_path),
-        "env_options": ("episode_length=20",)})
+    cfg = tiny_pair_config(presets.preset("toy_point", "cpu"), tmp_path, episode_length=20)
     trainer = make_trainer(cfg)
     _, m = jax.device_get(trainer.train_call(trainer.init(jax.random.PRNGKey(0))))
     assert bool(m["finite_obs"]) and bool(m["finite_params"])

@@ -27,6 +27,7 @@ from tests.goal_contract import (
     assert_success_is_reward,
     batched_fns,
     random_rollout,
+    tiny_pair_config,
 )
 
 B = 8  # every jitted physics call in this file runs at this batch size
@@ -384,14 +385,7 @@ def test_reduction_solves_the_hard_task_for_a_greedy_policy(env):
 # ------------------------------------------------- PAIR with task reduction, tiny
 @pytest.mark.slow
 def test_one_pair_phase_reduces_failed_tasks(tmp_path):
-    cfg = config.replace(presets.preset("pointmaze", "cpu"), **{
-        "ppo.num_envs": 8, "ppo.unroll_length": 25, "ppo.num_minibatches": 2,
-        "ppo.num_epochs": 1, "network.policy_hidden": (16,), "network.value_hidden": (16,),
-        "pair.online_steps": 2 * 200, "pair.stores.demo_capacity": 64,
-        "pair.stores.failure_capacity": 16, "pair.reduction.cem.population": 32,
-        "pair.bc.epochs": 1, "pair.bc.batch_size": 32, "run.runs_dir": str(tmp_path),
-        "env_options": ("episode_length=25",),
-    })
+    cfg = tiny_pair_config(presets.preset("pointmaze", "cpu"), tmp_path, episode_length=25)
     trainer = make_trainer(cfg)
     ps, m = jax.device_get(trainer.train_call(trainer.init(jax.random.PRNGKey(0))))
     assert bool(m["finite_obs"]) and bool(m["finite_params"])
