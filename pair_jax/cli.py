@@ -237,6 +237,7 @@ def _evaluate_params(args, trainer, all_params, meta, lanes: list[int]) -> None:
     several."""
     import jax
 
+    from pair_jax.blocks.rollout import ENDED
     from pair_jax.run.loop import lane_name
 
     cfg = trainer.cfg
@@ -248,7 +249,7 @@ def _evaluate_params(args, trainer, all_params, meta, lanes: list[int]) -> None:
             res = jax.device_get(trainer.evaluate(params, jax.random.PRNGKey(args.seed), task=task))
             # and where the episodes ended, success by start-goal distance (the diagnostics)
             detail = "".join(f" | {k} {float(v):.3f}" for k, v in res.items()
-                             if k.startswith("ended/") or k.endswith("/success"))
+                             if k.startswith(ENDED) or k.endswith("/success"))
             print(f"{cfg.env}{of_lane} {task or 'sampled tasks'}: success "
                   f"{float(res['success']):.3f} over {args.episodes} episodes (mean length "
                   f"{float(res['episode_length']):.1f}) at {meta['env_steps']:,} env steps"

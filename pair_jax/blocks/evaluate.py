@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 
 from envs_mjx.base import GoalEnv
+from pair_jax.blocks.rollout import ENDED
 from pair_jax.nets.actor import Actor, actor_of
 from pair_jax.nets.networks import Networks
 
@@ -111,7 +112,7 @@ def make_evaluate(env: GoalEnv, nets, num_episodes: int, deterministic: bool = T
         solved, length, diag = play(env, actor, params, state, k_run, env.episode_length,
                                     record=diagnostics)
         last = jnp.maximum(length - 1, 0)  # each episode's last step
-        ended = {f"ended/{k}": jnp.take_along_axis(v, last[None], axis=0)[0].mean()
+        ended = {f"{ENDED}{k}": jnp.take_along_axis(v, last[None], axis=0)[0].mean()
                  for k, v in diag.items()}
         return {"success": solved.mean(), "episode_length": length.mean(), **ended,
                 **band_success(env, state, solved)}

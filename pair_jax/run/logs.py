@@ -16,6 +16,8 @@ from typing import Any
 
 import jax
 
+from pair_jax.blocks.rollout import ENDED
+
 
 # ----------------------------------------------------------------------- the run
 class MetricsLog:
@@ -215,10 +217,11 @@ def progress_line(row: dict[str, Any]) -> str:
     if "reduction_steps" in row and "reduction/env_steps" in row:
         parts.append(f"reduction {row['reduction/success_rate']:.2f} "
                      f"({int(row['reduction_steps']):,} steps)")
-    if "ended/goal_distance" in row:
-        parts.append(f"to goal {row['ended/goal_distance']:.2f}")
-    for key in sorted(k for k in row if k.startswith("ended/") and k != "ended/goal_distance"):
-        parts.append(f"{key[len('ended/'):]} {row[key]:.2f}")  # the env's own diagnostics
+    distance = f"{ENDED}goal_distance"
+    if distance in row:
+        parts.append(f"to goal {row[distance]:.2f}")
+    for key in sorted(k for k in row if k.startswith(ENDED) and k != distance):
+        parts.append(f"{key[len(ENDED):]} {row[key]:.2f}")  # the env's own diagnostics
     for key, fmt in (("loss/total", "loss {:.4f}"), ("loss/bc", "bc {:.4f}"),
                      ("entropy", "ent {:.3f}")):
         if key in row:

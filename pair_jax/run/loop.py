@@ -258,7 +258,7 @@ def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, 
             fresh = trainer.evaluate_run(ts, 1)  # and what tells a stalled policy
             evals = {"eval_success": fresh["success"],
                      **{f"eval_{k}": v for k, v in fresh.items()
-                        if k.startswith((ENDED, "dist_"))}}
+                        if k not in ("success", "episode_length")}}
             for task in sorted(trainer.env.tasks):
                 evals[f"eval_success_{task}"] = trainer.evaluate_run(ts, 2, task=task)["success"]
             if trainer.curriculum is not None:  # the hardest level's fresh tasks
