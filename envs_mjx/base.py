@@ -16,7 +16,10 @@ Conventions shared by all environments:
 * ``state.info`` carries ``goal``, ``achieved_goal``, ``success`` (float 0/1),
   ``steps`` (int32, steps taken in this episode) and ``truncation`` (float 0/1:
   the episode hit its time limit without success). ``state.done`` is
-  ``max(success, truncation)``: success terminates, the time limit truncates.
+  ``max(success, truncation)``: success terminates, the time limit truncates. An env
+  may also end an episode as a failure (``finish_step(..., failure=...)``: AntMaze's
+  ``unhealthy_end``): done, neither success nor truncation, so nothing bootstraps from
+  it. The terminal steps are therefore ``done * (1 - truncation)``.
 """
 
 from __future__ import annotations
@@ -196,14 +199,15 @@ class GoalEnv(Env, abc.ABC):
         ``goal_size`` entries (the convention ``relabel`` writes)."""
         return obs[..., -self.goal_size:]
 
-    def episode_diagnostics(self, obs: jax.Array, achieved_goal: jax.Array
-                            ) -> dict[str, jax.Array]:
-        """What tells a learning policy from a stalled one, read where an episode ends
-        with observation ``obs`` and ``achieved_goal`` (unbatched): floats by name, averaged
-        over ended episodes in the metrics (``ended/<name>``, ``eval_ended/<name>``).
-        Default: ``goal_distance`` to the desired goal; an env adds its own (AntMaze:
-        ``upside_down``)."""
-        return {"goal_distance": self.goal_distance(achieved_goal, self.desired_goal(obs))}
+    def episode_diagnostics(self, state: State) -> dict[str, jax.Array]:
+        """What tells a learning policy from a stalled one, read from the ``state`` the
+        step that ended an episode returned (unbatched; before any auto-reset, so its
+        ``info`` is the ended episode's): floats by name, averaged over ended episodes in
+        the metrics (``ended/<name>``, ``eval_ended/<name>``). Default: ``goal_distance``
+        of the achieved to the desired goal; an env adds its own (AntMaze:
+        ``upside_down``, ``travel``, ``max_travel``)."""
+        return {"goal_distance": self.goal_distance(state.info["achieved_goal"],
+                                                    state.info["goal"])}
 
     def episode_level(self, info: dict) -> jax.Array | None:
         """The curriculum level (int32, 1-based) of the episode a state's ``info`` belongs
@@ -278,20 +282,23 @@ class GoalEnv(Env, abc.ABC):
     def finish_step(
         self, state: State, data: mjx.Data, obs: jax.Array, achieved_goal: jax.Array,
         success: jax.Array | None = None, time_limit: jax.Array | int | None = None,
-        info: dict | None = None,
+        info: dict | None = None, failure: jax.Array | None = None,
     ) -> State:
         """Success, reward, time limit and done after one env step.
 
         ``success`` defaults to ``reward(achieved_goal, goal)``; ``time_limit`` to
         ``episode_length`` (an env whose episodes have limits of their own passes
-        them); ``info`` adds env-specific entries to ``state.info``.
+        them); ``info`` adds env-specific entries to ``state.info``; ``failure`` (float
+        0/1, default none) ends the episode without success and without truncation (a
+        terminal failure: nothing bootstraps from it), also at the time limit.
         """
         if success is None:
             success = self.reward(achieved_goal, state.info["goal"])
         if time_limit is None:
             time_limit = self.episode_length
         steps = state.info["steps"] + 1
-        truncation = ((steps >= time_limit) & (success < 0.5)).astype(jnp.float32)
+        ended_badly = jnp.zeros((), bool) if failure is None else (failure > 0.5) & (success < 0.5)
+        truncation = ((steps >= time_limit) & (success < 0.5) & ~ended_badly).astype(jnp.float32)
         info = {
             **state.info,
             **(info or {}),
@@ -300,5 +307,5 @@ class GoalEnv(Env, abc.ABC):
             "steps": steps,
             "truncation": truncation,
         }
-        done = jnp.maximum(success, truncation)
+        done = jnp.maximum(jnp.maximum(success, truncation), ended_badly.astype(jnp.float32))
         return state.replace(pipeline_state=data, obs=obs, reward=success, done=done, info=info)

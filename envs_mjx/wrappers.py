@@ -24,7 +24,8 @@ class AutoReset(Wrapper):
 
     ``state.info`` gains ``rng`` (the key for future resets), ``task_params`` (the
     task distribution's parameters, which a curriculum may change between calls)
-    and ``final_obs`` / ``final_achieved_goal`` (before any reset). ``reward``, ``done``,
+    ``final_obs`` / ``final_achieved_goal`` (before any reset) and ``final_diagnostics``
+    (the env's ``episode_diagnostics`` of the state before any reset). ``reward``, ``done``,
     ``success`` and ``truncation`` still describe the transition that just ended;
     ``obs``, ``goal``, ``steps`` and the physics describe the new episode.
     """
@@ -37,7 +38,8 @@ class AutoReset(Wrapper):
         rng, key = jax.random.split(rng)
         state = self.env.reset(key, task_params)
         info = {**state.info, "rng": rng, "task_params": task_params, "final_obs": state.obs,
-                "final_achieved_goal": state.info["achieved_goal"]}
+                "final_achieved_goal": state.info["achieved_goal"],
+                "final_diagnostics": self.env.episode_diagnostics(state)}
         return state.replace(info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -54,10 +56,11 @@ class AutoReset(Wrapper):
         info = dict(state.info)
         for name in set(fresh.info) - _TRANSITION_KEYS:
             info[name] = jax.tree_util.tree_map(pick, fresh.info[name], state.info[name])
-        info.update(rng=rng, final_obs=state.obs, final_achieved_goal=state.info["achieved_goal"])
+        info.update(rng=rng, final_obs=state.obs, final_achieved_goal=state.info["achieved_goal"],
+                    final_diagnostics=self.env.episode_diagnostics(state))
         return state.replace(pipeline_state=physics, obs=pick(fresh.obs, state.obs), info=info)
 
 
 # info fields that describe the transition just taken, not the episode in progress
 _TRANSITION_KEYS = {"success", "truncation", "rng", "task_params", "final_obs",
-                    "final_achieved_goal", OVERFLOW_KEY}
+                    "final_achieved_goal", "final_diagnostics", OVERFLOW_KEY}

@@ -143,6 +143,12 @@ _CLAMP1 = (*_MEAN_ENTROPY, *_log_std(-1, -5, -1))
 _OLD_NOISE_CAPPED = ("--ppo.entropy-reduction", "sum", *_log_std(-0.5, -5, -0.5))
 
 
+# AntMaze's distance curriculum (envs_mjx.antmaze goal_radii): goals within 3, 6, 10, 16 m
+# of the start, then the paper's uniform task; the curriculum's paper rule over 5 levels
+_RADII = ("goal_radii=3,6,10,16",)
+_DISTANCE_CURRICULUM = ("--curriculum.enabled", "--curriculum.n-levels", "5")
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     "push-fig5": Experiment(
         "push", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo"), Run("gcsl", "gcsl"),
@@ -198,6 +204,24 @@ EXPERIMENTS: dict[str, Experiment] = {
         note="diagnosis, not a paper figure: with the preset's exploration (log-std -0.5, "
              "unclamped, entropy 0.01 summed over the 8 dimensions) PAIR's entropy rose from "
              "8.0 to 12.1 in 1e8 samples and success stayed at 0.08 (H100, 2026-12-17)"),
+    "antmaze-ladder": Experiment(
+        # issue 42's ladder: what makes the sparse-reward ant travel, each option alone and
+        # in the promising combinations, 2e7 samples and one seed a rung, the most
+        # promising first (experiments/results/antmaze-diagnosis.md)
+        "antmaze", (Run("ppo-curriculum", "ppo", _DISTANCE_CURRICULUM, _RADII),
+                    Run("pair-curriculum", "pair", _DISTANCE_CURRICULUM, _RADII),
+                    Run("ppo-all", "ppo", _DISTANCE_CURRICULUM,
+                        (*_RADII, "unhealthy_end=true", "on_success=continue")),
+                    Run("pair-curriculum-unhealthy", "pair", _DISTANCE_CURRICULUM,
+                        (*_RADII, "unhealthy_end=true")),
+                    Run("ppo-continue", "ppo", env_options=("on_success=continue",)),
+                    Run("ppo-unhealthy", "ppo", env_options=("unhealthy_end=true",)),
+                    Run("pair-unhealthy", "pair", env_options=("unhealthy_end=true",))),
+        total_env_steps=20_000_000, stage_env_steps=10_000_000, seeds=1,
+        cpu_total_env_steps=4096,
+        note="diagnosis, not a paper figure: with the paper's env PPO (sparse) and PAIR "
+             "reach 0.03 uniform success in 1e7-2e7 samples, the ant ending as far from its "
+             "goal as it started (H100/H200, 2026-12-22)"),
     "stacking-table1": Experiment(
         "stacking", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                      Run("sir", "sir"), Run("sir_no_rint", "sir", ("--ppo.intrinsic-alpha", "0")),

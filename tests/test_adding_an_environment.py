@@ -150,7 +150,7 @@ def test_the_toy_registers_and_keeps_the_shapes(toy, env, rollout):
     np.testing.assert_array_equal(states[LIMIT].done, 1.0)  # the time limit, or success before
     assert int(states[LIMIT].info["steps"][0]) == LIMIT
     assert env.integration_fields(states[0].pipeline_state) == MJX_INTEGRATION
-    diag = jax.vmap(env.episode_diagnostics)(states[-1].obs, states[-1].info["achieved_goal"])
+    diag = jax.vmap(env.episode_diagnostics)(states[-1])
     assert set(diag) == {"goal_distance", "speed"}
 
 

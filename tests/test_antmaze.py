@@ -455,7 +455,7 @@ def test_episode_diagnostics_tell_a_flipped_ant(env, fns):
     state = fns.restore(snap, jnp.asarray(xy + np.array([3.0, 4.0], np.float32)))
     for _ in range(20):
         state = fns.step(state, jnp.zeros((B, 8)))
-    diag = jax.vmap(env.episode_diagnostics)(state.obs, state.info["achieved_goal"])
+    diag = jax.vmap(env.episode_diagnostics)(state)
     np.testing.assert_array_equal(diag["upside_down"], flipped.astype(np.float32))
     torso = _torso_xy(state)
     np.testing.assert_allclose(diag["goal_distance"],

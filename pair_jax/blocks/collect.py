@@ -91,7 +91,7 @@ def collect_dt(env, nets: DTNetworks, params, c: Collection, rng: jax.Array, len
                         done=next_state.done, next_obs=next_ctx,
                         achieved_goal=info["final_achieved_goal"],
                         level=goal_env.episode_level(env_state.info),
-                        ended=ended_diagnostics(env, next_state))
+                        ended=ended_diagnostics(next_state))
         return Collection(next_state, asm, demos, failures), tr
 
     return jax.lax.scan(body, c, jax.random.split(rng, length))

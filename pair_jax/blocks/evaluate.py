@@ -104,7 +104,7 @@ def make_evaluate(env: GoalEnv, nets, num_episodes: int, deterministic: bool = T
     actor = actor_of(nets, deterministic)
 
     def diagnostics(state):
-        return jax.vmap(env.episode_diagnostics)(state.obs, state.info["achieved_goal"])
+        return jax.vmap(env.episode_diagnostics)(state)
 
     def evaluate(params, rng, task: str | None = None, task_params=None):
         k_reset, k_run = jax.random.split(rng)

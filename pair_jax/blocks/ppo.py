@@ -27,7 +27,8 @@ def gae(rewards, values, next_values, terminations, dones, gamma: float, lam: fl
       rewards: ``[T, B]`` reward of each transition.
       values: ``[T, B]`` V(s_t).
       next_values: ``[T, B]`` V(s_{t+1}) of the true next state (before any reset).
-      terminations: ``[T, B]`` 1 where s_{t+1} is terminal (success): no bootstrap.
+      terminations: ``[T, B]`` 1 where s_{t+1} is terminal (success, or an env's
+        failure end: ``done * (1 - truncation)``): no bootstrap.
       dones: ``[T, B]`` 1 where the episode ended at t (termination or truncation):
         the advantage recursion is cut there. A truncated step still bootstraps
         from ``next_values``.
@@ -86,11 +87,12 @@ def ppo_batch(nets: Networks, params, tr: Transition, cfg: PPOConfig,
         v_sparse, nv_sparse, hp.intrinsic_alpha if intrinsic_on else 0.0,
         tr.done if cfg.intrinsic_zero_at_episode_end else None,
     )
+    terminal = tr.done * (1.0 - tr.truncation)  # success, or an env's failure end
     adv, ret_total = gae(
-        tr.reward + r_int, v_total, nv_total, tr.success, tr.done, hp.gamma, hp.gae_lambda
+        tr.reward + r_int, v_total, nv_total, terminal, tr.done, hp.gamma, hp.gae_lambda
     )
     _, ret_sparse = gae(
-        tr.reward, v_sparse, nv_sparse, tr.success, tr.done, hp.gamma, hp.gae_lambda
+        tr.reward, v_sparse, nv_sparse, terminal, tr.done, hp.gamma, hp.gae_lambda
     )
     batch = Batch(
         obs=tr.obs,

@@ -23,8 +23,8 @@ class Transition:
     state before the step, so an ended episode keeps its own), ``None`` for envs
     without one. ``physics_overflow`` is the physics' overflow bits of the step
     (``envs_mjx.physics``; ``None`` for envs whose physics cannot overflow, impl=jax).
-    ``ended`` is the env's ``episode_diagnostics`` of the step's true next observation
-    (``[B]`` each; read where ``done``).
+    ``ended`` is the env's ``episode_diagnostics`` of the state the step reached, before
+    any auto-reset (``[B]`` each; read where ``done``).
     """
 
     obs: jax.Array
@@ -45,11 +45,10 @@ ENDED = "ended/"
 """prefix of the metrics averaged over the episodes that ended (``episode_stats``)"""
 
 
-def ended_diagnostics(env: AutoReset, next_state: State) -> dict[str, jax.Array]:
-    """The goal env's ``episode_diagnostics`` of a batch's step just taken, from the true
-    next observations and achieved goals (before any auto-reset): ``[B]`` each."""
-    info = next_state.info
-    return jax.vmap(env.env.episode_diagnostics)(info["final_obs"], info["final_achieved_goal"])
+def ended_diagnostics(next_state: State) -> dict[str, jax.Array]:
+    """The goal env's ``episode_diagnostics`` of a batch's step just taken, of the states
+    before any auto-reset (``AutoReset``'s ``final_diagnostics``): ``[B]`` each."""
+    return next_state.info["final_diagnostics"]
 
 
 def env_step(env: AutoReset, nets: Networks, params, state: State, rng, deterministic=False):
@@ -69,7 +68,7 @@ def env_step(env: AutoReset, nets: Networks, params, state: State, rng, determin
         achieved_goal=info["final_achieved_goal"],
         level=env.episode_level(state.info),
         physics_overflow=info.get(OVERFLOW_KEY),
-        ended=ended_diagnostics(env, next_state),
+        ended=ended_diagnostics(next_state),
     )
     return next_state, transition
 

@@ -83,9 +83,8 @@ def rollout_shape(trainer, state) -> Any:
     scalar = jax.ShapeDtypeStruct((t, b), jnp.float32)
     env = trainer.env
     level = env.episode_level(env_state.info)
-    ended = jax.eval_shape(env.episode_diagnostics,
-                           jax.ShapeDtypeStruct((env.observation_size,), jnp.float32),
-                           jax.ShapeDtypeStruct((env.goal_size,), jnp.float32))
+    ended = jax.eval_shape(lambda k: env.episode_diagnostics(env.reset(k)),
+                           jax.random.PRNGKey(0))
     return Transition(
         obs=steps(obs), action=jax.ShapeDtypeStruct((t, b) + shape, dtype), log_prob=scalar,
         reward=scalar, success=scalar, truncation=scalar, done=scalar, next_obs=steps(obs),

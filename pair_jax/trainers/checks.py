@@ -54,8 +54,8 @@ def curriculum_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
     shape = getattr(jax.eval_shape(env.default_task_params), "shape", None)
     if shape != (cur.n_levels,):
         return (f"curriculum.n_levels: {cur.n_levels} levels, but env {cfg.env!r} takes "
-                f"task_params of shape {shape} (stacking: one probability per cube count; "
-                f"set --curriculum.n-levels to its n_cubes)")
+                f"task_params of shape {shape} (stacking: one probability per cube count, "
+                f"set --curriculum.n-levels to its n_cubes; antmaze: len(goal_radii) + 1)")
     return None
 
 
@@ -88,7 +88,7 @@ def reward_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
     if env.sparse_reward or cfg.algo == "ppo":
         return None
     return (f"env_options: env {cfg.env!r} with these options rewards more than success (a "
-            f"diagnosis setting, e.g. reward=dense) and {cfg.algo} stores, relabels or reduces "
+            f"diagnosis setting, e.g. reward=dense or on_success=continue) and {cfg.algo} stores, relabels or reduces "
             "episodes under the sparse reward: use --algo ppo, or the sparse reward")
 
 
