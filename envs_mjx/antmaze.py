@@ -36,6 +36,9 @@ is the default, docs/departures.md and experiments/results/antmaze-diagnosis.md)
   within ``goal_radii[k-1]`` m of the start, the last level is the paper's uniform
   task; ``--curriculum.enabled``).
 
+``cell_size=4`` is the same U at half size (OGBench's and JaxGCRL's 4 m cells), a
+diagnosis maze that tells exploration distance from the algorithm, never a preset.
+
 Episode diagnostics (``ended/<name>`` in the metrics): ``goal_distance``,
 ``upside_down``, ``travel`` (the torso's distance from its start at the episode's end)
 and ``max_travel`` (the farthest it got from its start).
@@ -94,22 +97,23 @@ def maze_free_cells(layout=MAZE_LAYOUT) -> np.ndarray:
     return np.argwhere(~maze_walls(layout))
 
 
-def cell_center(row, col, layout=MAZE_LAYOUT) -> np.ndarray:
-    """World xy of the centre of cell ``(row, col)``: column -> x, row -> y."""
+def cell_center(row, col, layout=MAZE_LAYOUT, cell: float = CELL_SIZE) -> np.ndarray:
+    """World xy of the centre of cell ``(row, col)``: column -> x, row -> y (cells of
+    side ``cell`` m)."""
     r0, c0 = start_cell(layout)
-    return np.array([(col - c0) * CELL_SIZE, (row - r0) * CELL_SIZE])
+    return np.array([(col - c0) * cell, (row - r0) * cell])
 
 
-def xy_to_cell(xy, layout=MAZE_LAYOUT) -> np.ndarray:
+def xy_to_cell(xy, layout=MAZE_LAYOUT, cell: float = CELL_SIZE) -> np.ndarray:
     """``(row, col)`` of the cell containing world point(s) ``xy`` ``[..., 2]``."""
     r0, c0 = start_cell(layout)
     xy = np.asarray(xy, dtype=np.float64)
-    col = np.floor(xy[..., 0] / CELL_SIZE + 0.5).astype(int) + c0
-    row = np.floor(xy[..., 1] / CELL_SIZE + 0.5).astype(int) + r0
+    col = np.floor(xy[..., 0] / cell + 0.5).astype(int) + c0
+    row = np.floor(xy[..., 1] / cell + 0.5).astype(int) + r0
     return np.stack([row, col], axis=-1)
 
 
-def free_rectangles(margin: float, layout=MAZE_LAYOUT) -> np.ndarray:
+def free_rectangles(margin: float, layout=MAZE_LAYOUT, cell: float = CELL_SIZE) -> np.ndarray:
     """The free space kept ``margin`` away from every wall, as disjoint boxes.
 
     Returns ``[K, 4]`` rows ``(x_low, y_low, x_high, y_high)`` whose union is the
@@ -119,9 +123,9 @@ def free_rectangles(margin: float, layout=MAZE_LAYOUT) -> np.ndarray:
     cell is split into 3 x 3 parts (a ``margin`` band along each side, the interior
     between); a part is kept unless it lies within ``margin`` of a wall, which for
     walls on the cell grid happens exactly when one of the cells it borders is a
-    wall. Parts of zero area are dropped.
+    wall. Parts of zero area are dropped. ``cell``: the cells' side (m).
     """
-    half = CELL_SIZE / 2
+    half = cell / 2
     if not 0.0 <= margin < half:
         raise ValueError(f"margin must be in [0, {half}), got {margin}")
     walls = maze_walls(layout)
@@ -132,7 +136,7 @@ def free_rectangles(margin: float, layout=MAZE_LAYOUT) -> np.ndarray:
     }
     rects = []
     for i, j in maze_free_cells(layout):
-        cx, cy = cell_center(i, j, layout)
+        cx, cy = cell_center(i, j, layout, cell)
         for di in (-1, 0, 1):  # row offset: y direction
             for dj in (-1, 0, 1):  # column offset: x direction
                 blocked = any(
@@ -156,6 +160,22 @@ def free_cells_connected(layout=MAZE_LAYOUT) -> bool:
                 seen.add((a, b))
                 queue.append((a, b))
     return len(seen) == len(maze_free_cells(layout))
+
+
+def scale_maze(mj_model: mujoco.MjModel, cell: float) -> None:
+    """Scales the maze of ``mj_model`` (built for ``CELL_SIZE`` cells) in place to cells of
+    ``cell`` m: the xy positions and half sizes of the floor, the wall boxes and the wall
+    faces, the goal marker's position and the lights' and cameras' xy (heights, the
+    ant and the goal marker's radius unchanged)."""
+    s = cell / CELL_SIZE
+    for g in range(mj_model.ngeom):
+        name = mj_model.geom(g).name
+        if name == "floor" or name.startswith(("wall_", "face_")):
+            mj_model.geom_pos[g, :2] *= s
+            mj_model.geom_size[g, :2] *= s
+    mj_model.site_pos[:, :2] *= s
+    mj_model.light_pos[:, :2] *= s
+    mj_model.cam_pos[:, :2] *= s
 
 
 def torso_up_z(quat: jax.Array) -> jax.Array:
@@ -202,8 +222,11 @@ class MazeEnv(GoalEnv):
 
     def _setup(self, config, mj_model) -> None:
         """Keeps ``config`` (``episode_length``, ``success_threshold``, ``action_scale``,
-        ``substeps``, ``start_margin``, ``goal_margin``) and builds the MJX model; the
-        actuators' ctrlrange follows ``action_scale``."""
+        ``substeps``, ``start_margin``, ``goal_margin``, and ``cell_size`` where it has one)
+        and builds the MJX model; the actuators' ctrlrange follows ``action_scale``. The
+        hard task and the distance bands scale with the cells."""
+        cell = getattr(config, "cell_size", CELL_SIZE)
+        self.cell_size = cell
         self.config = config
         self.episode_length = config.episode_length
         self.success_threshold = config.success_threshold
@@ -211,9 +234,10 @@ class MazeEnv(GoalEnv):
         self.mj_model.actuator_ctrlrange[:] = [-config.action_scale, config.action_scale]
         self.physics = physics.build(self.mj_model, config, local_device())
         self.sys, self._data0 = self.physics.sys, self.physics.data0
-        self._start_rects = jnp.asarray(free_rectangles(config.start_margin))
-        self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin))
-        self.tasks = {"hard": ((0.0, 0.0), (0.0, 16.0))}
+        self._start_rects = jnp.asarray(free_rectangles(config.start_margin, cell=cell))
+        self._goal_rects = jnp.asarray(free_rectangles(config.goal_margin, cell=cell))
+        self.tasks = {"hard": ((0.0, 0.0), (0.0, 2.0 * cell))}
+        self.distance_bands = tuple(b * cell / CELL_SIZE for b in MazeEnv.distance_bands)
 
     @property
     def dt(self) -> float:
@@ -315,6 +339,11 @@ class AntMazeConfig(physics.BackendOptions):
     """curriculum levels by distance (a departure): level k draws goals within
     goal_radii[k-1] m of the start, level len+1 the paper's uniform task; train with
     --curriculum.enabled --curriculum.n-levels len+1; () for no levels"""
+    cell_size: float = CELL_SIZE
+    """side (m) of the maze's cells: 8 the paper's (24 m of free space); 4 the same U at
+    half size (OGBench's and JaxGCRL's scale), a diagnosis maze that tells exploration
+    distance from the algorithm, never a preset; the hard task and the distance bands
+    scale with it"""
     goal_candidates: int = 64
     """uniform goals drawn per task under goal_radii: the first within the level's radius
     is taken (the nearest if none is)"""
@@ -347,6 +376,9 @@ class AntMaze(MazeEnv):
         if any(r <= 0 for r in radii) or list(radii) != sorted(set(radii)):
             raise ValueError(f"AntMazeConfig.goal_radii must be positive and increasing, got "
                              f"{radii}")
+        if not 2 * max(config.start_margin, config.goal_margin) < config.cell_size:
+            raise ValueError(f"AntMazeConfig.cell_size must exceed twice the start and goal "
+                             f"margins, got {config.cell_size}")
         if config.goal_candidates < 1:
             raise ValueError("AntMazeConfig.goal_candidates must be >= 1")
         low, high = config.healthy_z
@@ -356,6 +388,8 @@ class AntMaze(MazeEnv):
         mj_model = mujoco.MjModel.from_xml_path(_ASSET)
         if mj_model.nu != 8 or mj_model.nq != 15:
             raise ValueError("antmaze.xml must hold one ant: nq 15, 8 actuators")
+        if config.cell_size != CELL_SIZE:
+            scale_maze(mj_model, config.cell_size)
         self._setup(config, mj_model)  # the motors' ctrlrange (the XML's [-30, 30])
         self._home_qpos = jnp.asarray(self.mj_model.key_qpos[0], jnp.float32)
         self.sparse_reward = config.reward == "sparse" and config.on_success == "end"

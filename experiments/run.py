@@ -116,6 +116,8 @@ class Experiment:
     """what the paper reports, for the summary"""
     flags: tuple[str, ...] = ()
     """``pair-jax train`` flags of every run (before the run's own)"""
+    env_options: tuple[str, ...] = ()
+    """``KEY=VALUE`` env options of every run (before the run's own)"""
 
 
 _FIG6 = (
@@ -168,8 +170,11 @@ EXPERIMENTS: dict[str, Experiment] = {
                     Run("gcsl", "gcsl"), Run("ppo", "ppo")),
         total_env_steps=100_000_000, stage_env_steps=10_000_000,
         stop_success=0.9, stop_after=3, cpu_total_env_steps=8192,
+        # every method with the distance curriculum: without it no method's ant travels
+        # (antmaze-ladder, experiments/results/antmaze-diagnosis.md; docs/departures.md)
+        flags=_DISTANCE_CURRICULUM, env_options=_RADII,
         note="Fig. 7: only methods with task reduction reach non-zero hard-task success, "
-             "PAIR best; GCSL fails"),
+             "PAIR best; GCSL fails (here every method with the distance curriculum)"),
     "pointmaze-fig7": Experiment(
         "pointmaze", (Run("pair", "pair"), Run("sil", "sil"), Run("ppo", "ppo")),
         total_env_steps=20_000_000, stage_env_steps=2_000_000, seeds=2,
@@ -183,9 +188,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                     Run("pair-online-x4", "pair", ("--pair.online-steps", str(4 * 20 * 2**18))),
                     Run("pair-online-x0.25", "pair", ("--pair.online-steps", str(5 * 2**18)))),
         total_env_steps=100_000_000, stage_env_steps=10_000_000,
-        stop_success=0.9, stop_after=3,
+        stop_success=0.9, stop_after=3, flags=_DISTANCE_CURRICULUM, env_options=_RADII,
         note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
-             "matters; phases must not switch too often"),
+             "matters; phases must not switch too often (here with the distance curriculum)"),
     "antmaze-explore": Experiment(
         # the authors' MLP Gaussian (policies/mlp.py of their onpolicy_algorithm): ReLU,
         # mean layer gain 0.01, log-std initialised to -1 and clamped to [-5, 0], entropy
@@ -244,8 +249,9 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
 
     total = args.total_env_steps or (exp.total_env_steps if args.scale == "gpu"
                                      else exp.cpu_total_env_steps)
-    options = (("--env-options", *presets.preset(exp.env, args.scale).env_options,
-                *run.env_options) if run.env_options else ())
+    added = (*exp.env_options, *run.env_options)
+    options = (("--env-options", *presets.preset(exp.env, args.scale).env_options, *added)
+               if added else ())
     return cli.parse_train_args([
         "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *exp.flags, *run.flags,
         *options,

@@ -5,6 +5,8 @@ depend on the CPU's float rounding, so compare two trees on the same machine).
     python -m tests.state_hash before.json            # on the old tree
     python -m tests.state_hash after.json             # on the new one
     python -m tests.state_hash after.json pair ppo    # some cases only
+    python -m tests.state_hash after.json --skip final_diagnostics   # leave out leaves
+        # whose path names a key (one the old tree's state did not have)
 
 Each case is the probe env's tiny PAIR config (``tests.test_phase.tiny_line``) with the
 changes below: every algorithm, the warm start, sweeps over every sweepable field in
@@ -70,10 +72,17 @@ CASES.update({
 })
 
 
+SKIP: tuple[str, ...] = ()
+"""keys whose leaves ``digest`` leaves out (``--skip KEY``, repeatable)"""
+
+
 def digest(tree) -> str:
-    """sha256 (16 hex digits) of every leaf's path, bytes and dtype."""
+    """sha256 (16 hex digits) of every leaf's path, bytes and dtype (but those under a key
+    of ``SKIP``)."""
     h = hashlib.sha256()
     for path, x in jax.tree_util.tree_leaves_with_path(tree):
+        if any(f"'{key}'" in jax.tree_util.keystr(path) for key in SKIP):
+            continue
         a = np.asarray(jax.device_get(x))
         h.update(jax.tree_util.keystr(path).encode() + a.tobytes() + str(a.dtype).encode())
     return h.hexdigest()[:16]
@@ -101,5 +110,18 @@ def main(path: str, names: list[str]) -> None:
         json.dump(result, f, indent=1)
 
 
+def _split_skips(argv: list[str]) -> tuple[list[str], tuple[str, ...]]:
+    """``argv`` without its ``--skip KEY`` pairs, and those keys."""
+    rest, skips = [], []
+    it = iter(argv)
+    for a in it:
+        if a == "--skip":
+            skips.append(next(it))
+        else:
+            rest.append(a)
+    return rest, tuple(skips)
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2:])
+    args, SKIP = _split_skips(sys.argv[1:])
+    main(args[0], args[1:])

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.antmaze import AntMaze
+from envs_mjx.antmaze import MAZE_LAYOUT, AntMaze, free_rectangles, maze_walls, xy_to_cell
 from envs_mjx.base import Snapshot
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks import ppo
@@ -224,3 +225,46 @@ def test_ppo_does_not_bootstrap_from_a_failure_end():
     assert ret(0.0) == 0.0  # failure: no bootstrap
     np.testing.assert_allclose(ret(1.0), gamma * float(v_next[0, 0]), rtol=1e-5)
     assert abs(float(v_next[0, 0])) > 1e-4  # so the two cases differ
+
+
+def test_a_maze_of_4_m_cells_is_the_same_u_at_half_size():
+    """``cell_size=4``: the wall boxes cover exactly the layout's wall cells at 4 m, the
+    collided faces bound its free space, the samplers draw in it, and the hard task and
+    the distance bands halve. No physics is stepped (the contact pairs are the same)."""
+    cell = 4.0
+    small = envs_mjx.make("antmaze", cell_size=cell)
+    m = small.mj_model
+    walls = maze_walls(MAZE_LAYOUT)
+
+    def in_free_cell(xy):
+        rc = xy_to_cell(xy, cell=cell)
+        inside = ((rc >= 0) & (rc < 5)).all(-1)
+        return inside & ~walls[np.clip(rc[..., 0], 0, 4), np.clip(rc[..., 1], 0, 4)]
+
+    grid = np.stack(np.meshgrid(np.arange(-5.875, 14, 0.25), np.arange(-5.875, 14, 0.25)), -1)
+    covered = np.zeros(grid.shape[:2], bool)
+    for g in range(m.ngeom):
+        if m.geom(g).name.startswith("wall_"):
+            lo, hi = m.geom_pos[g, :2] - m.geom_size[g, :2], m.geom_pos[g, :2] + m.geom_size[g, :2]
+            covered |= np.all((grid > lo) & (grid < hi), axis=-1)
+    np.testing.assert_array_equal(covered, ~in_free_cell(grid))
+    pts = np.random.default_rng(0).uniform(-6, 14, (20000, 2))
+    free = in_free_cell(pts)
+    for side in ("south", "north", "west", "east"):
+        face = m.geom(f"face_{side}")
+        normal = np.zeros(9)
+        mujoco.mju_quat2Mat(normal, np.asarray(face.quat, np.float64))
+        signed = (pts - face.pos[:2]) @ normal.reshape(3, 3)[:2, 2]
+        assert np.all(signed[free] >= 0) and np.min(np.abs(signed[free])) < 0.05
+    start, goal = jax.jit(jax.vmap(small.sample_task))(jax.random.split(jax.random.PRNGKey(0),
+                                                                         4096))
+    assert in_free_cell(np.asarray(start)).all() and in_free_cell(np.asarray(goal)).all()
+    assert {tuple(c) for c in xy_to_cell(np.asarray(goal), cell=cell)} == {
+        tuple(c) for c in np.argwhere(~walls)}
+    rects = free_rectangles(0.5, cell=cell)
+    area = np.prod(rects[:, 2:] - rects[:, :2], axis=-1).sum()
+    assert area == pytest.approx(2 * (12 - 1) * (4 - 1) + (4 - 1) * (4 + 1), rel=1e-5)
+    assert small.tasks["hard"] == ((0.0, 0.0), (0.0, 8.0)) and small.distance_bands == (2, 4, 8)
+    assert envs_mjx.make("antmaze").distance_bands == (4, 8, 16)
+    with pytest.raises(ValueError, match="cell_size"):
+        envs_mjx.make("antmaze", cell_size=1.5)
