@@ -259,6 +259,41 @@ def test_stacking_experiment_runs_the_arm_beside_the_gripper(tmp_path):
         assert arm.algo == gripper.algo == "pair"
 
 
+def test_antmaze_figures_run_every_method_with_the_distance_curriculum(tmp_path):
+    """Figures 7 and 8 and the ladder's curriculum rungs: the preset's env options, then
+    goal_radii, with one curriculum level per radius and the uniform task; the ladder's
+    other rungs keep the paper's task distribution."""
+    for name in ("antmaze-fig7", "antmaze-fig8", "antmaze-ladder"):
+        exp = runner.EXPERIMENTS[name]
+        for run in exp.runs:
+            cfg = runner.run_config(name, exp, run, _args(scale="gpu", runs_dir=str(tmp_path)), [])
+            radii = [o for o in cfg.env_options if o.startswith("goal_radii=")]
+            if name != "antmaze-ladder" or "curriculum" in run.label or run.label == "ppo-all":
+                assert radii == ["goal_radii=3,6,10,16"], (name, run.label)
+                assert cfg.curriculum.enabled and cfg.curriculum.n_levels == 5
+            else:
+                assert not radii and not cfg.curriculum.enabled, (name, run.label)
+
+
+@pytest.mark.slow
+def test_antmaze_ladder_rungs_train_end_to_end(tmp_path):
+    """The ladder's code paths at CPU scale: PAIR with the curriculum and unhealthy_end,
+    PPO with all three options; per-level evaluations and the travel diagnostics land in
+    the rows (about 5 minutes of compilation on a 2-core CPU)."""
+    out = tmp_path / "out"
+    assert runner.main(["antmaze-ladder", "--scale", "cpu", "--runs", "pair-curriculum-unhealthy",
+                        "ppo-all", "--total-env-steps", "2048", "--runs-dir",
+                        str(tmp_path / "runs"), "--out", str(out)]) == 0
+    with open(out / "antmaze-ladder.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["run"] for r in rows} == {"pair-curriculum-unhealthy", "ppo-all"}
+    assert all(r["eval_success_level_5"] != "" for r in rows)
+    metrics = runner.read_metrics(str(tmp_path / "runs" / "antmaze-ladder" /
+                                      "pair-curriculum-unhealthy"))
+    assert any(r.get("ended/max_travel") not in (None, "") for r in metrics)
+    assert sorted(os.listdir(out / "ckpt")) == ["pair-curriculum-unhealthy.pair", "ppo-all.pair"]
+
+
 # --- grouping runs that differ only in sweepable fields into one sweep program ---------
 
 def _plan(name, labels=None, **kw):
