@@ -166,6 +166,95 @@ def script_step(env: Stacking, obs: jax.Array, s: Script) -> tuple[jax.Array, Sc
     return bins, Script(phase=phase, timer=timer, target=target)
 
 
+def target_held(env: Stacking, obs: jax.Array) -> jax.Array:
+    """Whether ``obs`` shows the target cube between closed fingers (the in-gripper
+    start of ``tasks.sample_layout``: fingers at the cube's half width, the cube at
+    the eef): the fingers closer than ``HELD_FINGER`` and the cube within
+    ``HELD_RADIUS`` of the eef on every axis."""
+    goal = obs[-env.goal_size :]
+    cube = jax.lax.dynamic_slice(obs, (ROBOT_DIM + CUBE_DIM * env.goal_id(goal),), (3,))
+    return (obs[9] < HELD_FINGER) & (obs[9] > 0.005) & (jnp.max(jnp.abs(cube - obs[:3])) < HELD_RADIUS)
+
+
+def script_start(env: Stacking, obs: jax.Array) -> Script:
+    """``script_init``, but in LIFT when the episode starts with the target in the
+    gripper (``target_held``): the script then carries it instead of opening its
+    fingers over the table in APPROACH and dropping it."""
+    s = script_init(obs)
+    return s.replace(phase=jnp.where(target_held(env, obs), LIFT, APPROACH).astype(jnp.int32))
+
+
+HELD_FINGER = 0.035
+"""a finger opening (m from the centre line) below which the fingers grip (open: 0.04,
+on a cube: 0.025)"""
+HELD_RADIUS = 0.015
+"""a cube whose centre is this close (m, per axis) to the eef is between the fingers"""
+
+
+def _move_bins(env: Stacking, eef: jax.Array, way: jax.Array, gain: float) -> jax.Array:
+    """Movement bins ``[3]`` taking the eef ``gain`` of the way to ``way`` (at most
+    ``eef_step`` per axis)."""
+    nb = env.action_bins
+    delta = jnp.clip(gain * (way - eef) / env.config.eef_step, -1.0, 1.0)
+    return jnp.round((delta + 1.0) * (nb - 1) / 2.0).astype(jnp.int32)
+
+
+def reactive_step(env: Stacking, obs: jax.Array, gain: float = 0.8) -> jax.Array:
+    """A stateless scripted pick-and-place of any level: integer bins ``[4]`` from the
+    observation alone (so it can act as a policy, ``obs -> action``).
+
+    The tower under the goal counts the present non-target cubes standing in its
+    column below the goal (xy within ``HELD_RADIUS``, not held); while it is shorter
+    than the goal needs, the next cube to move is the first other free cube, to the
+    tower's top, else the target, to the goal. The moving cube is picked (up to a safe
+    height, over the cube, down to its centre, close), carried (up, over its spot,
+    down to 3 mm above it) and released where it is within 12 mm of its spot (open,
+    no movement); a placed target then sends the hand 16 cm above the goal. The eef
+    moves ``gain`` of the way to each waypoint a step (the env's target integrates the
+    moves, so the hand settles on the waypoint).
+    """
+    nb, n = env.action_bins, env.n_cubes
+    goal = obs[-env.goal_size :]
+    tid = env.goal_id(goal)
+    eef, finger = obs[:3], obs[9]
+    cubes = obs[ROBOT_DIM : ROBOT_DIM + CUBE_DIM * n].reshape(n, CUBE_DIM)
+    pos = cubes[:, :3]
+    present = Stacking.cube_mask_from_obs(obs, n)
+    ids = jnp.arange(n)
+    held = (jnp.max(jnp.abs(pos - eef), axis=-1) < HELD_RADIUS) & (finger < HELD_FINGER) & present
+    column = (present & ~held & (ids != tid)
+              & (jnp.linalg.norm(pos[:, :2] - goal[:2], axis=-1) < HELD_RADIUS)
+              & (pos[:, 2] < goal[2] - HALF))
+    count = jnp.sum(column)
+    need = jnp.round((goal[2] - HALF) / (2 * HALF)).astype(count.dtype)
+    free = present & ~column & (ids != tid)
+    helper = jnp.argmax(jnp.where(free, jnp.where(held, 2, 1), 0))  # a held free cube first
+    build = (count < need) & jnp.any(free)
+    active = jnp.where(build, helper, tid)
+    spot = jnp.where(build, jnp.concatenate([goal[:2], tower_height(count)[None]]), goal[:3])
+    cube = pos[active]
+    placed = jnp.linalg.norm(cube - spot) < 0.012
+    safe = jnp.maximum(0.12, goal[2] + 0.07)
+
+    def via_safe(xy, down):
+        """Up first when low and off target, across at the safe height, then ``down``."""
+        off = jnp.linalg.norm(eef[:2] - xy) > 0.01
+        low = eef[2] < safe - 0.015
+        return jnp.where(off & low, jnp.concatenate([eef[:2], safe[None]]),
+                         jnp.where(off, jnp.concatenate([xy, safe[None]]), down))
+
+    carry = via_safe(spot[:2], spot + jnp.array([0.0, 0.0, 0.003]))
+    pick = via_safe(cube[:2], cube)
+    at_cube = jnp.max(jnp.abs(eef - cube)) < 0.006
+    retreat = goal[:3] + jnp.array([0.0, 0.0, 0.16])
+    is_held = held[active]
+    way = jnp.where(is_held & placed, eef,
+                    jnp.where(is_held, carry, jnp.where(placed & ~build, retreat, pick)))
+    close = (is_held & ~placed) | (~is_held & ~(placed & ~build) & at_cube)
+    return jnp.concatenate([_move_bins(env, eef, way, gain),
+                            jnp.where(close, 0, nb - 1)[None].astype(jnp.int32)])
+
+
 # ------------------------------------------------------------------ rollout
 def _pair_masks(env: Stacking):
     """``geom [k, 2] -> (cube-cube, cube-table, hand-cube)`` masks of contact pairs, cube
