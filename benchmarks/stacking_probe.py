@@ -171,8 +171,24 @@ def summarize(episodes: dict, modes, levels) -> list[dict]:
     return rows
 
 
-def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), modes=MODES):
-    """Runs the probe: ``envs`` episodes per (level, mode); returns ``(rows, meta)``."""
+def probe_batch(envs: int = 32, levels=(1, 2), seed: int = 0, modes=MODES):
+    """The probe's batch: per env its level and mode (``[B]`` numpy each), ``envs``
+    envs per (level, mode), levels outermost, and the reset, network and rollout keys."""
+    import jax
+    import numpy as np
+
+    mode_ids = [MODES.index(m) for m in modes]
+    lv = np.repeat(np.asarray(levels, np.int32), envs * len(mode_ids))
+    md = np.tile(np.repeat(np.asarray(mode_ids, np.int32), envs), len(levels))
+    k_net, k_reset, k_run = jax.random.split(jax.random.PRNGKey(seed), 3)
+    return lv, md, {"net": k_net, "reset": jax.random.split(k_reset, len(lv)), "run": k_run}
+
+
+def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), modes=MODES,
+              select=None):
+    """Runs the probe: ``envs`` episodes per (level, mode); returns ``(rows, meta,
+    episodes)`` (``episodes``: ``first_episodes`` with each env's level, mode and
+    index). ``select``: run only these envs of the batch (same tasks, to replay some)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -184,20 +200,17 @@ def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), mode
 
     env, cfg = probe_env(tuple(env_options))
     nets = default_networks(cfg, env)
-    key = jax.random.PRNGKey(seed)
-    k_net, k_reset, k_run = jax.random.split(key, 3)
-    params = nets.init(k_net, env.observation_size)
-    mode_ids = [MODES.index(m) for m in modes]
-    lv = np.repeat(np.asarray(levels, np.int32), envs * len(mode_ids))
-    md = np.tile(np.repeat(np.asarray(mode_ids, np.int32), envs), len(levels))
+    lv, md, keys = probe_batch(envs, levels, seed, modes)
+    index = np.arange(len(lv)) if select is None else np.asarray(select)
+    lv, md, reset_keys = lv[index], md[index], keys["reset"][index]
+    params = nets.init(keys["net"], env.observation_size)
     task_params = jax.nn.one_hot(jnp.asarray(lv) - 1, env.n_cubes)
     length = int(max(int(time_limit(level, env.config)) for level in levels))
     t0 = time.time()
-    state = jax.jit(jax.vmap(AutoReset(env).reset))(jax.random.split(k_reset, len(lv)),
-                                                    task_params)
+    state = jax.jit(jax.vmap(AutoReset(env).reset))(reset_keys, task_params)
     script = jax.vmap(checks.script_start, in_axes=(None, 0))(env, state.obs)
     program = make_program(env, nets, length)
-    out = jax.block_until_ready(program(state, script, jnp.asarray(md), params, k_run))
+    out = jax.block_until_ready(program(state, script, jnp.asarray(md), params, keys["run"]))
     seconds = time.time() - t0
     episodes = first_episodes(env, out, state.obs)
     started = np.asarray(state.info["n_to_stack"])
@@ -205,7 +218,8 @@ def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), mode
     meta = {"envs_per_cell": envs, "batch": len(lv), "levels": list(levels), "seed": seed,
             "steps": length, "env_options": list(cfg.env_options), "seconds": seconds,
             "backend": jax.default_backend()}
-    return summarize(episodes, md, lv), meta
+    episodes = {**episodes, "level": lv, "mode": md, "index": index, "out": out}
+    return summarize(episodes, md, lv), meta, episodes
 
 
 def markdown(rows: list[dict]) -> str:
@@ -234,14 +248,19 @@ def main(argv=None) -> int:
 
         jax.config.update("jax_compilation_cache_dir", os.environ["PAIR_JAX_CACHE"])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-    rows, meta = run_probe(a.envs, tuple(a.levels), a.seed, tuple(a.env_options),
-                           tuple(a.modes))
+    rows, meta, episodes = run_probe(a.envs, tuple(a.levels), a.seed, tuple(a.env_options),
+                                     tuple(a.modes))
+    failed = [{"index": int(i), "level": int(lv), "mode": MODES[m], "held": bool(h),
+               "fail": CONDITIONS[f] if f >= 0 else "not ended"}
+              for i, lv, m, h, s, f in zip(episodes["index"], episodes["level"],
+                                           episodes["mode"], episodes["held"],
+                                           episodes["success"], episodes["fail"]) if not s]
     table = markdown(rows)
     print(table)
     print(json.dumps(meta))
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"rows": rows, "meta": meta}, f, indent=1)
+            json.dump({"rows": rows, "meta": meta, "failed": failed}, f, indent=1)
     if a.markdown:
         with open(a.markdown, "w") as f:
             f.write(table)
