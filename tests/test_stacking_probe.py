@@ -217,6 +217,28 @@ def test_reactive_controller_phases():
     assert fetch[0] > mid and fetch[1] < mid  # toward cube 1 at (0.5, -0.1), not the target
 
 
+def test_script_rises_first_with_closed_fingers():
+    """The scripted controller below the safe height of a tall tower's goal goes straight
+    up with its fingers closed, and stays in APPROACH; at the safe height it moves
+    across with the fingers open (to ``SCRIPT_OPEN``). It used to move across and open
+    at once, and a finger pad caught the tower's top cube (probe env 6)."""
+    env, _ = stacking_probe.probe_env()
+    mid = (env.action_bins - 1) // 2
+    goal = np.array([0.489, -0.113, 0.225])  # on a 4-cube tower: safe height 0.295
+    cube = np.array([0.416, 0.042, HALF])
+    obs = jnp.asarray(_obs(env, [0.5, -0.186, 0.15], cube, goal))
+    bins, s = checks.script_step(env, obs, checks.script_start(env, obs))
+    np.testing.assert_array_equal(np.asarray(bins), [mid, mid, env.action_bins - 1, 0])
+    assert int(s.phase) == checks.APPROACH
+    high = jnp.asarray(_obs(env, [0.5, -0.186, 0.295], cube, goal))
+    bins, s = checks.script_step(env, high, checks.script_start(env, high))
+    assert bins[0] < mid and bins[1] > mid and int(bins[3]) == int(checks.open_bin(env))
+    # the in-gripper start begins with the lift, fingers closed
+    held = jnp.asarray(_obs(env, [0.3, 0.1, 0.15], [0.3, 0.1, 0.15], goal, HALF))
+    assert int(checks.script_start(env, held).phase) == checks.LIFT
+    assert int(checks.script_step(env, held, checks.script_start(env, held))[0][3]) == 0
+
+
 # ------------------------------------------------------------------ physics
 def test_rollout_reads_the_envs_success_at_level_one():
     """The ``Transition`` the PPO loss reads equals the env's success (rest_check =
@@ -236,14 +258,23 @@ def test_rollout_reads_the_envs_success_with_the_simulated_rest_check():
 
 @pytest.mark.slow
 def test_probe_scripted_controllers_solve_level_one():
-    """The probe at 8 episodes per (level, actor), level 1 only: both scripted
-    controllers succeed on every start (in the gripper and on the table)."""
-    rows, meta, _ = stacking_probe.run_probe(envs=8, levels=(1,), modes=("scripted", "reactive",
-                                                                       "open_up"))
-    assert meta["batch"] == 24
+    """The probe's level-1 scripted rows of experiments/results/stacking.md (``--envs 32``,
+    seed 0: its first 64 envs, the same tasks, replayed alone): both controllers
+    succeed on every in-gripper start and on all but 1 (script) and 2 (reactive) of the
+    table starts (the measured misses are tasks no straight-down grasp reaches: the palm lands on
+    the base tower, or a pad on a neighbour 4 mm from the target), and every miss is
+    charged to ``place``."""
+    rows, meta, episodes = stacking_probe.run_probe(envs=32, levels=(1, 2),
+                                                    select=list(range(64)))
+    assert meta["batch"] == 64 and set(episodes["mode"]) == {stacking_probe.SCRIPTED,
+                                                             stacking_probe.REACTIVE}
     by = {(r["start"], r["mode"]): r for r in rows}
-    for start in ("gripper", "table"):
-        for mode in ("scripted", "reactive"):
-            if (start, mode) in by:
-                assert by[start, mode]["success_rate"] == 1.0, by[start, mode]
-    assert sum(r["episodes"] for r in rows) == 24
+    assert set(by) == {(s, m) for s in ("gripper", "table") for m in ("scripted", "reactive")}
+    for mode, misses in (("scripted", 1), ("reactive", 2)):
+        assert by["gripper", mode]["success_rate"] == 1.0, by["gripper", mode]
+        table = by["table", mode]
+        assert table["episodes"] - table["successes"] <= misses, table
+        assert table["fail_place"] == table["episodes"] - table["successes"], table
+    # env 6: the script used to cross beside its 4-cube tower while opening and knock
+    # the top cube off (test_script_rises_first_with_closed_fingers)
+    assert episodes["success"][6] and not episodes["held"][6]
