@@ -11,6 +11,10 @@ acceptable when the scene still does what stacking needs:
 * ``tower``: a constructed resting tower of all ``n_cubes`` (``tower_layout``), held
   still, drifts less than ``TOWER_DRIFT`` over 10 s once it has settled.
 
+The controllers also drive ``benchmarks/stacking_probe.py`` (issue 43): ``script_start``
+starts the script in LIFT when the target starts in the gripper; ``reactive_step`` is a
+stateless scripted controller of any level (``obs -> bins``, so it can act as a policy).
+
 ``acceptance(env, batch)`` runs both (one compiled rollout program, ``make_rollout``)
 and returns named metrics with ``pick_place_ok`` / ``tower_ok``; the bounds below are
 those of ``tests/test_stacking.py``, which builds its rollouts from the same pieces.
