@@ -75,7 +75,8 @@ def search_all(trainer, ps, rng):
         start, goal, valid, key = args
 
         def one(snapshot, g, k):
-            return reduction.search_subgoal(env, value_fn, env.restore(snapshot, g), g, k, cfg)
+            return reduction.search_subgoal(env, value_fn, env.restore(snapshot, g), g, k, cfg,
+                                            trainer.hp)
 
         k_search, _ = jax.random.split(key)  # the keys reduction.reduce_tasks uses
         sub, score = jax.vmap(one)(start, goal, jax.random.split(k_search, goal.shape[0]))

@@ -142,9 +142,11 @@ def breakdown(cfg, repeats: int, physics: bool = True, profile_dir: str | None =
             return jax.lax.scan(body, state, jax.random.split(rng, p.unroll_length))[0]
 
         record("physics", physics_only, (ts.env_state, ts.rng))
-    batch = record("gae", lambda params, t: ppo_batch(nets, params, t, p)[0], (ts.params, tr))
+    batch = record("gae", lambda params, t: ppo_batch(nets, params, t, p, trainer.hp.ppo)[0],
+                   (ts.params, tr))
     record("update", lambda params, opt, b, k: ppo.update(params, opt, b, k, nets,
-                                                          trainer.optimizer, p)[:2],
+                                                          trainer.optimizer, p,
+                                                          trainer.hp.ppo)[:2],
            (ts.params, ts.opt_state, batch, ts.rng))
     record("iteration", lambda t: trainer.iteration(t, trainer.hp)[0], (ts,))  # the whole state out
     adam_steps = p.num_epochs * p.num_minibatches

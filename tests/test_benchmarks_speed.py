@@ -24,6 +24,7 @@ from pair_jax.blocks import augment
 from pair_jax import config, presets
 from pair_jax.blocks import ppo
 from pair_jax.config import BCConfig, CEMConfig, NetworkConfig, PAIRConfig, PPOConfig, ReductionConfig, RunConfig, StoreConfig, TrainConfig
+from pair_jax.hyper import PPOHyper
 from pair_jax.nets.networks import make_networks
 from tests.chain_env import ChainEnv
 
@@ -222,7 +223,7 @@ def test_search_and_execute_match_reduce_failures(monkeypatch):
     monkeypatch.setattr(type(trainer), "value_fn", lambda self, params: _exact_value)
     key = jax.random.PRNGKey(3)
     res, scores = augment.reduce_failures(trainer.env, act, _exact_value, ps.failures, key,
-                                          cfg.pair.reduction)
+                                          cfg.pair.reduction, trainer.hp)
     subgoals, my_scores = phase_split.search_all(trainer, ps, key)
     out = phase_split.execute_all(trainer, ps, subgoals, key)
     assert subgoals.shape == (8, 1)
@@ -304,14 +305,15 @@ def _update_setup(bins=5, **ppo_changes):
         value_total=jnp.zeros((n,)), value_sparse=jnp.zeros((n,)),
     )
     cfg = PPOConfig(num_minibatches=4, num_epochs=2, **ppo_changes)
-    opt = ppo.make_optimizer(cfg)
+    opt = ppo.make_optimizer(cfg, PPOHyper.of(cfg))
     return nets, params, batch, cfg, opt
 
 
 def _run_update(**ppo_changes):
     nets, params, batch, cfg, opt = _update_setup(**ppo_changes)
     opt_state = opt.init(ppo.trainable(params))
-    return ppo.update(params, opt_state, batch, jax.random.PRNGKey(2), nets, opt, cfg)
+    return ppo.update(params, opt_state, batch, jax.random.PRNGKey(2), nets, opt, cfg,
+                      PPOHyper.of(cfg))
 
 
 def _assert_trees_close(a, b, **tol):

@@ -1,4 +1,4 @@
-"""Tests of the cube-count curriculum (pair_jax/curriculum.py)."""
+"""Tests of the cube-count curriculum (pair_jax/blocks/curriculum.py)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from flax import serialization
 
 from pair_jax.blocks import curriculum as cur
 from pair_jax.blocks.curriculum import CurriculumConfig
+from pair_jax.hyper import CurriculumHyper
 
 
 def _batch(level, successes, pad=0):
@@ -20,6 +21,11 @@ def _batch(level, successes, pad=0):
     levels = np.full(s.shape, level, np.int32)
     valid = np.arange(s.size) < len(successes)
     return jnp.asarray(levels), jnp.asarray(s), jnp.asarray(valid)
+
+
+def _hp(cfg):
+    """The config's numbers (a one-lane program's)."""
+    return CurriculumHyper.of(cfg)
 
 
 def _rate(rate, n, seed=0):
@@ -31,20 +37,20 @@ def _rate(rate, n, seed=0):
 
 def test_level_probabilities():
     cfg = CurriculumConfig()
-    p = cur.level_probs(cfg, jnp.asarray(1))
+    p = cur.level_probs(cfg, jnp.asarray(1), _hp(cfg))
     np.testing.assert_allclose(p, [0.7] + [0.06] * 5, atol=1e-6)
-    np.testing.assert_allclose(cur.level_probs(cfg, 4), [0.06] * 3 + [0.7] + [0.06] * 2, atol=1e-6)
+    np.testing.assert_allclose(cur.level_probs(cfg, 4, _hp(cfg)), [0.06] * 3 + [0.7] + [0.06] * 2, atol=1e-6)
     for level in range(1, 7):
-        assert float(jnp.sum(cur.level_probs(cfg, level))) == pytest.approx(1.0)
-    np.testing.assert_allclose(cur.level_probs(CurriculumConfig(n_levels=1), 1), [1.0])
+        assert float(jnp.sum(cur.level_probs(cfg, level, _hp(cfg)))) == pytest.approx(1.0)
+    np.testing.assert_allclose(cur.level_probs(CurriculumConfig(n_levels=1), 1, _hp(cfg)), [1.0])
     state = cur.init(cfg)
     assert int(state.level) == 1 and not state.advanced and not state.switch_offline
-    np.testing.assert_allclose(cur.probs(cfg, state), p)
+    np.testing.assert_allclose(cur.probs(cfg, state, _hp(cfg)), p)
 
 
 def test_code_thresholds():
     cfg = CurriculumConfig(variant="code")
-    got = [float(cur.level_threshold(cfg, n)) for n in range(1, 6)]
+    got = [float(cur.level_threshold(cfg, n, _hp(cfg))) for n in range(1, 6)]
     np.testing.assert_allclose(got, [0.8, 0.8, 0.75, 1 - 1 / 3, 0.5], atol=1e-6)
 
 
@@ -81,7 +87,7 @@ def test_per_level_windows_and_validity():
 
 def test_paper_rule_advances_and_signals_the_offline_phase():
     cfg = CurriculumConfig(variant="paper")
-    update = jax.jit(lambda s, lv, x, v: cur.update(cfg, s, lv, x, v))
+    update = jax.jit(lambda s, lv, x, v: cur.update(cfg, s, lv, x, v, _hp(cfg)))
     state = cur.init(cfg)
     # 0.59 mean success over a full window (its oldest 30 episodes failed): stay
     state, p = update(state, *_batch(1, np.r_[np.zeros(30), _rate(590 / 970, 970)], pad=24))
@@ -91,7 +97,7 @@ def test_paper_rule_advances_and_signals_the_offline_phase():
     state, p = update(state, *_batch(1, np.ones(30)))
     assert float(cur.ring_mean(state.recent)) == 0.0  # emptied on advance
     assert int(state.level) == 2 and state.advanced and state.switch_offline
-    np.testing.assert_allclose(p, cur.level_probs(cfg, 2))
+    np.testing.assert_allclose(p, cur.level_probs(cfg, 2, _hp(cfg)))
     # a few successes right after advancing do not advance again (min_episodes)
     state, _ = update(state, *_batch(2, np.ones(100)))
     assert int(state.level) == 2 and not state.advanced and not state.switch_offline
@@ -110,15 +116,15 @@ def test_code_rule_needs_the_per_level_success():
         np.r_[_rate(0.75, 500), _rate(0.65, 500, 1)],
     )
     state, _ = cur.update(
-        cfg, state, jnp.asarray(mix[0]), jnp.asarray(mix[1]), jnp.ones(1000, bool)
+        cfg, state, jnp.asarray(mix[0]), jnp.asarray(mix[1]), jnp.ones(1000, bool), _hp(cfg)
     )
     assert float(cur.ring_mean(state.recent)) == pytest.approx(0.7)
     assert int(state.level) == 1
     # level 1 at 0.85 over its last 500: advance
-    state, _ = cur.update(cfg, state, *_batch(1, _rate(0.85, 500)))
+    state, _ = cur.update(cfg, state, *_batch(1, _rate(0.85, 500)), _hp(cfg))
     assert int(state.level) == 2 and state.advanced
     # level 2 is at 0.65 (< 0.8): stays even though the all-level mean is high
-    state, _ = cur.update(cfg, state, *_batch(1, np.ones(100)))
+    state, _ = cur.update(cfg, state, *_batch(1, np.ones(100)), _hp(cfg))
     assert int(state.level) == 2 and not state.advanced
     # a mean of exactly 0.6 (level 1 at 0.9): the code wants "> 0.6", the paper ">= 0.6"
     mix = (
@@ -128,14 +134,15 @@ def test_code_rule_needs_the_per_level_success():
     for variant, level in (("code", 1), ("paper", 2)):
         c = CurriculumConfig(variant=variant)
         s, _ = cur.update(
-            c, cur.init(c), jnp.asarray(mix[0]), jnp.asarray(mix[1]), jnp.ones(1000, bool)
+            c, cur.init(c), jnp.asarray(mix[0]), jnp.asarray(mix[1]), jnp.ones(1000, bool),
+            _hp(c),
         )
         assert int(s.level) == level, variant
 
 
 def test_never_beyond_the_last_level():
     cfg = CurriculumConfig(n_levels=3, window=10, min_episodes=10, start_level=3)
-    state, p = cur.update(cfg, cur.init(cfg), *_batch(3, np.ones(10)))
+    state, p = cur.update(cfg, cur.init(cfg), *_batch(3, np.ones(10)), _hp(cfg))
     assert int(state.level) == 3 and not state.advanced
     np.testing.assert_allclose(p, [0.15, 0.15, 0.7], atol=1e-6)
 
@@ -146,9 +153,9 @@ def test_runs_in_a_scan_and_checkpoints():
     def body(state, key):
         # the policy succeeds at its level's task with probability 0.9
         k1, k2 = jax.random.split(key)
-        levels = jax.random.categorical(k1, jnp.log(cur.probs(cfg, state)), shape=(32,)) + 1
+        levels = jax.random.categorical(k1, jnp.log(cur.probs(cfg, state, _hp(cfg))), shape=(32,)) + 1
         success = jax.random.bernoulli(k2, 0.9, (32,)).astype(jnp.float32)
-        state, _ = cur.update(cfg, state, levels, success, jnp.ones(32, bool))
+        state, _ = cur.update(cfg, state, levels, success, jnp.ones(32, bool), _hp(cfg))
         return state, state.level
 
     final, levels = jax.jit(lambda s, k: jax.lax.scan(body, s, jax.random.split(k, 40)))(
@@ -168,7 +175,7 @@ def test_env_samples_levels_from_the_curriculum():
     cfg = CurriculumConfig(n_levels=env.n_cubes, start_level=3)
     state = cur.init(cfg)
     sample = jax.jit(jax.vmap(env.sample_task, in_axes=(0, None)))
-    start, _ = sample(jax.random.split(jax.random.PRNGKey(0), 2048), cur.probs(cfg, state))
+    start, _ = sample(jax.random.split(jax.random.PRNGKey(0), 2048), cur.probs(cfg, state, _hp(cfg)))
     n_to_stack = np.round(np.asarray(start[:, -1])).astype(int)
     freq = np.bincount(n_to_stack, minlength=7)[1:] / len(n_to_stack)
     assert abs(freq[2] - 0.7) < 0.04 and np.all(np.abs(np.delete(freq, 2) - 0.06) < 0.02)

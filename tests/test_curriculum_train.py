@@ -55,7 +55,8 @@ def test_forced_success_advances_one_level_per_iteration():
     assert [int(ts.curriculum.level) for ts, _ in calls] == [2, 3, 3]
     for ts, m in calls:
         assert m["curriculum/level"] == int(ts.curriculum.level)
-        probs = curriculum.level_probs(trainer.cfg.curriculum, ts.curriculum.level)
+        probs = curriculum.level_probs(trainer.cfg.curriculum, ts.curriculum.level,
+                                       trainer.hp.curriculum)
         np.testing.assert_allclose(ts.env_state.info["task_params"],
                                    np.tile(probs, (16, 1)), atol=1e-7)
     for i in (1, 2, 3):

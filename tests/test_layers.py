@@ -237,3 +237,31 @@ def test_no_module_needs_scrolling_without_a_reason():
             if text.count("\n") > 500 and "500 lines" not in doc:
                 long.append(f"{m}: {text.count(chr(10))} lines")
     assert long == []
+
+
+def defaulted_hp(source: str) -> list[str]:
+    """Functions of ``source`` whose ``hp`` parameter has a default."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            continue
+        a = node.args
+        positional = a.posonlyargs + a.args
+        defaults = dict(zip([p.arg for p in positional[len(positional) - len(a.defaults):]],
+                            a.defaults))
+        defaults.update({p.arg: d for p, d in zip(a.kwonlyargs, a.kw_defaults) if d})
+        if "hp" in defaults:
+            found.append(node.name)
+    return found
+
+
+def test_every_block_takes_its_numbers_as_a_required_argument():
+    """One way into each block: no block's ``hp`` has a default (a call that forgets the
+    numbers is a TypeError, not silently the config's unswept values); the config's
+    numbers are made where a one-lane program is built (``trainer.hp``)."""
+    found = [f"{m}.{f}" for m, p in source_modules("pair_jax").items()
+             if m.startswith(("pair_jax.blocks", "pair_jax.trainers"))
+             for f in defaulted_hp(open(p).read())]
+    assert found == []
+    assert defaulted_hp("def f(x, hp=None): ...\ndef g(x, *, hp=None): ...\n"
+                        "def h(x, hp): ...") == ["f", "g"]

@@ -137,10 +137,12 @@ def reference_bytes(cfg) -> int:
     trainer = make_trainer(cfg, check_memory=False)
     state = trainer.one_seed_abstract()
     tr = memory.rollout_shape(trainer, state)  # = the traced rollout (test above)
-    batch = jax.eval_shape(lambda p, t: ppo.ppo_batch(trainer.nets, p, t, cfg.ppo)[0],
+    batch = jax.eval_shape(lambda p, t: ppo.ppo_batch(trainer.nets, p, t, cfg.ppo,
+                                                             trainer.hp.ppo)[0],
                            state.params, tr)
     grads = jax.eval_shape(lambda prm, b: jax.grad(lambda t: ppo.ppo_loss(
-        {**prm, **t}, trainer.nets, b, cfg.ppo)[0])(ppo.trainable(prm)), state.params, batch)
+        {**prm, **t}, trainer.nets, b, cfg.ppo, trainer.hp.ppo)[0])(ppo.trainable(prm)),
+        state.params, batch)
     total = (_bytes(state) + _bytes(state.env_state)  # + AutoReset's freshly reset states
              + _bytes(tr) + 2 * _bytes(batch) + _bytes(grads))
     one_obs = jax.ShapeDtypeStruct(tr.obs.shape[2:], tr.obs.dtype)
@@ -149,7 +151,8 @@ def reference_bytes(cfg) -> int:
     total += steps // cfg.ppo.num_minibatches * kept + steps * peak  # the activations
     if cfg.algo != "ppo":
         weights = jax.eval_shape(lambda p, d: bc.dataset_weights(
-            trainer.nets, p, d, cfg.pair.bc, 0.99, 0.95, True), state.params, state.demos)
+            trainer.nets, p, d, cfg.pair.bc, 0.99, 0.95, True, trainer.hp.bc), state.params,
+            state.demos)
         values = jax.eval_shape(lambda p, o: bc.dataset_values(trainer.nets, p, o),
                                 state.params, state.demos.data.obs)
         total += _bytes(weights) + _bytes(values) + _bytes(state.failures)  # relabeled copy

@@ -296,7 +296,7 @@ def test_offline_step_lowers_its_loss(tmp_path, step):
     if step == "awac":  # the critics fit the dataset's TD targets too
         data = replay.dataset_transitions(store)
         loss = lambda p: float(awac_blocks.awac_losses(trainer.online.model, p, data, jax.random.PRNGKey(2),  # noqa: E731
-                                                trainer.cfg.pair.awac, 0.99)["loss/awac_critic"])
+                                                trainer.cfg.pair.awac, 0.99, trainer.hp.awac)["loss/awac_critic"])
         assert loss(new.params) < 0.5 * loss(ps.params), (loss(ps.params), loss(new.params))
         assert int(metrics["awac_offline/transitions"]) == 10
         assert _adam_steps(new.opt_state["critic"]) == 300
@@ -490,7 +490,8 @@ def test_awac_update_takes_the_token_policy_through_the_networks():
     online = trainer.online
     params, _, metrics = jax.eval_shape(
         lambda p, o, b, k: awac_blocks.awac_update(online.model, online.optimizers, p, o, b, k,
-                                                   cfg.pair.awac, cfg.ppo.gamma),
+                                                   cfg.pair.awac, cfg.ppo.gamma,
+                                                   trainer.hp.awac),
         ps.params, ps.opt_state, batch, jax.random.PRNGKey(1))
     assert jax.tree.structure(params) == jax.tree.structure(ps.params)
     assert metrics["loss/awac_actor"].shape == ()

@@ -17,8 +17,14 @@ from pair_jax.blocks import intrinsic
 from pair_jax.blocks import reduction
 from pair_jax.blocks import relabel
 from pair_jax.blocks.episodes import ONLINE, REDUCTION, RELABELED, Episodes
-from pair_jax.config import CEMConfig, ReductionConfig
+from pair_jax import hyper
+from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig, TrainConfig
 from tests.chain_env import LEFT, RIGHT, ChainEnv, toward_goal_act
+
+
+def reduction_hp(cfg: ReductionConfig) -> hyper.Hyper:
+    """The numbers of a one-lane program whose task reduction is ``cfg``."""
+    return hyper.of(TrainConfig(pair=PAIRConfig(reduction=cfg)))
 
 
 # ------------------------------------------------------------------ helpers
@@ -571,7 +577,8 @@ def test_composition_clips_values_to_the_unit_interval():
     cfg = ReductionConfig(composition="product", cem=CEMConfig(population=64, iterations=1))
     start = env.reset_task(None, jnp.array([0.0]), jnp.array([4.0]))
     search = jax.jit(reduction.search_subgoal, static_argnums=(0, 1, 5))
-    subgoal, score = search(env, value_fn, start, jnp.array([4.0]), jax.random.PRNGKey(0), cfg)
+    subgoal, score = search(env, value_fn, start, jnp.array([4.0]), jax.random.PRNGKey(0), cfg,
+                            reduction_hp(cfg))
     assert 0.0 <= float(subgoal[0]) <= 4.0
     np.testing.assert_allclose(score, 0.01, rtol=1e-6)
 
@@ -585,7 +592,8 @@ def test_search_subgoal_finds_midpoint_and_reduce_tasks(composition):
 
     start = env.reset_task(None, jnp.array([0.0]), jnp.array([8.0]))
     search = jax.jit(reduction.search_subgoal, static_argnums=(0, 1, 5))
-    subgoal, score = search(env, value_fn, start, jnp.array([8.0]), jax.random.PRNGKey(0), cfg)
+    subgoal, score = search(env, value_fn, start, jnp.array([8.0]), jax.random.PRNGKey(0), cfg,
+                            reduction_hp(cfg))
     np.testing.assert_array_equal(subgoal, [4.0])
     np.testing.assert_allclose(
         score, 0.9**4 * 0.9**4 if composition == "product" else 0.9**4, rtol=1e-5
@@ -598,7 +606,8 @@ def test_search_subgoal_finds_midpoint_and_reduce_tasks(composition):
     snaps = Snapshot(qpos=starts, qvel=jnp.zeros_like(starts))
     run = jax.jit(reduction.reduce_tasks, static_argnums=(0, 1, 2, 6))
     res, subgoals, scores = run(
-        env, toward_goal_act(reach=4), value_fn, snaps, goals, jax.random.PRNGKey(1), cfg, None
+        env, toward_goal_act(reach=4), value_fn, snaps, goals, jax.random.PRNGKey(1), cfg,
+        reduction_hp(cfg), None
     )
     np.testing.assert_array_equal(subgoals[:3, 0], [4.0, 5.0, 5.0])
     assert 2.0 <= float(subgoals[3, 0]) <= 5.0  # short task: any point between works
@@ -611,7 +620,8 @@ def test_search_subgoal_finds_midpoint_and_reduce_tasks(composition):
     )
     np.testing.assert_array_equal(res.episode.reward.sum(1), [1, 1, 1, 1, 0])
     res_v, _, _ = run(
-        env, toward_goal_act(reach=4), value_fn, snaps, goals, jax.random.PRNGKey(1), cfg, valid
+        env, toward_goal_act(reach=4), value_fn, snaps, goals, jax.random.PRNGKey(1), cfg,
+        reduction_hp(cfg), valid
     )
     np.testing.assert_array_equal(res_v.env_steps, [8, 8, 8, 3, 0])
 

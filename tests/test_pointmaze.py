@@ -19,7 +19,7 @@ import envs_mjx
 from envs_mjx.antmaze import MAZE_LAYOUT, free_rectangles, maze_free_cells, xy_to_cell
 from envs_mjx.base import Snapshot
 from envs_mjx.pointmaze import PointMaze
-from pair_jax import config, presets
+from pair_jax import config, hyper, presets
 from pair_jax.blocks.episodes import ONLINE, REDUCTION
 from pair_jax.run.build import make_trainer
 from tests import one_lane
@@ -371,7 +371,10 @@ def test_reduction_solves_the_hard_task_for_a_greedy_policy(env):
     np.testing.assert_allclose(jax.jit(value_fn)(start_obs), [0.0, 0.97 ** 15], rtol=1e-5)  # 15 steps up the east arm
     run = jax.jit(reduction.reduce_tasks, static_argnums=(0, 1, 2, 6))
     res, subgoals, scores = jax.device_get(run(env, _greedy_act, value_fn, snaps, goals,
-                                               jax.random.PRNGKey(0), cfg, None))
+                                               jax.random.PRNGKey(0), cfg,
+                                               hyper.of(config.TrainConfig(
+                                                   pair=config.PAIRConfig(reduction=cfg))),
+                                               None))
     np.testing.assert_array_equal(res.success, [True, True])
     assert subgoals[0, 0] > 12.0 and 0.0 < scores[0] < 0.97 ** 20  # the east arm, the long way
     ep = res.episode

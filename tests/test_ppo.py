@@ -8,6 +8,7 @@ import numpy as np
 
 from pair_jax.blocks import ppo
 from pair_jax.config import NetworkConfig, PPOConfig
+from pair_jax.hyper import PPOHyper
 from pair_jax.nets.networks import ActionDist, make_networks
 
 
@@ -92,7 +93,7 @@ def test_ppo_loss_hand_computed():
     )
     cfg = PPOConfig(clip_eps=0.2, value_clip_eps=0.2, value_coef=0.5, entropy_coef=0.01,
                     normalize_advantages=False)
-    loss, m = ppo.ppo_loss({"scale": 1.0}, nets, batch, cfg)
+    loss, m = ppo.ppo_loss({"scale": 1.0}, nets, batch, cfg, PPOHyper.of(cfg))
     # policy: min(1.5*2, 1.2*2) = 2.4 ; min(1*-1, 1*-1) = -1 -> loss -(2.4 - 1)/2
     policy = -(2.4 - 1.0) / 2
     # value (total): v 0.5 vs old 0.2 clipped to 0.4: max(.25, .36) = .36 ; second 0.01 -> .5*mean
@@ -142,7 +143,7 @@ def test_entropy_reduction_mean_is_the_authors_bonus():
     losses = {}
     for reduction in ("sum", "mean"):
         cfg = PPOConfig(entropy_coef=0.1, entropy_reduction=reduction, normalize_advantages=False)
-        loss, m = ppo.ppo_loss({"scale": 1.0}, nets, batch, cfg)
+        loss, m = ppo.ppo_loss({"scale": 1.0}, nets, batch, cfg, PPOHyper.of(cfg))
         np.testing.assert_allclose(m["entropy"], ent, rtol=1e-5)
         for d in range(4):
             np.testing.assert_allclose(m[f"policy/std_{d}"], used[d], rtol=1e-5)
@@ -154,8 +155,8 @@ def test_entropy_reduction_mean_is_the_authors_bonus():
     disc = FixedNets(jnp.zeros((n, 1, 2)), jnp.zeros(n), jnp.zeros(n))
     discrete = batch.replace(action=jnp.zeros((n, 1), jnp.int32))
     for reduction in ("sum", "mean"):
-        _, m = ppo.ppo_loss({"scale": 1.0}, disc, discrete,
-                            PPOConfig(entropy_reduction=reduction, normalize_advantages=False))
+        cfg = PPOConfig(entropy_reduction=reduction, normalize_advantages=False)
+        _, m = ppo.ppo_loss({"scale": 1.0}, disc, discrete, cfg, PPOHyper.of(cfg))
         np.testing.assert_allclose(m["entropy"], np.log(2.0), rtol=1e-5)
         assert not any(k.startswith("policy/std") for k in m)
 
@@ -238,11 +239,13 @@ def test_update_lowers_loss_and_leaves_obs_stats():
         value_total=jnp.zeros(n), value_sparse=jnp.zeros(n),
     )
     cfg = PPOConfig(num_minibatches=4, num_epochs=4, learning_rate=1e-2)
-    opt = ppo.make_optimizer(cfg)
-    loss0, _ = ppo.ppo_loss(params, nets, batch, cfg)
-    new, _, metrics = jax.jit(lambda p, s: ppo.update(p, s, batch, jax.random.PRNGKey(1), nets, opt, cfg))(
+    hp = PPOHyper.of(cfg)
+    opt = ppo.make_optimizer(cfg, hp)
+    loss0, _ = ppo.ppo_loss(params, nets, batch, cfg, hp)
+    new, _, metrics = jax.jit(
+        lambda p, s: ppo.update(p, s, batch, jax.random.PRNGKey(1), nets, opt, cfg, hp))(
         params, opt.init(ppo.trainable(params)))
-    loss1, _ = ppo.ppo_loss(new, nets, batch, cfg)
+    loss1, _ = ppo.ppo_loss(new, nets, batch, cfg, hp)
     assert float(loss1) < float(loss0)
     assert metrics["grad_norm"].shape == ()
     jax.tree_util.tree_map(np.testing.assert_array_equal, new["obs_stats"], params["obs_stats"])
@@ -266,9 +269,12 @@ def test_advantages_standardised_over_the_batch_not_the_minibatch():
     own = nets.dist.log_prob(nets.policy_out(params, batch.obs), batch.action)  # ratio 1
     mb = jax.tree_util.tree_map(lambda x: x[2:], ppo.normalize_batch_advantages(
         batch.replace(log_prob=own)))
-    scoped = ppo.ppo_loss(params, nets, mb, PPOConfig())[1]["loss/policy"]
-    raw = ppo.ppo_loss(params, nets, mb, PPOConfig(normalize_advantages=False))[1]["loss/policy"]
-    per_mb = ppo.ppo_loss(params, nets, mb, PPOConfig(advantage_norm_scope="minibatch"))
+    def loss(cfg):
+        return ppo.ppo_loss(params, nets, mb, cfg, PPOHyper.of(cfg))
+
+    scoped = loss(PPOConfig())[1]["loss/policy"]
+    raw = loss(PPOConfig(normalize_advantages=False))[1]["loss/policy"]
+    per_mb = loss(PPOConfig(advantage_norm_scope="minibatch"))
     np.testing.assert_allclose(scoped, raw, rtol=1e-6)
     assert float(scoped) < -0.5 and abs(float(per_mb[1]["loss/policy"])) < 1e-6
 

@@ -10,7 +10,7 @@ import pytest
 
 from envs_mjx.base import GoalEnv, Snapshot
 from pair_jax.blocks import augment
-from pair_jax import algorithms, config, presets
+from pair_jax import algorithms, config, hyper, presets
 from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig
 from pair_jax.blocks.episodes import (ONLINE, REDUCTION, RELABELED, provenance_counts, store_add,
                                store_init)
@@ -53,7 +53,9 @@ def test_reduction_skips_failures_below_min_level(min_level):
     env = LevelLine(n_levels=3, easy_levels=3, episode_length=4)
     failures = level_failures()
     cfg = ReductionConfig(min_level=min_level, cem=CEMConfig(population=8), chunk=5)
-    res, _ = jax.jit(lambda f, k: augment.reduce_failures(env, act_fn, value_fn, f, k, cfg))(
+    pcfg = PAIRConfig(reduction=cfg)
+    hp = hyper.of(config.TrainConfig(pair=pcfg))
+    res, _ = jax.jit(lambda f, k: augment.reduce_failures(env, act_fn, value_fn, f, k, cfg, hp))(
         failures, jax.random.PRNGKey(0))
     expect = np.zeros(10, bool)
     expect[:len(LEVELS)] = np.asarray(LEVELS) >= min_level
@@ -61,9 +63,9 @@ def test_reduction_skips_failures_below_min_level(min_level):
     np.testing.assert_array_equal(res.env_steps > 0, expect)  # skipped tasks cost nothing
     assert int(res.success.sum()) == int((np.asarray(LEVELS) >= min_level).sum())
     # augment: only the reduced tasks count as tried; the dataset holds their demos
-    pcfg = PAIRConfig(reduction=cfg)
     demos, m, steps = augment.augment(env, act_fn, value_fn, store(16), failures,
-                                    jax.random.PRNGKey(1), algorithms.ALGORITHMS["pair"], pcfg)
+                                    jax.random.PRNGKey(1), algorithms.ALGORITHMS["pair"], pcfg,
+                                    hp)
     assert int(m["reduction/tasks"]) == int(expect.sum()) == int(m["reduction/successes"])
     assert int(m["data/reduction"]) == int(expect.sum()) and int(m["data/failures"]) == 8
     assert int(steps) == int(res.env_steps.sum())
@@ -133,7 +135,8 @@ def test_augment_subsamples_and_counts():
     pcfg = PAIRConfig(self_success_ratio=0.3,
                       reduction=ReductionConfig(min_level=2, cem=CEMConfig(population=8)))
     out, m, _ = augment.augment(env, act_fn, value_fn, demos, failures, jax.random.PRNGKey(4),
-                              algorithms.ALGORITHMS["pair"], pcfg)
+                              algorithms.ALGORITHMS["pair"], pcfg,
+                              hyper.of(config.TrainConfig(pair=pcfg)))
     counts = np.asarray(provenance_counts(out))
     assert counts[REDUCTION] == int(m["reduction/successes"]) == 10
     assert counts[ONLINE] == 3 == int(m["data/online"]) and int(m["data/online_dropped"]) == 10

@@ -48,9 +48,9 @@ def reducible(env: GoalEnv, failures: EpisodeStore, min_level: int) -> jax.Array
 
 
 def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: EpisodeStore,
-                    rng: jax.Array, cfg: ReductionConfig, hp: Hyper | None = None):
+                    rng: jax.Array, cfg: ReductionConfig, hp: Hyper):
     """``reduction.reduce_tasks`` on every ``reducible`` failure slot, ``cfg.chunk`` tasks
-    at a time (``hp``: the numbers; None: ``cfg``'s).
+    at a time (``hp``: the numbers).
 
     Chunks without a task to reduce are skipped (``lax.cond``). Returns
     ``(ReductionResult [F], scores [F])``; other slots neither succeed nor cost steps.
@@ -65,7 +65,7 @@ def reduce_failures(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, failures: Ep
         # the chunk's tasks (and so their CEM populations) on the devices' data axis
         start, goal, valid = constrain((start, goal, valid))
         res, _, scores = reduction.reduce_tasks(env, act_fn, value_fn, start, goal, key, cfg,
-                                                valid, hp)
+                                                hp, valid)
         return res, jnp.where(valid, scores, 0.0)
 
     def skip_or_run(args):
@@ -109,9 +109,9 @@ def subsample_online(demos: EpisodeStore, rng: jax.Array, ratio: float
 
 def augment(env: GoalEnv, act_fn: ActFn, value_fn: ValueFn, demos: EpisodeStore,
             failures: EpisodeStore, rng: jax.Array, algo: Algorithm, cfg: PAIRConfig,
-            hp: Hyper | None = None):
+            hp: Hyper):
     """Relabeled and reduced demonstrations from the failure buffer, into ``demos``
-    (``hp``: the numbers; None: ``cfg``'s).
+    (``hp``: the numbers).
 
     Relabeled episodes are added before reduced ones, so when the dataset is full
     the reduction data (the costliest) is what survives the ring buffer. Only the

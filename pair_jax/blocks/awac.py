@@ -39,24 +39,22 @@ STEP_METRICS = ("loss/awac_critic", "loss/awac_actor", "awac/nll", "awac/q", "aw
 """what ``awac_update`` reports"""
 
 
-def make_optimizers(cfg: AWACConfig, hp: AWACHyper | None = None) -> dict:
+def make_optimizers(cfg: AWACConfig, hp: AWACHyper) -> dict:
     """``{'actor', 'critic'}``: Adam after global-norm clipping, at the learning rates of
-    ``hp`` (None: ``cfg``'s)."""
-    hp = AWACHyper.of(cfg) if hp is None else hp
+    ``hp``."""
     return {name: optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
             for name, lr in (("actor", hp.actor_lr), ("critic", hp.critic_lr))}
 
 
 # --------------------------------------------------------------------- update
 def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: TransitionBatch,
-                rng: jax.Array, cfg: AWACConfig, gamma: float, hp: AWACHyper | None = None):
+                rng: jax.Array, cfg: AWACConfig, gamma: float, hp: AWACHyper):
     """One AWAC step (critics, actor, Polyak targets) on a minibatch ``[N]``.
 
     ``optimizers`` and ``opt_state`` are ``{'actor', 'critic'}``; losses are means
-    over ``batch.mask``; ``hp``: the numbers (None: ``cfg``'s). Returns ``(params,
-    opt_state, metrics)``.
+    over ``batch.mask``; ``hp``: the numbers. Returns ``(params, opt_state,
+    metrics)``.
     """
-    hp = AWACHyper.of(cfg) if hp is None else hp
     k_next, k_v = jax.random.split(rng)
     mask = batch.mask.astype(jnp.float32)
     n = jnp.maximum(jnp.sum(mask), 1.0)
@@ -115,9 +113,9 @@ def awac_update(model: AWACNetworks, optimizers, params, opt_state, batch: Trans
 
 
 def awac_losses(model: AWACNetworks, params, batch: TransitionBatch, rng: jax.Array,
-                cfg: AWACConfig, gamma: float) -> dict:
+                cfg: AWACConfig, gamma: float, hp: AWACHyper) -> dict:
     """The metrics ``awac_update`` would report on ``batch`` at ``params`` (no step)."""
     opt = optax.sgd(0.0)
     state = {"actor": opt.init(params["policy"]), "critic": opt.init(params["q"])}
     return awac_update(model, {"actor": opt, "critic": opt}, params, state, batch, rng, cfg,
-                       gamma)[2]
+                       gamma, hp)[2]

@@ -171,11 +171,10 @@ def dataset_values(nets: Networks, params, obs: jax.Array) -> jax.Array:
 
 
 def dataset_weights(nets: Networks, params, demos: EpisodeStore, cfg: BCConfig, gamma: float,
-                    lam: float, weighted: bool, hp: BCHyper | None = None) -> jax.Array:
+                    lam: float, weighted: bool, hp: BCHyper) -> jax.Array:
     """Per-step BC weights ``[C, L]``: ``exp((R - V_s) / beta)`` (GAE advantage of the
     frozen critic on each demonstration), or 1 for plain BC; 0 on invalid steps
-    (``hp``: the numbers; None: ``cfg``'s)."""
-    hp = BCHyper.of(cfg) if hp is None else hp
+    (``hp``: the numbers)."""
     valid = store_valid_steps(demos)
     if not weighted:
         return valid.astype(jnp.float32)
@@ -185,10 +184,9 @@ def dataset_weights(nets: Networks, params, demos: EpisodeStore, cfg: BCConfig, 
     return jnp.where(valid, bc_weights(adv, hp.beta, hp.weight_clip), 0.0)
 
 
-def make_bc_optimizer(cfg: BCConfig, hp: BCHyper | None = None) -> optax.GradientTransformation:
+def make_bc_optimizer(cfg: BCConfig, hp: BCHyper) -> optax.GradientTransformation:
     """The offline phase's Adam (after global-norm clipping unless ``max_grad_norm`` is
-    None), over policy parameters; ``hp``: the numbers (None: ``cfg``'s)."""
-    hp = BCHyper.of(cfg) if hp is None else hp
+    None), over policy parameters; ``hp``: the numbers."""
     adam = optax.adam(hp.learning_rate, eps=cfg.adam_eps)
     if hp.max_grad_norm is None:
         return optax.chain(optax.identity(), adam)  # the same state structure either way
@@ -219,7 +217,7 @@ def bc_step(nets: Networks, optimizer, params, opt_state, obs, action, weight, m
 
 def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore,
                rng: jax.Array, cfg: BCConfig, gamma: float, lam: float, weighted: bool,
-               inputs: InputFn | None = None, hp: BCHyper | None = None):
+               hp: BCHyper, inputs: InputFn | None = None):
     """``cfg.epochs`` epochs of (advantage-weighted) BC over the dataset's valid steps.
 
     Each epoch visits the valid transitions in a fresh random order in minibatches of
@@ -227,11 +225,10 @@ def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore
     follows the dataset's size (a ``fori_loop`` with a traced trip count), so an
     empty or small dataset costs no empty optimiser steps. ``inputs`` gives the
     policy's input of flat step indices (default: the stored observations; phasic
-    DT passes its contexts). ``hp``: the numbers (None: ``cfg``'s).
+    DT passes its contexts). ``hp``: the numbers.
 
     Returns ``(params, opt_state, metrics)``, metrics averaged over all steps.
     """
-    hp = BCHyper.of(cfg) if hp is None else hp
     m = cfg.batch_size
     weights = dataset_weights(nets, params, demos, cfg, gamma, lam, weighted, hp).reshape(-1)
     valid = store_valid_steps(demos).reshape(-1)

@@ -124,11 +124,9 @@ def init(cfg: CurriculumConfig) -> CurriculumState:
     )
 
 
-def level_probs(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper | None = None
-                ) -> jax.Array:
+def level_probs(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper) -> jax.Array:
     """Level probabilities ``[n_levels]``: ``current_prob`` at ``level``, the rest uniform
-    (``hp``: the numbers; None: ``cfg``'s)."""
-    hp = CurriculumHyper.of(cfg) if hp is None else hp
+    (``hp``: the numbers)."""
     n = cfg.n_levels
     if n == 1:
         return jnp.ones((1,), jnp.float32)
@@ -136,16 +134,13 @@ def level_probs(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper | N
     return current * hp.current_prob + (1.0 - current) * (1.0 - hp.current_prob) / (n - 1)
 
 
-def probs(cfg: CurriculumConfig, state: CurriculumState, hp: CurriculumHyper | None = None
-          ) -> jax.Array:
+def probs(cfg: CurriculumConfig, state: CurriculumState, hp: CurriculumHyper) -> jax.Array:
     """The current level probabilities (the env's ``task_params``)."""
     return level_probs(cfg, state.level, hp)
 
 
-def level_threshold(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper | None = None
-                    ) -> jax.Array:
+def level_threshold(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper) -> jax.Array:
     """Code variant: success needed at ``level``: ``min(cap, 1 - 1 / (n_levels + 1 - level))``."""
-    hp = CurriculumHyper.of(cfg) if hp is None else hp
     remaining = jnp.maximum(cfg.n_levels + 1 - jnp.asarray(level, jnp.float32), 1.0)
     return jnp.minimum(hp.level_threshold_cap, 1.0 - 1.0 / remaining)
 
@@ -164,7 +159,7 @@ def record(
 
 def update(
     cfg: CurriculumConfig, state: CurriculumState, levels, successes, valid,
-    hp: CurriculumHyper | None = None,
+    hp: CurriculumHyper,
 ) -> tuple[CurriculumState, jax.Array]:
     """Records a batch of finished episodes, advances the level if the rule says so.
 
@@ -172,13 +167,12 @@ def update(
       levels: ``[N]`` int, each episode's ``n_to_stack``.
       successes: ``[N]`` 0/1.
       valid: ``[N]`` bool, which entries are real episodes.
-      hp: the numbers (None: ``cfg``'s).
+      hp: the numbers (``CurriculumHyper``).
 
     Returns:
       the new state (``advanced`` / ``switch_offline`` describe this update) and the
       new level probabilities ``[n_levels]``.
     """
-    hp = CurriculumHyper.of(cfg) if hp is None else hp
     state = record(cfg, state, levels, successes, valid)
     n = state.level
     mean = ring_mean(state.recent)
@@ -223,8 +217,7 @@ def with_task_params(env_state, task_params: jax.Array):
 
 
 def curriculum_update(cfg: CurriculumConfig, state: CurriculumState, env_state,
-                      tr: Any, hp: CurriculumHyper | None = None
-                      ) -> tuple[CurriculumState, Any]:
+                      tr: Any, hp: CurriculumHyper) -> tuple[CurriculumState, Any]:
     """One curriculum update on the episodes that ended in ``tr [T, B]`` (a ``Transition``).
 
     An ended episode's level is ``tr.level`` (read before the step, so the auto-reset's

@@ -71,16 +71,15 @@ class Batch:
 
 
 def ppo_batch(nets: Networks, params, tr: Transition, cfg: PPOConfig,
-              hp: PPOHyper | None = None, intrinsic_on: bool = True) -> tuple[Batch, dict]:
+              hp: PPOHyper, intrinsic_on: bool = True) -> tuple[Batch, dict]:
     """GAE targets for both value heads, with the intrinsic reward on the total head.
 
     ``tr`` is ``[T, B]``; values are those of the current parameters (the ones
     that collected ``tr``). The intrinsic reward is ``intrinsic.value_difference`` of
     the sparse head, scaled by ``hp.intrinsic_alpha`` (0 with ``intrinsic_on`` off: an
-    algorithm without it). ``hp``: the numbers (None: ``cfg``'s). Returns a flat
+    algorithm without it). ``hp``: the numbers (``PPOHyper``). Returns a flat
     ``Batch`` and reward metrics.
     """
-    hp = PPOHyper.of(cfg) if hp is None else hp
     v_total, v_sparse = nets.values(params, tr.obs)
     nv_total, nv_sparse = nets.values(params, tr.next_obs)
     r_int = intrinsic.value_difference(
@@ -109,17 +108,16 @@ def ppo_batch(nets: Networks, params, tr: Transition, cfg: PPOConfig,
                   "value/sparse": v_sparse.mean()}
 
 
-def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig, hp: PPOHyper | None = None):
+def ppo_loss(params, nets: Networks, batch: Batch, cfg: PPOConfig, hp: PPOHyper):
     """Clipped surrogate + clipped value losses (both heads) - entropy bonus.
 
     Args:
       batch: a minibatch of ``[N]`` transitions.
-      hp: the numbers (None: ``cfg``'s).
+      hp: the numbers (``PPOHyper``).
 
     Returns:
       ``(loss, metrics)``.
     """
-    hp = PPOHyper.of(cfg) if hp is None else hp
     if cfg.fuse_policy_value:
         out, (v_total, v_sparse) = nets.policy_and_values(params, batch.obs)
     else:
@@ -185,12 +183,11 @@ def value_loss_fn(value, old_value, target, clip_eps):
     return 0.5 * loss.mean()
 
 
-def make_optimizer(cfg: PPOConfig, hp: PPOHyper | None = None) -> optax.GradientTransformation:
+def make_optimizer(cfg: PPOConfig, hp: PPOHyper) -> optax.GradientTransformation:
     """Adam after global-norm clipping (not element-wise ``optax.clip``); with
     ``cfg.flatten_adam`` on all parameters raveled into one vector (``optax.flatten``).
-    ``hp``: the numbers (None: ``cfg``'s); the state's structure does not depend on them,
-    so a step builds the optimiser of its lane's numbers on the state ``init`` made."""
-    hp = PPOHyper.of(cfg) if hp is None else hp
+    ``hp``: the numbers; the state's structure does not depend on them, so a step builds
+    the optimiser of its lane's numbers on the state ``init`` made."""
     opt = optax.chain(
         optax.clip_by_global_norm(hp.max_grad_norm),
         optax.adam(hp.learning_rate, eps=hp.adam_eps),
@@ -205,7 +202,7 @@ def normalize_batch_advantages(batch):
 
 
 def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg: PPOConfig,
-           loss_fn=ppo_loss, hp: PPOHyper | None = None):
+           hp: PPOHyper, loss_fn=ppo_loss):
     """``num_epochs`` x ``num_minibatches`` gradient steps on one batch.
 
     With ``normalize_advantages`` and ``advantage_norm_scope="batch"`` the advantages
@@ -215,11 +212,10 @@ def update(params, opt_state, batch: Batch, rng, nets: Networks, optimizer, cfg:
     ``batch`` is a ``Batch`` or another struct with ``obs`` and
     ``with_normalized_advantages`` (``sil.JointBatch``); its leaves are ``[N, ...]`` with
     ``N`` divisible by ``num_minibatches``.
-    ``loss_fn(params, nets, minibatch, cfg, hp) -> (loss, metrics)``; ``hp``: the numbers
-    (None: ``cfg``'s).
+    ``hp``: the numbers (``PPOHyper``); ``loss_fn(params, nets, minibatch, cfg, hp) ->
+    (loss, metrics)``.
     Returns ``(params, opt_state, metrics)`` with metrics averaged over all steps.
     """
-    hp = PPOHyper.of(cfg) if hp is None else hp
     if cfg.normalize_advantages and cfg.advantage_norm_scope == "batch":
         batch = normalize_batch_advantages(batch)
     n = batch.obs.shape[0]

@@ -83,7 +83,7 @@ def search_subgoal(
     goal: jax.Array,
     rng: jax.Array,
     cfg: ReductionConfig,
-    hp: Hyper | None = None,
+    hp: Hyper,
 ) -> tuple[jax.Array, jax.Array]:
     """The best sub-goal for the task ``(start_state, goal)`` (one task, unbatched).
 
@@ -94,7 +94,7 @@ def search_subgoal(
       goal: the final goal ``g`` ``[G]`` (written into the state before scoring).
       rng: PRNG key for the CEM.
       cfg: composition and CEM settings.
-      hp: the numbers (``hp.cem_init_std``; None: ``cfg``'s).
+      hp: the numbers (``hp.cem_init_std``, the CEM's first-population noise).
 
     Returns:
       ``(subgoal [G], score [])``: the projected maximiser and its composed value.
@@ -110,7 +110,7 @@ def search_subgoal(
         population=c.population,
         elite_frac=c.elite_frac,
         iterations=c.iterations,
-        init_std=c.init_std if hp is None else hp.cem_init_std,
+        init_std=hp.cem_init_std,
     )
     return env.project_subgoal(state, best), score
 
@@ -266,8 +266,8 @@ def reduce_tasks(
     goals: jax.Array,
     rng: jax.Array,
     cfg: ReductionConfig,
+    hp: Hyper,
     valid: jax.Array | None = None,
-    hp: Hyper | None = None,
 ) -> tuple[ReductionResult, jax.Array, jax.Array]:
     """Search and execute task reduction for ``N`` failed tasks at once.
 

@@ -93,9 +93,9 @@ def sil_loss(params, nets: Networks, sl: SLBatch, value_coef: float,
                   "sl/weight_mean": m["bc_weight_mean"]}
 
 
-def joint_loss(params, nets: Networks, mb: JointBatch, cfg: PPOConfig, hp=None, *,
+def joint_loss(params, nets: Networks, mb: JointBatch, cfg: PPOConfig, hp, *,
                sl_coef, sl_value_coef, log_prob_floor):
-    """PPO's loss (``hp``: its numbers, None: ``cfg``'s) plus ``sl_coef`` times
+    """PPO's loss (``hp``: its numbers, a ``PPOHyper``) plus ``sl_coef`` times
     ``sil_loss`` (``ppo.update``'s ``loss_fn``, the SL weights bound by keyword)."""
     rl, metrics = ppo.ppo_loss(params, nets, mb.rl, cfg, hp)
     sl, sl_metrics = sil_loss(params, nets, mb.sl, sl_value_coef, log_prob_floor)

@@ -96,7 +96,7 @@ def rollout_shape(trainer, state) -> Any:
 def ppo_batch_shape(trainer, state, tr) -> Any:
     """The abstract flat PPO batch ``blocks.ppo.ppo_batch`` builds from ``tr``."""
     return jax.eval_shape(lambda p, t: ppo_batch(trainer.nets, p, t, trainer.cfg.ppo,
-                                                 intrinsic_on=False)[0],
+                                                 trainer.hp.ppo, intrinsic_on=False)[0],
                           state.params, tr)
 
 

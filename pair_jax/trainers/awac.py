@@ -32,6 +32,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from pair_jax import hyper
 from pair_jax.blocks.awac import STEP_METRICS, awac_update, make_optimizers
 from pair_jax.blocks.episodes import EpisodeStore
 from pair_jax.blocks.replay import (
@@ -96,7 +97,7 @@ class AWACOnline:
         self.env, self.nets, self.replay_capacity = env, nets, a.replay_capacity
         self.unroll_length = a.unroll_length
         self.model = make_awac_networks(nets, cfg)
-        self.optimizers = make_optimizers(a)
+        self.optimizers = make_optimizers(a, hyper.of(cfg).awac)
         """``{'actor', 'critic'}`` at the config's rates (a step builds its lane's own)"""
         self.learner = AWACLearner(self.model, a)
 
@@ -126,7 +127,7 @@ class AWACOffline:
     model: Any
     cfg: AWACConfig
 
-    def init(self, params) -> tuple:
+    def init(self, params, hp: Hyper) -> tuple:
         return ()  # it trains with the online learner's optimisers
 
     def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array, hp: Hyper

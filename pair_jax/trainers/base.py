@@ -60,7 +60,8 @@ class Trainer:
         self.hp = hyper.of(cfg)
         """the config's hyperparameters (Python numbers: constants of a one-lane program)"""
         self.curriculum = cfg.curriculum if cfg.curriculum.enabled else None
-        self.optimizer = ppo.make_optimizer(cfg.ppo) if optimizer is None else optimizer
+        self.optimizer = ppo.make_optimizer(cfg.ppo, self.hp.ppo) if optimizer is None \
+            else optimizer
         """PPO's optimiser at the config's numbers: what ``init`` makes its state with
         (given: the online learner's; a step builds its lane's own from ``hp``)"""
         self.steps_per_iteration = algorithms.round_size(cfg)

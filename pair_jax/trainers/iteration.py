@@ -82,7 +82,7 @@ class PPOLearner:
                               log_prob_floor=hp.bc.log_prob_floor)
         params, opt_state, loss_metrics = ppo.update(
             state.params, state.opt_state, batch, k_update, self.nets,
-            ppo.make_optimizer(cfg, hp.ppo), cfg, loss_fn, hp.ppo)
+            ppo.make_optimizer(cfg, hp.ppo), cfg, hp.ppo, loss_fn)
         return state.replace(params=params, opt_state=opt_state), {**reward_metrics,
                                                                    **loss_metrics}
 

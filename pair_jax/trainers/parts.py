@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from envs_mjx.base import GoalEnv
-from pair_jax import algorithms
+from pair_jax import algorithms, hyper
 from pair_jax.blocks.collect import collect, collect_dt
 from pair_jax.blocks.ppo import make_optimizer
 from pair_jax.config import TrainConfig
@@ -80,7 +80,7 @@ def build(cfg: TrainConfig, env: GoalEnv) -> Trainer:
     nets = NETWORKS[algo.networks].build(cfg, env)
     if algo.trainer == "ppo":
         return PPOTrainer(cfg, env, nets)
-    optimizer = make_optimizer(cfg.ppo)
+    optimizer = make_optimizer(cfg.ppo, hyper.of(cfg).ppo)  # init's, at the config's numbers
     online = ONLINE[algo.online](cfg, env, nets, optimizer)
     return PhaseTrainer(cfg, env, nets, collect=NETWORKS[algo.networks].collect,
                         online=online, offline=OFFLINE[algo.offline](cfg, nets, online),

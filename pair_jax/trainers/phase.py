@@ -136,10 +136,10 @@ def collect_into(collect: CollectFn, auto_env, nets, length: int, ps: PhaseState
 
 class OfflineStep(Protocol):
     """One offline phase on the dataset: ``step(state, dataset, rng, hp) -> (state,
-    metrics)``, the state returned with whatever it trained; ``init(params)`` is its
+    metrics)``, the state returned with whatever it trained; ``init(params, hp)`` is its
     optimiser's state (``PhaseState.bc_opt_state``)."""
 
-    def init(self, params) -> Any:
+    def init(self, params, hp: Hyper) -> Any:
         ...
 
     def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array, hp: Hyper
@@ -159,16 +159,16 @@ class BCOffline:
     weighted: bool
     inputs: Callable[[EpisodeStore, jax.Array], Any] | None = None
 
-    def init(self, params) -> Any:
-        return make_bc_optimizer(self.cfg).init(params["policy"])
+    def init(self, params, hp: Hyper) -> Any:
+        return make_bc_optimizer(self.cfg, hp.bc).init(params["policy"])
 
     def __call__(self, ps: PhaseState, demos: EpisodeStore, rng: jax.Array, hp: Hyper
                  ) -> tuple[PhaseState, dict]:
         inputs = None if self.inputs is None else partial(self.inputs, demos)
         params, bc_opt_state, metrics = offline_bc(
             self.nets, make_bc_optimizer(self.cfg, hp.bc), ps.params, ps.bc_opt_state, demos,
-            rng, self.cfg, hp.ppo.gamma, hp.ppo.gae_lambda, self.weighted, inputs=inputs,
-            hp=hp.bc)
+            rng, self.cfg, hp.ppo.gamma, hp.ppo.gae_lambda, self.weighted, hp.bc,
+            inputs=inputs)
         return ps.replace(params=params, bc_opt_state=bc_opt_state), metrics
 
 
@@ -243,7 +243,7 @@ class PhaseTrainer(Trainer):
         state = self.online.init(PhaseState(
             params=ts.params,
             opt_state=ts.opt_state,
-            bc_opt_state=self.offline.init(ts.params),
+            bc_opt_state=self.offline.init(ts.params, hp),
             env_state=ts.env_state,
             assembler=assembler_init(start, length, obs, action),
             demos=store(caps.demo_capacity),
