@@ -566,11 +566,12 @@ class TrainConfig:
     env_options: tuple[str, ...] = ()
     """env config overrides as KEY=VALUE, typed by the env's config class (e.g.
     n_cubes=2 variant=arm rest_check=simulate)"""
-    algo: Literal["pair", "pair_no_rint", "pair_no_reduction", "pair_no_relabel", "ppo",
-                  "sil", "sir", "gcsl", "gcsl_buffer", "phasic_awac", "phasic_dt"] = "pair"
-    """algorithm (pair_jax.algorithms): pair (the default) and its ablations; ppo; sil / sir (SL joined
-    to PPO); gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases);
-    phasic_awac / phasic_dt (offline-RL variants of PAIR's SL phase, Sec. 6.1)"""
+    algo: str = "pair"
+    """algorithm, a name of pair_jax.algorithms.ALGORITHMS (checked by validate, so an
+    algorithm registered at run time is one too): pair (the default) and its ablations
+    pair_no_rint, pair_no_reduction, pair_no_relabel; ppo; sil / sir (SL joined to PPO);
+    gcsl (phasic SL, no RL) and gcsl_buffer (dataset kept across phases); phasic_awac /
+    phasic_dt (offline-RL variants of PAIR's SL phase, Sec. 6.1)"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """PPO settings"""
     network: NetworkConfig = field(default_factory=NetworkConfig)

@@ -27,7 +27,7 @@ from pair_jax import cli, config, presets
 from pair_jax.env_options import env_overrides
 from pair_jax.errors import ConfigError
 from pair_jax.trainers import checks
-from tests import one_lane
+from tests import doc_page, one_lane
 from tests.goal_contract import (
     assert_imagine_moves_only_the_xy,
     assert_success_is_reward,
@@ -36,41 +36,25 @@ from tests.goal_contract import (
     tiny_pair_config,
 )
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PAGE = os.path.join(ROOT, "docs", "adding-an-environment.md")
+PAGE = os.path.join(doc_page.ROOT, "docs", "adding-an-environment.md")
 B = 4  # the contract checks' batch
 LIMIT = 10  # their episode length
 
 
 def _text() -> str:
-    with open(PAGE) as f:
-        return f.read()
+    return doc_page.text(PAGE)
 
 
 def _toy_source() -> str:
-    blocks = re.findall(r"```python toy-env\n(.*?)```", _text(), re.S)
-    assert len(blocks) == 1, "the page must hold exactly one ```python toy-env block"
-    return blocks[0]
+    return doc_page.tagged_block(PAGE, "toy-env")
 
 
 def _contract_rows() -> list[list[str]]:
-    """The cells of the table under '## The contract' (header and rule dropped)."""
-    section = _text().split("## The contract", 1)[1].split("\n## ", 1)[0]
-    lines = [ln for ln in section.splitlines() if ln.startswith("|")]
-    return [[c.strip() for c in ln.strip("|").split(" | ")] for ln in lines[2:]]
+    return doc_page.contract_rows(PAGE)
 
 
-def _member(cell: str) -> str:
-    """``reset(rng, task_params=None)`` -> ``reset``."""
-    return re.match(r"`(\w+)", cell).group(1)
-
-
-def _source_path(path: str) -> str:
-    """A path as the page writes it: under ``pair_jax/`` or from the repository root."""
-    for base in (os.path.join(ROOT, "pair_jax"), ROOT):
-        if os.path.exists(os.path.join(base, path)):
-            return os.path.join(base, path)
-    raise AssertionError(f"the page names {path}, which does not exist")
+_member = doc_page.member
+_source_path = doc_page.source_path
 
 
 @pytest.fixture(scope="module")
@@ -116,13 +100,7 @@ def test_the_table_names_every_public_member_of_goal_env():
 
 
 def test_the_named_readers_exist_and_read_the_member():
-    wrong = []
-    for row in _contract_rows():
-        name, readers = _member(row[0]), row[3]
-        for path in re.findall(r"`([\w/]+\.py)`", readers):
-            with open(_source_path(path)) as f:
-                if name not in f.read():
-                    wrong.append(f"{path} is named as a reader of {name} but never names it")
+    wrong = doc_page.readers_that_do_not_read(PAGE, 3)
     for path, ident in re.findall(r"`([\w/]+\.py)` `(\w+)`", _text()):
         with open(_source_path(path)) as f:
             if not re.search(rf"^\s*(def|class) {ident}\b", f.read(), re.M):
@@ -131,7 +109,7 @@ def test_the_named_readers_exist_and_read_the_member():
 
 
 def test_every_python_block_compiles():
-    for k, block in enumerate(re.findall(r"```python[^\n]*\n(.*?)```", _text(), re.S)):
+    for k, block in enumerate(doc_page.python_blocks(PAGE)):
         compile(block, f"{PAGE}:block {k}", "exec")
 
 

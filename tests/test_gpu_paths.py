@@ -14,7 +14,6 @@ sizes (slow).
 from __future__ import annotations
 
 import io
-import typing
 
 import jax
 import numpy as np
@@ -22,7 +21,7 @@ import pytest
 
 import envs_mjx
 from pair_jax.nets import dt as dt_nets
-from pair_jax import config, presets
+from pair_jax import algorithms, config, presets
 from pair_jax.run import loop
 from pair_jax.run import memory
 from pair_jax.run.build import make_trainer
@@ -32,7 +31,7 @@ from tests.test_phase import tiny_line
 
 envs_mjx.registry.setdefault("level_line", LevelLine)
 
-ALGOS = typing.get_args(typing.get_type_hints(config.TrainConfig)["algo"])
+ALGOS = tuple(algorithms.ALGORITHMS)
 
 # the algorithms' own knobs at tiny sizes (phasic AWAC: its own collection; DT: a small
 # transformer)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import dataclasses
 import io
 import math
-import typing
 
 import jax
 import jax.numpy as jnp
@@ -24,6 +23,7 @@ from pair_jax.blocks import bc
 from pair_jax.blocks import sil as sil_loss_mod
 from pair_jax import algorithms, cli, config, presets
 from pair_jax.blocks import ppo
+from pair_jax.hyper import BCHyper, PPOHyper
 from pair_jax.blocks.episodes import ONLINE, REDUCTION, RELABELED, Episodes, store_add, store_init
 from pair_jax.nets.networks import make_networks
 from pair_jax.run import loop
@@ -50,12 +50,16 @@ envs_mjx.registry.setdefault("push_near", NearPush)
 
 
 # ----------------------------------------------------------------- config, CLI
-def test_algo_choices_are_the_algorithm_table():
-    choices = typing.get_args(config.TrainConfig.__dataclass_fields__["algo"].type)
-    if not choices:  # postponed annotations: resolve the string
-        hints = typing.get_type_hints(config.TrainConfig)
-        choices = typing.get_args(hints["algo"])
-    assert set(choices) == set(algorithms.ALGORITHMS)
+def test_algo_is_checked_against_the_algorithm_table():
+    # ``algo`` is a name of the registry (one registered at run time is one too:
+    # docs/adding-an-algorithm.md); its --help names every built-in algorithm
+    import inspect
+    import re
+
+    doc = re.search(r'algo: str = "pair"\n\s*"""(.*?)"""', inspect.getsource(config), re.S)
+    assert all(re.search(rf"\b{name}\b", doc.group(1)) for name in algorithms.ALGORITHMS)
+    with pytest.raises(config.ConfigError, match="unknown algorithm 'nope'"):
+        config.TrainConfig(algo="nope").validate()
     a = algorithms.ALGORITHMS
     assert a["pair"].relabel and a["pair"].reduction and a["pair"].offline_bc
     assert not a["pair_no_reduction"].reduction and not a["pair_no_relabel"].relabel
@@ -169,10 +173,10 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
     # 3 demonstrations (5 + 3 + 2 = 10 transitions) in a store of 4 slots of length 6
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3), (-0.2, 0.0, [2, 2])], 4, 6)
     cfg = config.BCConfig(epochs=30, batch_size=4, learning_rate=1e-2)
-    opt = bc.make_bc_optimizer(cfg)
-    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9))
+    opt = bc.make_bc_optimizer(cfg, BCHyper.of(cfg))
+    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9, 10))
     new, opt_state, m = run(nets, opt, params, opt.init(params["policy"]), store,
-                            jax.random.PRNGKey(1), cfg, 0.99, 0.95, weighted)
+                            jax.random.PRNGKey(1), cfg, 0.99, 0.95, weighted, BCHyper.of(cfg))
     assert int(m["bc/steps"]) == 30 * math.ceil(10 / 4)  # empty slots cost no steps
     jax.tree.map(np.testing.assert_array_equal, new["value"], params["value"])
     jax.tree.map(np.testing.assert_array_equal, new["obs_stats"], params["obs_stats"])
@@ -189,26 +193,28 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
 def test_offline_bc_logs_the_floored_fraction_and_may_leave_gradients_unclipped(line_nets):
     nets, params = line_nets
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3)], 4, 6)
-    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9))
+    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9, 10))
     fracs = {}
     for floor in (0.0, None):  # every log-prob of 3 bins is below 0; none is below -inf
         cfg = config.BCConfig(epochs=1, batch_size=4, log_prob_floor=floor)
-        opt = bc.make_bc_optimizer(cfg)
+        opt = bc.make_bc_optimizer(cfg, BCHyper.of(cfg))
         _, _, m = run(nets, opt, params, opt.init(params["policy"]), store,
-                      jax.random.PRNGKey(1), cfg, 0.99, 0.95, True)
+                      jax.random.PRNGKey(1), cfg, 0.99, 0.95, True, BCHyper.of(cfg))
         fracs[floor] = float(m["bc/floored_frac"])
     assert fracs == {0.0: 1.0, None: 0.0}
     # no clipping (the authors' train_from_dataset): same optimiser state, larger steps
     clipped = config.BCConfig(max_grad_norm=1e-6, learning_rate=1e-2)
     free = dataclasses.replace(clipped, max_grad_norm=None)
     free.validate()
-    states = [bc.make_bc_optimizer(c).init(params["policy"]) for c in (clipped, free)]
+    states = [bc.make_bc_optimizer(c, BCHyper.of(c)).init(params["policy"])
+              for c in (clipped, free)]
     assert jax.tree.structure(states[0]) == jax.tree.structure(states[1])
     moved = []
     for c in (clipped, free):
-        opt = bc.make_bc_optimizer(c)
+        opt = bc.make_bc_optimizer(c, BCHyper.of(c))
         new, _, _ = run(nets, opt, params, opt.init(params["policy"]), store,
-                        jax.random.PRNGKey(1), dataclasses.replace(c, epochs=1), 0.99, 0.95, True)
+                        jax.random.PRNGKey(1), dataclasses.replace(c, epochs=1), 0.99, 0.95, True,
+                        BCHyper.of(c))
         moved.append(float(optax.tree.norm(jax.tree.map(jnp.subtract, new["policy"],
                                                         params["policy"]))))
     assert moved[1] > 10 * moved[0] > 0
@@ -239,10 +245,10 @@ def test_sample_sl_batch_and_joint_loss(line_nets):
                    value_sparse=jnp.zeros(256))
     pcfg = config.PPOConfig()
     joint = sil_loss_mod.JointBatch(rl=rl, sl=sl)
-    rl_loss, _ = ppo.ppo_loss(params, nets, rl, pcfg)
+    rl_loss, _ = ppo.ppo_loss(params, nets, rl, pcfg, PPOHyper.of(pcfg))
     sil, _ = sil_loss_mod.sil_loss(params, nets, sl, 0.01, -14.0)
-    total, m = sil_loss_mod.joint_loss(params, nets, joint, pcfg, sl_coef=0.1, sl_value_coef=0.01,
-                                       log_prob_floor=-14.0)
+    total, m = sil_loss_mod.joint_loss(params, nets, joint, pcfg, PPOHyper.of(pcfg), sl_coef=0.1,
+                                       sl_value_coef=0.01, log_prob_floor=-14.0)
     np.testing.assert_allclose(total, rl_loss + 0.1 * sil, rtol=1e-6)
     assert float(sil) > 0 and "loss/sl" in m and joint.obs.shape == (256, 2)
 
