@@ -1,10 +1,11 @@
 """The GoalEnv contract: goal-conditioned environments as pure functions on MJX.
 
-Every environment follows brax's ``Env`` interface (``reset(rng) -> State``,
-``step(state, action) -> State``, ``observation_size``, ``action_size``), so brax's
-wrappers and trainers run on it unchanged, and adds what goal-conditioned learning
-needs (see ``GoalEnv``). Physics is ``mujoco.mjx`` used directly; brax contributes
-only its interface and ``State`` container.
+Every environment follows brax's ``Env`` interface (``reset(rng, task_params=None) ->
+State``, ``step(state, action) -> State``, ``observation_size``, ``action_size``), so
+brax's wrappers and trainers run on it unchanged, and adds what goal-conditioned learning
+needs (see ``GoalEnv``; the contract's table: ``docs/adding-an-environment.md``). Physics
+is ``mujoco.mjx`` through ``envs_mjx.physics`` (MJX's JAX implementation or MuJoCo
+Warp, an env option); brax contributes only its interface and ``State`` container.
 
 Conventions shared by all environments:
 

@@ -40,8 +40,9 @@ The parts are named here and resolved in one table, ``pair_jax.trainers.parts``:
 ``Algorithm.trainer`` the trainer (``ppo`` or ``phase``), ``Algorithm.networks`` the
 networks with their collection (``default`` or ``dt``), ``Algorithm.online`` the
 online learner (``ppo`` or ``awac``) and ``Algorithm.offline`` the offline step, one
-signature ``step(trainer, state, dataset, rng) -> (state, metrics)`` (``awbc``,
-``awac``, ``dt``). ``pair.warm_start`` (any phasic algorithm) first fills the
+signature ``step(state, dataset, rng, hp) -> (state, metrics)`` (``awbc``, ``awac``,
+``dt``). A new algorithm is an entry of ``ALGORITHMS`` naming its parts
+(``docs/adding-an-algorithm.md``). ``pair.warm_start`` (any phasic algorithm) first fills the
 dataset with a random policy's successes and relabeled failures and runs one
 offline phase on it (paper Sec. 6.1, B.2.1).
 

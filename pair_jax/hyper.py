@@ -6,8 +6,9 @@ by arithmetic inside the step (no shape, no Python branch on their value), so th
 apart from it as ``Hyper``, a pytree whose leaves are scalars: ``of(cfg)`` holds the
 config's numbers (constants of a one-lane program), and a sweep (``run.sweep``,
 ``pair_jax.sweep``) replaces the swept leaves by traced ``[L]`` values that one ``vmap``
-maps over together with the seeds (``pair_jax.trainers.lanes``). A step takes the config
-through the parts it was built from and ``Hyper`` as an argument: ``step(state, hp)``.
+maps over together with the seeds (``pair_jax.trainers.program``, ``Program.step_lanes``). A step takes the config
+through the parts it was built from and ``Hyper`` as an argument: ``step(state, hp)``;
+every block takes its section (``PPOHyper``, ...) as a required argument.
 
 A leaf that is ``None`` (``pair.bc.weight_clip`` unset: no clip) is no leaf at all; a
 block branches on whether a setting is given, never on whether it is traced.
