@@ -7,9 +7,9 @@ PAIR ran 1e7 samples of the stacking GPU preset at curriculum level 1 with succe
 ``AutoReset``-wrapped env of ``pair_jax.blocks.rollout``), one episode per env, with
 these actors (``MODES``):
 
-* ``scripted``: ``checks.script_step``, the env's scripted pick-and-place (started in
-  LIFT when the target starts in the gripper, ``checks.script_start``);
-* ``reactive``: ``checks.reactive_step``, the stateless scripted controller of any
+* ``scripted``: ``scripts.script_step``, the env's scripted pick-and-place (started in
+  LIFT when the target starts in the gripper, ``scripts.script_start``);
+* ``reactive``: ``scripts.reactive_step``, the stateless scripted controller of any
   level (it builds the base first when the goal needs one);
 * ``random``: uniform random action bins;
 * ``open_up``: open the gripper for 3 steps, then move straight up;
@@ -18,7 +18,7 @@ these actors (``MODES``):
 
 Rows are split by curriculum level (every episode of a row at that level: the task
 parameters one-hot) and by the start: ``gripper`` (the target starts between the
-fingers, ``checks.target_held``) or ``table``. Each failed episode is charged to the
+fingers, ``scripts.target_held``) or ``table``. Each failed episode is charged to the
 first success condition that fails at its last step: ``place`` (the target more than
 ``goal_threshold`` from the goal), ``eef`` (the eef within ``eef_clearance`` of the
 goal), ``rest`` (in place and clear, not at rest: success is their product, so a
@@ -79,7 +79,7 @@ def make_program(env, nets, length: int):
     import jax.numpy as jnp
 
     from envs_mjx.base import bins_to_action
-    from envs_mjx.stacking import checks
+    from envs_mjx.stacking import scripts
     from envs_mjx.wrappers import AutoReset
 
     auto, nb = AutoReset(env), env.action_bins
@@ -87,8 +87,8 @@ def make_program(env, nets, length: int):
     def scripted_actions(state, script, modes, key):
         """Env actions ``[B, 4]`` of the script-like modes, and the scripts' next states."""
         def one(obs, steps, s, mode, k):
-            bins_s, s = checks.script_step(env, obs, s)
-            by_mode = jnp.stack([bins_s, checks.reactive_step(env, obs),
+            bins_s, s = scripts.script_step(env, obs, s)
+            by_mode = jnp.stack([bins_s, scripts.reactive_step(env, obs),
                                  jax.random.randint(k, (4,), 0, nb), open_up_bins(env, steps)])
             return bins_to_action(by_mode[jnp.minimum(mode, OPEN_UP)], nb), s
 
@@ -107,7 +107,7 @@ def make_program(env, nets, length: int):
             action = jnp.where(pick == POLICY_DET, a_det,
                                jnp.where(pick == POLICY_SAMPLE, a_smp, a_script))
             st = jax.vmap(auto.step)(st, action)
-            fresh = jax.vmap(checks.script_start, in_axes=(None, 0))(env, st.obs)
+            fresh = jax.vmap(scripts.script_start, in_axes=(None, 0))(env, st.obs)
             sc = jax.tree.map(lambda f, o: jnp.where(st.done.reshape((-1,) + (1,) * (o.ndim - 1))
                                                      > 0.5, f, o), fresh, sc)
             out = {"success": st.info["success"], "done": st.done,
@@ -129,7 +129,7 @@ def first_episodes(env, out: dict, start_obs) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from envs_mjx.stacking import checks
+    from envs_mjx.stacking import scripts
 
     done = np.asarray(out["done"]) > 0.5  # [T, B]
     b = done.shape[1]
@@ -144,7 +144,7 @@ def first_episodes(env, out: dict, start_obs) -> dict:
                        > env.config.eef_clearance)
     fail = np.where(~in_place, 0, np.where(~clear, 1, 2))
     fail = np.where(success | ~ended, -1, fail)
-    held = np.asarray(jax.vmap(checks.target_held, in_axes=(None, 0))(env, start_obs))
+    held = np.asarray(jax.vmap(scripts.target_held, in_axes=(None, 0))(env, start_obs))
     return {"ended": ended, "success": success, "held": held, "fail": fail}
 
 
@@ -193,7 +193,7 @@ def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), mode
     import jax.numpy as jnp
     import numpy as np
 
-    from envs_mjx.stacking import checks
+    from envs_mjx.stacking import scripts
     from envs_mjx.stacking.tasks import time_limit
     from envs_mjx.wrappers import AutoReset
     from pair_jax.trainers.parts import default_networks
@@ -208,7 +208,7 @@ def run_probe(envs: int = 32, levels=(1, 2), seed: int = 0, env_options=(), mode
     length = int(max(int(time_limit(level, env.config)) for level in levels))
     t0 = time.time()
     state = jax.jit(jax.vmap(AutoReset(env).reset))(reset_keys, task_params)
-    script = jax.vmap(checks.script_start, in_axes=(None, 0))(env, state.obs)
+    script = jax.vmap(scripts.script_start, in_axes=(None, 0))(env, state.obs)
     program = make_program(env, nets, length)
     out = jax.block_until_ready(program(state, script, jnp.asarray(md), params, keys["run"]))
     seconds = time.time() - t0

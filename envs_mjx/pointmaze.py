@@ -1,7 +1,7 @@
 """Point Maze: a point mass in Ant Maze's U maze on MJX, cheap enough for a CPU.
 
 The paper's AntMaze (B.1.2) without the ant: the same layout and scale
-(``envs_mjx.antmaze.MAZE_LAYOUT``, 8 m cells, corridor (0,0) -> (16,0) -> (16,16) ->
+(``envs_mjx.maze.MAZE_LAYOUT``, 8 m cells, corridor (0,0) -> (16,0) -> (16,16) ->
 (0,16), free space x, y in ``[-4, 20]``), the same task sampler (start and goal
 uniform over the free space, ``start_margin`` / ``goal_margin`` from every wall), the
 same success radius (2 m) and the same named task ``"hard"``: from the start cell
@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import mujoco
 
 from envs_mjx import physics
-from envs_mjx.antmaze import MazeEnv
+from envs_mjx.maze import MazeEnv
 from envs_mjx.base import State
 
 _ASSET = os.path.join(os.path.dirname(__file__), "assets", "pointmaze.xml")

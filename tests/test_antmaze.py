@@ -17,16 +17,15 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.antmaze import (
+from envs_mjx.antmaze import AntMaze, torso_up_z
+from envs_mjx.maze import (
     CELL_SIZE,
     MAZE_LAYOUT,
-    AntMaze,
     cell_center,
     free_cells_connected,
     free_rectangles,
     maze_free_cells,
     maze_walls,
-    torso_up_z,
     xy_to_cell,
 )
 from envs_mjx.base import Snapshot

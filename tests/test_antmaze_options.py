@@ -15,12 +15,14 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.antmaze import MAZE_LAYOUT, AntMaze, free_rectangles, maze_walls, xy_to_cell
+from envs_mjx.antmaze import AntMaze
+from envs_mjx.maze import MAZE_LAYOUT, free_rectangles, maze_walls, xy_to_cell
 from envs_mjx.base import Snapshot
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks import ppo
 from pair_jax.blocks.rollout import Transition
 from pair_jax.config import NetworkConfig, PPOConfig
+from pair_jax.hyper import PPOHyper
 from pair_jax.nets.networks import make_networks
 from tests.goal_contract import batched_fns
 
@@ -218,7 +220,8 @@ def test_ppo_does_not_bootstrap_from_a_failure_end():
                         reward=jnp.zeros((1, 1)), success=jnp.zeros((1, 1)),
                         truncation=jnp.full((1, 1), truncation), done=jnp.ones((1, 1)),
                         next_obs=nxt, achieved_goal=jnp.zeros((1, 1, 2)))
-        batch, _ = ppo.ppo_batch(nets, params, tr, PPOConfig(), intrinsic_on=False)
+        cfg = PPOConfig()
+        batch, _ = ppo.ppo_batch(nets, params, tr, cfg, PPOHyper.of(cfg), intrinsic_on=False)
         return float(batch.return_sparse[0])
 
     gamma = PPOConfig().gamma

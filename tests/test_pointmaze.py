@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import envs_mjx
-from envs_mjx.antmaze import MAZE_LAYOUT, free_rectangles, maze_free_cells, xy_to_cell
+from envs_mjx.maze import MAZE_LAYOUT, free_rectangles, maze_free_cells, xy_to_cell
 from envs_mjx.base import Snapshot
 from envs_mjx.pointmaze import PointMaze
 from pair_jax import config, hyper, presets

@@ -5,7 +5,7 @@ The probe's bookkeeping (which episode, which failed condition, the table's rows
 checked on hand-made outputs, eagerly. The physics tests compile one MJX program each
 (about a minute on a 2-core CPU): the stacking GPU preset's env at level 1, stepped by
 ``pair_jax.blocks.rollout.env_step`` (the step the trainer's rollout and collection
-take) with the stateless scripted controller (``checks.reactive_step``) as the policy;
+take) with the stateless scripted controller (``scripts.reactive_step``) as the policy;
 the ``Transition`` fields the PPO loss reads (reward, success, done) must equal the env's
 own success test (``env.success`` on the state before any auto-reset), with the rest
 check deciding some steps (cubes dropped onto the goal). Under ``rest_check=simulate``
@@ -24,7 +24,7 @@ import pytest
 from brax.envs.base import Wrapper
 
 from envs_mjx.base import bins_to_action
-from envs_mjx.stacking import CUBE_DIM, HALF, ROBOT_DIM, checks
+from envs_mjx.stacking import CUBE_DIM, HALF, ROBOT_DIM, scripts
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks.rollout import env_step
 
@@ -61,7 +61,7 @@ class EnvSays(Wrapper):
 
 
 class ReactiveNets:
-    """``checks.reactive_step`` as the trainer's networks: ``act(params, obs, rng,
+    """``scripts.reactive_step`` as the trainer's networks: ``act(params, obs, rng,
     deterministic) -> (bins, env_action, log_prob)``; ``params`` is each env's release
     height ``[B]``."""
 
@@ -70,7 +70,7 @@ class ReactiveNets:
 
     def act(self, params, obs, rng, deterministic=False):
         del rng, deterministic
-        bins = jax.vmap(lambda o, h: checks.reactive_step(self.env, o, release_height=h))(
+        bins = jax.vmap(lambda o, h: scripts.reactive_step(self.env, o, release_height=h))(
             obs, params)
         return bins, bins_to_action(bins, self.env.action_bins), jnp.zeros(obs.shape[0])
 
@@ -185,13 +185,13 @@ def test_reactive_controller_phases():
     the goal with the cube it lowers, at the release point it opens without moving, and
     with the cube in place it retreats upward; at level 2 it fetches another cube first."""
     env, _ = stacking_probe.probe_env()
-    nb, mid, op = env.action_bins, (env.action_bins - 1) // 2, int(checks.open_bin(env))
-    assert op < nb - 1 and checks.SCRIPT_OPEN > checks.HELD_FINGER  # open is not a grip
+    nb, mid, op = env.action_bins, (env.action_bins - 1) // 2, int(scripts.open_bin(env))
+    assert op < nb - 1 and scripts.SCRIPT_OPEN > scripts.HELD_FINGER  # open is not a grip
     goal = np.array([0.4, 0.0, HALF])
     cube = np.array([0.3, 0.1, HALF])
 
     def act(obs, h=0.0):
-        return np.asarray(checks.reactive_step(env, jnp.asarray(obs), release_height=h))
+        return np.asarray(scripts.reactive_step(env, jnp.asarray(obs), release_height=h))
 
     above = act(_obs(env, cube + [0, 0, 0.1], cube, goal))
     assert above[2] < mid and above[3] == op  # down, open
@@ -227,16 +227,16 @@ def test_script_rises_first_with_closed_fingers():
     goal = np.array([0.489, -0.113, 0.225])  # on a 4-cube tower: safe height 0.295
     cube = np.array([0.416, 0.042, HALF])
     obs = jnp.asarray(_obs(env, [0.5, -0.186, 0.15], cube, goal))
-    bins, s = checks.script_step(env, obs, checks.script_start(env, obs))
+    bins, s = scripts.script_step(env, obs, scripts.script_start(env, obs))
     np.testing.assert_array_equal(np.asarray(bins), [mid, mid, env.action_bins - 1, 0])
-    assert int(s.phase) == checks.APPROACH
+    assert int(s.phase) == scripts.APPROACH
     high = jnp.asarray(_obs(env, [0.5, -0.186, 0.295], cube, goal))
-    bins, s = checks.script_step(env, high, checks.script_start(env, high))
-    assert bins[0] < mid and bins[1] > mid and int(bins[3]) == int(checks.open_bin(env))
+    bins, s = scripts.script_step(env, high, scripts.script_start(env, high))
+    assert bins[0] < mid and bins[1] > mid and int(bins[3]) == int(scripts.open_bin(env))
     # the in-gripper start begins with the lift, fingers closed
     held = jnp.asarray(_obs(env, [0.3, 0.1, 0.15], [0.3, 0.1, 0.15], goal, HALF))
-    assert int(checks.script_start(env, held).phase) == checks.LIFT
-    assert int(checks.script_step(env, held, checks.script_start(env, held))[0][3]) == 0
+    assert int(scripts.script_start(env, held).phase) == scripts.LIFT
+    assert int(scripts.script_step(env, held, scripts.script_start(env, held))[0][3]) == 0
 
 
 # ------------------------------------------------------------------ physics

@@ -2,7 +2,7 @@
   Ant Maze (PAIR paper, Appendix B.1.2): the U-shaped maze of Nachum et al. (2018),
   built for MJX speed.
 
-  Maze: 8 m cells; layout (envs_mjx/antmaze.py, MAZE_LAYOUT), row i / column j:
+  Maze: 8 m cells; layout (envs_mjx/maze.py, MAZE_LAYOUT), row i / column j:
       1 1 1 1 1        row 0   y = -8
       1 r 0 0 1        row 1   y =  0
       1 1 1 0 1        row 2   y =  8

@@ -1,5 +1,5 @@
 <!--
-  Point Maze: a point mass in the U-maze of Ant Maze (envs_mjx/antmaze.py, MAZE_LAYOUT,
+  Point Maze: a point mass in the U-maze of Ant Maze (envs_mjx/maze.py, MAZE_LAYOUT,
   8 m cells, the same world frame: the start cell r at (0, 0), the corridor
   (0,0) -> (16,0) -> (16,16) -> (0,16), free space x, y in [-4, 20]); built for CPU speed.
 

@@ -25,6 +25,8 @@ Modules, each importing only those below it:
   tower, penetration) as batched rollouts over an env, shared by the tests and
   ``benchmarks/stacking_physics.py`` (not imported here: ``from envs_mjx.stacking
   import checks``);
+* ``scripts``: the scripted controllers (the pick-and-place state machine and a
+  stateless one of any level) that the checks and ``benchmarks/stacking_probe.py`` drive;
 * ``env``: the ``Stacking`` GoalEnv (step, observation, success, goal operations);
 * ``tasks``: task sampling (``Layout``, placement, time limits, tower heights);
 * ``scene``: the MJCF (``stacking_xml``);
