@@ -601,6 +601,9 @@ class TrainConfig:
         Static: the config alone (no devices, no env built). What needs the runtime
         (devices, the env's shapes, the memory estimate) is ``pair_jax.run.build``'s
         pre-flight, which ``make_trainer`` runs."""
+        if self.algo not in algorithms.ALGORITHMS:
+            raise ConfigError(f"algo (--algo): unknown algorithm {self.algo!r}; known: "
+                              f"{sorted(algorithms.ALGORITHMS)}")
         if self.env not in envs_mjx.registry:
             raise ConfigError(
                 f"env: unknown env {self.env!r}; known envs: {sorted(envs_mjx.registry)}"
@@ -648,9 +651,6 @@ class TrainConfig:
         if "/" in self.run_name() or self.run_name() in (".", ".."):
             raise ConfigError(f"run.name: {self.run_name()!r} is not a valid directory name")
         del r
-        if self.algo not in algorithms.ALGORITHMS:
-            raise ConfigError(f"algo: unknown algorithm {self.algo!r}; known: "
-                              f"{sorted(algorithms.ALGORITHMS)}")
         if self.algo != "ppo":
             self.pair.validate("pair")
             algorithms.validate(self, ConfigError)

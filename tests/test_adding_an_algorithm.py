@@ -75,8 +75,8 @@ def reinforce():
     module.__file__ = PAGE
     sys.modules["reinforce"] = module  # dataclasses look their module up
     envs_mjx.registry.setdefault("line_reach", LineReach)
-    had_preset = "line_reach" in presets.PRESETS
-    presets.PRESETS.setdefault("line_reach", _line_preset)
+    old_preset = presets.PRESETS.get("line_reach")  # another module's (test_benchmarks)
+    presets.PRESETS["line_reach"] = _line_preset
     try:
         exec(compile(doc_page.tagged_block(PAGE, "reinforce"), f"{PAGE}:reinforce", "exec"), module.__dict__)
         yield module
@@ -84,8 +84,10 @@ def reinforce():
         parts.ONLINE.pop("reinforce", None)
         algorithms.ALGORITHMS.pop("reinforce", None)
         sys.modules.pop("reinforce", None)
-        if not had_preset:
+        if old_preset is None:
             presets.PRESETS.pop("line_reach", None)
+        else:
+            presets.PRESETS["line_reach"] = old_preset
 
 
 def _argv(tmp_path, name: str, *extra: str) -> list[str]:

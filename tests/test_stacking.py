@@ -259,7 +259,7 @@ def test_package_imports_point_down():
     import ast
     import pathlib
 
-    layers = ["checks", "env", "tasks", "scene", "kinematics", "config", "geometry"]
+    layers = ["checks", "scripts", "env", "tasks", "scene", "kinematics", "config", "geometry"]
     root = pathlib.Path(envs_mjx.__file__).parent / "stacking"
     assert sorted(p.stem for p in root.glob("*.py")) == sorted(layers + ["__init__"])
     for name in layers:

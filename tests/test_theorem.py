@@ -33,9 +33,9 @@ import pytest
 from flax import struct
 
 from envs_mjx.base import GoalEnv, Snapshot, State, bins_to_action
-from pair_jax import algorithms
+from pair_jax import algorithms, hyper
 from pair_jax.blocks import bc
-from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig, RelabelConfig
+from pair_jax.config import CEMConfig, PAIRConfig, ReductionConfig, RelabelConfig, TrainConfig
 from pair_jax.trainers import phase
 from pair_jax.blocks.episodes import (
     ONLINE,
@@ -200,6 +200,7 @@ def make_phase(depth: int, algo_name: str):
     algo = algorithms.ALGORITHMS[algo_name]
     cfg = PAIRConfig(relabel=RelabelConfig(strategy="random"),
                      reduction=ReductionConfig(cem=CEMConfig(population=512)))
+    hp = hyper.of(TrainConfig(pair=cfg))
     pairs = np.array([(s, g) for s in range(depth) for g in range(s + 1, depth + 1)], np.float32)
     starts, goals = jnp.asarray(pairs[:, 0]), jnp.asarray(pairs[:, 1])
     num = len(pairs)
@@ -219,7 +220,7 @@ def make_phase(depth: int, algo_name: str):
         demos = store_add(store(3 * num), eps, eps.success)
         failures = store_add(store(num), eps, ~eps.success)
         demos, metrics, steps = phase.augment(env, act, table_value(values), demos, failures,
-                                              k_aug, algo, cfg)
+                                              k_aug, algo, cfg, hp)
         return tabular_bc(table, demos, values), {**metrics, "reduction_steps": steps}
 
     return run
