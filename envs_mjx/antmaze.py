@@ -235,13 +235,11 @@ class AntMaze(MazeEnv):
         the goal region and reports success at the time limit if the goal was reached;
         ``reward="dense"`` adds the step's progress toward the goal (m) to the reward."""
         c = self.config
-        ctrl = jnp.clip(action, -1.0, 1.0) * c.action_scale
-        data = state.pipeline_state.replace(ctrl=ctrl)
-        data, overflow = self.physics.substeps(data, c.substeps)
+        data, obs, physics_info = self._advance(state, action)
         goal, xy = state.info["goal"], data.qpos[:2]
         inside = self.reward(xy, goal)
         reached = jnp.maximum(state.info["reached"], inside)
-        success = None  # the base's: inside the goal region now
+        success = inside  # the base's default: inside the goal region now
         if c.on_success == "continue":
             at_limit = state.info["steps"] + 1 >= self.episode_length
             success = reached * at_limit.astype(jnp.float32)
@@ -251,12 +249,11 @@ class AntMaze(MazeEnv):
             failure = ((z < c.healthy_z[0]) | (z > c.healthy_z[1])
                        | (torso_up_z(data.qpos[3:7]) < 0.0)).astype(jnp.float32)
         travel = jnp.linalg.norm(xy - state.info["start_xy"])
-        info = {**self.physics.info(overflow), "reached": reached,
+        info = {**physics_info, "reached": reached,
                 "max_travel": jnp.maximum(state.info["max_travel"], travel)}
-        obs = self._obs(data.qpos, data.qvel, goal)
         next_state = self.finish_step(state, data, obs, xy, success=success, info=info,
                                       failure=failure)
-        reward = inside if c.on_success == "continue" else next_state.reward
+        reward = inside  # also under "continue", where success waits for the time limit
         if c.reward == "dense":
             reward = reward + (self.goal_distance(state.info["achieved_goal"], goal)
                                - self.goal_distance(xy, goal))

@@ -175,7 +175,6 @@ class MazeEnv(GoalEnv):
         and builds the MJX model; the actuators' ctrlrange follows ``action_scale``. The
         hard task and the distance bands scale with the cells."""
         cell = getattr(config, "cell_size", CELL_SIZE)
-        self.cell_size = cell
         self.config = config
         self.episode_length = config.episode_length
         self.success_threshold = config.success_threshold
@@ -210,12 +209,17 @@ class MazeEnv(GoalEnv):
 
     # ------------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
+        data, obs, info = self._advance(state, action)
+        return self.finish_step(state, data, obs, data.qpos[:2], info=info)
+
+    def _advance(self, state: State, action: jax.Array):
+        """One control step's physics: ``(data, obs, physics info)``, before the episode's
+        bookkeeping (``finish_step``)."""
         ctrl = jnp.clip(action, -1.0, 1.0) * self.config.action_scale
         data = state.pipeline_state.replace(ctrl=ctrl)
         data, overflow = self.physics.substeps(data, self.config.substeps)
         obs = self._obs(data.qpos, data.qvel, state.info["goal"])
-        return self.finish_step(state, data, obs, data.qpos[:2],
-                                info=self.physics.info(overflow))
+        return data, obs, self.physics.info(overflow)
 
     @staticmethod
     def _obs(qpos, qvel, goal):

@@ -78,10 +78,13 @@ def _wall_distance(xy: np.ndarray) -> np.ndarray:
 
 
 def _snapshot_batch(xy, quat=(1.0, 0.0, 0.0, 0.0), z=0.55, qvel=None) -> Snapshot:
-    """A batch of ant states at torso positions ``xy [B, 2]`` in the home pose."""
-    home = np.array([0, 0, z, *quat, 0, 1, 0, -1, 0, -1, 0, 1], np.float32)
+    """A batch of ant states at torso positions ``xy [B, 2]`` in the home pose, the torso
+    at height ``z`` with orientation ``quat`` (shared, or one per ant)."""
+    home = np.array([0, 0, 0.55, 1, 0, 0, 0, 0, 1, 0, -1, 0, -1, 0, 1], np.float32)
     qpos = np.tile(home, (B, 1))
     qpos[:, :2] = xy
+    qpos[:, 2] = z
+    qpos[:, 3:7] = quat
     qvel = np.zeros((B, 14), np.float32) if qvel is None else np.asarray(qvel, np.float32)
     return Snapshot(qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
 

@@ -17,7 +17,6 @@ import pytest
 import envs_mjx
 from envs_mjx.antmaze import AntMaze
 from envs_mjx.maze import MAZE_LAYOUT, free_rectangles, maze_walls, xy_to_cell
-from envs_mjx.base import Snapshot
 from envs_mjx.wrappers import AutoReset
 from pair_jax.blocks import ppo
 from pair_jax.blocks.rollout import Transition
@@ -25,21 +24,10 @@ from pair_jax.config import NetworkConfig, PPOConfig
 from pair_jax.hyper import PPOHyper
 from pair_jax.nets.networks import make_networks
 from tests.goal_contract import batched_fns
+from tests.test_antmaze import B, _snapshot_batch as _snapshots
 
-B = 8
 LIMIT = 6  # the options env's time limit (control steps)
 RADII = (4.0, 8.0)
-
-
-def _snapshots(xy, quat=(1.0, 0.0, 0.0, 0.0), z=0.55) -> Snapshot:
-    """Ants in the home pose at torso positions ``xy [B, 2]`` (``z``, ``quat`` per batch
-    or shared)."""
-    home = np.array([0, 0, 0.55, 1, 0, 0, 0, 0, 1, 0, -1, 0, -1, 0, 1], np.float32)
-    qpos = np.tile(home, (B, 1))
-    qpos[:, :2] = xy
-    qpos[:, 2] = z
-    qpos[:, 3:7] = quat
-    return Snapshot(qpos=jnp.asarray(qpos), qvel=jnp.zeros((B, 14)))
 
 
 XY = np.array([[0.0, 0.0], [8.0, 0.0], [16.0, 0.0], [16.0, 8.0]] * 2, np.float32)
