@@ -44,6 +44,12 @@ goes on), or where its program would not fit the device's memory (the estimate o
 ``pair_jax.run.memory``, lanes being variants x seeds: Fig. 8's pair + pair_no_rint at the
 GPU scale needs about 92 GiB, so on an 80 GiB H100 its runs train apart).
 
+Seeds apart: an experiment with ``seeds_apart`` (AntMaze's Fig. 7 and 8: three PAIR lanes
+of the GPU preset ran out of an H100's 80 GB, one takes about 30 GB), or ``--seeds-apart``,
+trains each seed of a program as a program of its own, one after another: seed k of run
+``a`` in ``<runs-dir>/<experiment>/a.seed<k>/`` with its portable file ``a.seed<k>.pair``;
+the report gathers the seeds' rows under the run's label (its ``seed`` column the seed).
+
 After every stage the runner rewrites, under ``--out`` (``experiments/results``):
 - ``<experiment>.csv``: one row per evaluation and seed of each run (the members of a
   group under their own labels and algorithms; a run's rows come from its furthest-trained
@@ -118,6 +124,9 @@ class Experiment:
     """``pair-jax train`` flags of every run (before the run's own)"""
     env_options: tuple[str, ...] = ()
     """``KEY=VALUE`` env options of every run (before the run's own)"""
+    seeds_apart: bool = False
+    """train each seed as its own program (``<run>.seed<k>``), one after another: the
+    lanes of all seeds in one program do not fit one card"""
 
 
 _FIG6 = (
@@ -173,6 +182,9 @@ EXPERIMENTS: dict[str, Experiment] = {
         # every method with the distance curriculum: without it no method's ant travels
         # (antmaze-ladder, experiments/results/antmaze-diagnosis.md; docs/departures.md)
         flags=_DISTANCE_CURRICULUM, env_options=_RADII,
+        # three PAIR lanes of the GPU preset ran out of an H100's 80 GB (2026-12-22:
+        # experiments/results/antmaze-fig7/log-3seeds-oom.txt); one seed takes ~30 GB
+        seeds_apart=True,
         note="Fig. 7: only methods with task reduction reach non-zero hard-task success, "
              "PAIR best; GCSL fails (here every method with the distance curriculum)"),
     "pointmaze-fig7": Experiment(
@@ -189,6 +201,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     Run("pair-online-x0.25", "pair", ("--pair.online-steps", str(5 * 2**18)))),
         total_env_steps=100_000_000, stage_env_steps=10_000_000,
         stop_success=0.9, stop_after=3, flags=_DISTANCE_CURRICULUM, env_options=_RADII,
+        seeds_apart=True,  # as antmaze-fig7's
         note="Fig. 8: no reduction hurts most, no r_int slows PAIR, no relabeling barely "
              "matters; phases must not switch too often (here with the distance curriculum)"),
     "antmaze-explore": Experiment(
@@ -272,12 +285,28 @@ class Group:
     """the program's ``run.sweep`` entries (empty: one run)"""
     variant_of: tuple[int, ...] = ()
     """each member's variant (index into ``pair_jax.sweep.variants(sweep)``)"""
+    seed: int | None = None
+    """the one seed this program trains (``seeds_apart``); None: all the run's seeds"""
 
     @property
     def label(self) -> str:
-        """the program's name, its directory's (``a+b`` for a group; its portable file
-        is ``portable_name``'s)"""
-        return "+".join(r.label for r in self.runs)
+        """the program's name, its directory's (``a+b`` for a group, ``a.seed1`` for one
+        seed trained apart; its portable file is ``portable_name``'s)"""
+        return "+".join(r.label for r in self.runs) + (
+            "" if self.seed is None else f"{SEED_APART}{self.seed}")
+
+
+SEED_APART = ".seed"
+"""between a program's runs and its seed, for a seed trained apart (``pair.seed1``)"""
+
+
+def apart(exp: Experiment, group: Group, args) -> list[Group]:
+    """The programs of a group: itself, or one per seed where the experiment (or
+    ``--seeds-apart``) trains seeds apart."""
+    seeds = args.seeds or exp.seeds
+    if not (exp.seeds_apart or getattr(args, "seeds_apart", False)) or group.seed is not None:
+        return [group]
+    return [dataclasses.replace(group, seed=args.seed + k) for k in range(seeds)]
 
 
 GROUP_FILE = "group.json"
@@ -357,6 +386,9 @@ def group_config(name: str, exp: Experiment, group: Group, args, extra: list[str
     from pair_jax import config
 
     cfg = run_config(name, exp, group.runs[0], args, extra)
+    if group.seed is not None:
+        cfg = config.replace(cfg, **{"run.seed": group.seed, "run.num_seeds": 1,
+                                     "run.name": group.label})
     if len(group.runs) == 1:
         return cfg
     return config.replace(comparable(cfg), **{"run.sweep": group.sweep,
@@ -553,38 +585,51 @@ def should_stop(exp: Experiment, rows: list[dict], total: int) -> bool:
     return all(m >= exp.stop_success for _, m in means[-exp.stop_after:])
 
 
-def copies(runs_dir: str, label: str) -> list[tuple[str, int | None]]:
-    """Where a run's metrics may be: ``(its own directory, None)``, then ``(directory,
-    variant)`` of every group directory whose ``group.json`` lists it."""
-    out: list[tuple[str, int | None]] = [(os.path.join(runs_dir, label), None)]
+def copies(runs_dir: str, label: str) -> list[tuple[str, int | None, int | None]]:
+    """Where a run's metrics may be, as ``(directory, variant, seed)``: its own directory
+    (variant None), every group directory whose ``group.json`` lists it (its variant), and
+    each of those trained for one seed apart (``<program>.seed<k>``: seed k; else None)."""
+    out: list[tuple[str, int | None, int | None]] = [(os.path.join(runs_dir, label), None, None)]
     for d in sorted(os.listdir(runs_dir)) if os.path.isdir(runs_dir) else ():
-        path = os.path.join(runs_dir, d, GROUP_FILE)
-        if os.path.exists(path):
-            with open(path) as f:
+        program, sep, k = d.rpartition(SEED_APART)
+        seed = int(k) if sep and k.isdigit() else None
+        path = os.path.join(runs_dir, d)
+        if seed is not None and program == label:
+            out.append((path, None, seed))
+        elif d != label and os.path.exists(os.path.join(path, GROUP_FILE)):
+            with open(os.path.join(path, GROUP_FILE)) as f:
                 variants = json.load(f)["variants"]
             if label in variants:
-                out.append((os.path.join(runs_dir, d), int(variants[label])))
+                out.append((path, int(variants[label]), seed))
     return out
 
 
-def run_metrics(runs_dir: str, label: str) -> tuple[list[dict], str | None]:
-    """A run's metrics rows from its furthest-trained copy (``copies``; a tie goes to
-    the first) and that copy's group directory (None: its own directory)."""
-    best, best_steps, where = [], -1, None
-    for path, variant in copies(runs_dir, label):
+def run_metrics(runs_dir: str, label: str) -> tuple[list[dict], bool]:
+    """A run's metrics rows, and whether they are its own directory's file as it is
+    (False: a group's member or seeds trained apart, a CSV of their own for the plot). All
+    seeds in one program: its furthest-trained copy (``copies``; a tie goes to the first).
+    Seeds trained apart (where there are any): each seed's furthest-trained copy, its
+    rows' ``seed`` the program's."""
+    best: dict[int | None, tuple[int, list[dict], bool]] = {}
+    for path, variant, seed in copies(runs_dir, label):
         rows = read_metrics(path)
         if variant is not None:
             rows = variant_rows(rows, variant)
         steps = max((int(float(r["env_steps"])) for r in rows), default=-1)
-        if rows and steps > best_steps:
-            best, best_steps, where = rows, steps, (path if variant is not None else None)
-    return best, where
+        if rows and steps > best.get(seed, (-1,))[0]:
+            if seed is not None:
+                rows = [{**r, "seed": str(seed)} for r in rows]
+            best[seed] = (steps, rows, variant is None and seed is None)
+    seeds = sorted(k for k in best if k is not None)
+    if not seeds:
+        return (best[None][1], best[None][2]) if None in best else ([], True)
+    return [r for k in seeds for r in best[k][1]], False
 
 
 def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str]:
     """Rewrites the experiment's CSV, PNG and JSON summary; returns their paths. Each run's
     rows come from its furthest-trained copy (``run_metrics``: its own directory or a
-    group's)."""
+    group's), or from each of its seeds trained apart."""
     import tempfile
 
     from pair_jax import plotting
@@ -593,13 +638,13 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
     rows, per_run, curves = [], {}, {}
     split = tempfile.TemporaryDirectory()  # a group member's rows, as a CSV of its own
     for run in exp.runs:
-        metrics, group_dir = run_metrics(runs_dir, run.label)
+        metrics, own = run_metrics(runs_dir, run.label)
         r = evaluation_rows(name, run, metrics)
         if r:
             per_run[run.label] = r
             rows.extend(r)
             curves[run.label] = os.path.join(runs_dir, run.label)
-            if group_dir is not None:  # no variant column: one curve, named by the file
+            if not own:  # no variant column: one curve (a lane per seed), named by the file
                 curves[run.label] = os.path.join(split.name, run.label + ".csv")
                 columns = [k for k in dict.fromkeys(k for m in metrics for k in m)
                            if k != "variant"]
@@ -627,13 +672,15 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
     split.cleanup()
     json_path = os.path.join(args.out, f"{name}.json")
     with open(json_path, "w") as f:
-        json.dump(summary(name, exp, per_run, success_columns + train_columns), f, indent=2)
+        json.dump(summary(name, exp, per_run, success_columns + train_columns,
+                          exp.seeds_apart or getattr(args, "seeds_apart", False)), f, indent=2)
     return csv_path, png_path, json_path
 
 
 def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
-            success_columns: list[str]) -> dict:
-    """The experiment's JSON summary: per run, its last evaluation and its speed."""
+            success_columns: list[str], seeds_apart: bool = False) -> dict:
+    """The experiment's JSON summary: per run, its last evaluation and its speed
+    (``seeds_apart``: the seeds trained one after another, their clocks add up)."""
     import jax
 
     from benchmarks.workers import versions
@@ -642,9 +689,10 @@ def summary(name: str, exp: Experiment, per_run: dict[str, list[dict]],
     runs = {}
     for label, rows in per_run.items():
         final = final_rows(rows)
-        wall = max(r["wall_s"] for r in final)
+        walls = [r["wall_s"] for r in final]
+        wall = sum(walls) if seeds_apart else max(walls)  # together: one clock
         info = {"seeds": len(final), "env_steps": min(r["env_steps"] for r in final),
-                "wall_s": wall,  # the seeds train together: one clock
+                "wall_s": wall, "seeds_apart": seeds_apart,
                 "samples_per_s_all_seeds": round(sum(r["env_steps"] for r in final)
                                                  / max(wall, 1e-9))}
         for col in success_columns:
@@ -766,6 +814,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", default="gpu", choices=("cpu", "gpu"), help="preset scale")
     p.add_argument("--seeds", type=int, default=0, help="seeds per run (0: the experiment's)")
     p.add_argument("--seed", type=int, default=0, help="first seed")
+    p.add_argument("--seeds-apart", action="store_true",
+                   help="train each seed as its own program (<run>.seed<k>), one after "
+                        "another (the experiment's seeds_apart)")
     p.add_argument("--total-env-steps", type=int, default=0,
                    help="samples per run (0: the experiment's for the scale)")
     p.add_argument("--stage-env-steps", type=int, default=0,
@@ -838,7 +889,7 @@ def main(argv: list[str] | None = None) -> int:
             if why:
                 print(f"[{args.experiment}] {planned.label}: each run on its own ({why})",
                       flush=True)
-            programs.extend(settled)
+            programs.extend(p for g in settled for p in apart(exp, g, args))
         for group in programs:
             try:
                 status[group.label], first_stage_s = train_group(

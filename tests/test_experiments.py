@@ -524,3 +524,80 @@ def test_tiny_grouped_run_end_to_end_and_resume(tmp_path, monkeypatch):
               newline="") as f:
         metrics = list(csv.DictReader(f))
     assert [r["resumed_from"] for r in metrics][-2:] == ["ppo__ppo-ent0.pair"] * 2
+
+
+# --- seeds trained apart (antmaze-fig7 / fig8: three PAIR lanes do not fit 80 GB) -------
+
+def test_seeds_apart_plans_one_program_a_seed():
+    exp = runner.EXPERIMENTS["antmaze-fig7"]
+    assert exp.seeds_apart and runner.EXPERIMENTS["antmaze-fig8"].seeds_apart
+    g = runner.Group((exp.runs[0],))
+    programs = runner.apart(exp, g, _args(seeds=0, seed=4))
+    assert [p.label for p in programs] == ["pair.seed4", "pair.seed5", "pair.seed6"]
+    assert runner.apart(exp, programs[0], _args(seeds=0, seed=4)) == [programs[0]]
+    push = runner.EXPERIMENTS["push-fig5"]
+    assert runner.apart(push, g, _args(seeds=2)) == [g]  # together unless asked
+    assert [p.label for p in runner.apart(push, g, _args(seeds=2, seeds_apart=True))] == [
+        "pair.seed0", "pair.seed1"]
+    cfg = runner.group_config("push-fig5", push, programs[1], _args(scale="cpu"), [])
+    assert (cfg.run.seed, cfg.run.num_seeds, cfg.run.name) == (5, 1, "pair.seed5")
+
+
+def test_report_gathers_the_seeds_trained_apart(tmp_path):
+    """Each seed's directory (``<run>.seed<k>``) reaches the CSV under the run's label with
+    its seed; the summary counts the seeds and adds their clocks; a stale all-seeds copy
+    and another run whose name starts alike stay out."""
+    pytest.importorskip("matplotlib")
+    exp_dir = tmp_path / "runs" / "push-fig5"
+    for seed, ys in ((0, (0.2, 0.6)), (2, (0.4, 1.0))):
+        _write_metrics(str(exp_dir / f"pair.seed{seed}"), [
+            {"env_steps": 100 * (i + 1), "wall_s": 10.0 * (i + 1), "eval_success": y}
+            for i, y in enumerate(ys)])
+    _write_metrics(str(exp_dir / "pair"), [{"env_steps": 900, "wall_s": 1.0,
+                                            "eval_success": 0.0}])
+    _write_metrics(str(exp_dir / "pair_x.seed1"), [{"env_steps": 50, "wall_s": 1.0,
+                                                    "eval_success": 0.5}])
+    args = _args(runs_dir=str(tmp_path / "runs"), out=str(tmp_path / "out"))
+    csv_path, png, json_path = runner.write_report("push-fig5", runner.EXPERIMENTS["push-fig5"],
+                                                   args)
+    with open(csv_path, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["run"] == "pair"]
+    assert [(r["seed"], r["env_steps"], float(r["eval_success"])) for r in rows] == [
+        ("0", "100", 0.2), ("0", "200", 0.6), ("2", "100", 0.4), ("2", "200", 1.0)]
+    assert png and os.path.getsize(png) > 1000
+    pair = json.load(open(json_path))["runs"]["pair"]
+    assert pair["seeds"] == 2 and pair["eval_success"]["mean"] == pytest.approx(0.8)
+    assert pair["wall_s"] == pytest.approx(20.0)  # one program's clock: not apart here
+    args.seeds_apart = True
+    pair = json.load(open(runner.write_report("push-fig5", runner.EXPERIMENTS["push-fig5"],
+                                              args)[2]))["runs"]["pair"]
+    assert pair["wall_s"] == pytest.approx(40.0) and pair["seeds_apart"]
+
+
+@pytest.mark.slow  # two PPO programs on Push and a resume: a few minutes on 2 cores
+def test_tiny_run_with_seeds_apart_end_to_end_and_resume(tmp_path):
+    """``--seeds-apart``: each seed trains as its own program and portable file; a fresh
+    machine given the files finds both done and reports both seeds."""
+    common = ["push-fig5", "--scale", "cpu", "--runs", "ppo", "--seeds", "2", "--seed", "3",
+              "--seeds-apart", "--total-env-steps", "512", "--stage-env-steps", "512",
+              "--runs-dir", str(tmp_path / "runs"), "--out", str(tmp_path / "out"),
+              "--", "--run.eval-episodes", "8", "--run.iterations-per-call", "1",
+              "--ppo.num-envs", "32", "--ppo.unroll-length", "16"]  # 512 samples a call
+    assert runner.main(common) == 0
+    assert sorted(os.listdir(tmp_path / "runs" / "push-fig5")) == ["ppo.seed3", "ppo.seed4"]
+    assert sorted(os.listdir(tmp_path / "out" / "ckpt")) == ["ppo.seed3.pair", "ppo.seed4.pair"]
+
+    def seeds():
+        with open(tmp_path / "out" / "push-fig5.csv", newline="") as f:
+            return [(r["seed"], r["env_steps"]) for r in csv.DictReader(f)]
+
+    assert seeds() == [("3", "512"), ("4", "512")]
+    with open(tmp_path / "runs" / "push-fig5" / "ppo.seed4" / "metrics.csv") as f:
+        first = list(csv.DictReader(f))[0]
+    assert first["eval_success"] != ""
+    os.replace(tmp_path / "out" / "ckpt", tmp_path / "carried")
+    fresh = [str(tmp_path / "runs2") if a == str(tmp_path / "runs") else a for a in common]
+    cut = fresh.index("--")
+    assert runner.main(fresh[:cut] + ["--resume-from", str(tmp_path / "carried"),
+                                      "--time-budget", "0"] + fresh[cut:]) == 0
+    assert seeds() == [("3", "512"), ("4", "512")]
