@@ -27,7 +27,7 @@ parameters, optimisers, counters, RNG, config and its metrics CSV so far; no env
 or stores) in ``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each
 on a fresh machine, each given the previous command's ``ckpt/`` folder.
 
-Groups: runs whose configs are equal but in ``pair_jax.sweep.SWEEPABLE`` fields (and their
+Groups: runs whose configs are equal but in ``pair_jax.config.SWEEPABLE`` fields (and their
 name), with ``pair_no_rint`` read as ``pair`` with ``ppo.intrinsic_alpha`` 0 (the same
 numbers), train as one program, a sweep (``run.sweep``) with one variant per run, when
 they are a full grid of the values they vary (``plan``; ``--list`` shows the groups:
@@ -277,7 +277,7 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
 @dataclasses.dataclass(frozen=True)
 class Group:
     """Runs trained as one program: one run, or runs whose configs differ only in
-    ``pair_jax.sweep.SWEEPABLE`` fields, trained as one sweep (``run.sweep``)."""
+    ``pair_jax.config.SWEEPABLE`` fields, trained as one sweep (``run.sweep``)."""
 
     runs: tuple[Run, ...]
     """the members, in training order"""
@@ -335,11 +335,11 @@ def sweep_group(runs: list[Run], cfgs: list) -> Group | None:
     those fields' values; None where they vary none or are not a full grid."""
     import math
 
-    from pair_jax import sweep
+    from pair_jax import config, sweep
     from pair_jax.run.checkpoint import flat_config
 
     flat = [flat_config(c.to_dict()) for c in cfgs]
-    fields = [f for f in sweep.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
+    fields = [f for f in config.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
     if any(fl[f] is None for fl in flat for f in fields):  # None (no clip) is no number
         return None
     values = {f: list(dict.fromkeys(float(fl[f]) for fl in flat)) for f in fields}
@@ -358,7 +358,7 @@ def plan(name: str, exp: Experiment, runs: list[Run], args, extra: list[str]) ->
     ``run.name``) and form a full grid of the values they vary are one group (its members
     in the experiment's order, which names it), trained where its first selected member
     stands; every other run on its own (all of them with ``--no-group``)."""
-    from pair_jax import sweep
+    from pair_jax import config
     from pair_jax.run.checkpoint import flat_config
 
     if getattr(args, "no_group", False):
@@ -371,7 +371,7 @@ def plan(name: str, exp: Experiment, runs: list[Run], args, extra: list[str]) ->
             buckets[("alone", r.label)] = [r]
             continue
         key = tuple(sorted((k, repr(v)) for k, v in flat.items()
-                           if k not in sweep.SWEEPABLE and k != "run.name"))
+                           if k not in config.SWEEPABLE and k != "run.name"))
         buckets.setdefault(key, []).append(r)
     groups = []
     for members in buckets.values():

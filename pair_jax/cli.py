@@ -160,7 +160,8 @@ def train_config(argv: list[str]):
         f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale "
         f"{{{','.join(_SCALES)}}}). "
         "--sweep FIELD=v1,v2,... (repeatable; run.sweep) trains the grid of the values as "
-        "variants beside the seeds in one program."
+        "variants beside the seeds in one program; FIELD is one of the sweepable fields "
+        f"(declared with config.swept): {', '.join(config.SWEEPABLE)}."
     )
     return _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
                      description=description)

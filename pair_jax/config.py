@@ -16,8 +16,11 @@ each field's docstring is its ``--help`` text.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
 import json
+import textwrap
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -25,6 +28,19 @@ import envs_mjx
 from pair_jax import algorithms, sweep
 from pair_jax.env_options import env_overrides
 from pair_jax.errors import ConfigError
+
+SWEPT = "pair_jax.swept"
+"""field metadata key of a sweepable field; its value the field's place in
+``pair_jax.hyper.Hyper`` (``""``: its path without ``pair.``)"""
+
+
+def swept(default: Any, place: str = "") -> Any:
+    """A sweepable field (``run.sweep``): a scalar the compiled step reads by arithmetic
+    alone (it sizes no array, sets no loop length, switches nothing), carried in
+    ``pair_jax.hyper.Hyper`` at ``place`` (default: the field's path without ``pair.``).
+    Its attribute docstring is its ``--help`` and its entry in ``SWEEPABLE``: this is the
+    one place a setting is declared sweepable."""
+    return field(default=default, metadata={SWEPT: place})
 
 
 @dataclass(frozen=True)
@@ -38,17 +54,17 @@ class CurriculumConfig:
     """number of levels (the stacking env's n_cubes)"""
     variant: Literal["paper", "code"] = "paper"
     """advancement rule: the paper's (mean success) or the authors' code (mean and per-level)"""
-    current_prob: float = 0.7
+    current_prob: float = swept(0.7)
     """probability of the current level; the other levels share the rest uniformly"""
-    advance_threshold: float = 0.6
+    advance_threshold: float = swept(0.6)
     """mean success that advances the level (paper: reaches it; code: exceeds it)"""
-    offline_threshold: float = 0.5
+    offline_threshold: float = swept(0.5)
     """on advancing, raise switch_offline if success at the new level is below this"""
     window: int = 1000
     """episodes (all levels) in the mean-success window"""
     level_window: int = 500
     """episodes per level in the per-level windows"""
-    level_threshold_cap: float = 0.8
+    level_threshold_cap: float = swept(0.8)
     """code variant: cap of the per-level threshold min(cap, 1 - 1 / (n_levels + 1 - n))"""
     min_episodes: int = 1000
     """episodes the all-level window must hold before the level may advance"""
@@ -152,34 +168,34 @@ class PPOConfig:
     """minibatches per epoch (N_batch)"""
     num_epochs: int = 10
     """passes over each batch (N_epoch)"""
-    learning_rate: float = 2.5e-4
+    learning_rate: float = swept(2.5e-4)
     """Adam learning rate"""
-    adam_eps: float = 1e-5
+    adam_eps: float = swept(1e-5)
     """Adam epsilon"""
-    gamma: float = 0.99
+    gamma: float = swept(0.99)
     """discount factor"""
-    gae_lambda: float = 0.95
+    gae_lambda: float = swept(0.95)
     """GAE lambda"""
-    clip_eps: float = 0.2
+    clip_eps: float = swept(0.2)
     """policy ratio clip range"""
-    value_clip_eps: float = 0.2
+    value_clip_eps: float = swept(0.2)
     """value clip range (clipped value loss); 0 disables value clipping"""
-    value_coef: float = 0.5
+    value_coef: float = swept(0.5)
     """weight of the value loss"""
-    entropy_coef: float = 0.01
+    entropy_coef: float = swept(0.01)
     """weight of the entropy bonus"""
     entropy_reduction: Literal["sum", "mean"] = "sum"
     """a Gaussian policy's entropy in the bonus: summed over action dimensions, or their
     mean (the authors' ``Normal(...).entropy().mean()``: 1/action_dims of the sum);
     discrete heads always sum over heads (as the authors')"""
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = swept(0.5)
     """global-norm gradient clipping"""
     normalize_advantages: bool = True
     """standardise the PPO advantages (over advantage_norm_scope)"""
     advantage_norm_scope: Literal["batch", "minibatch"] = "batch"
     """standardise over the whole batch of an iteration (the authors' code) or within each
     minibatch (brax's, this project's earlier default)"""
-    intrinsic_alpha: float = 0.0
+    intrinsic_alpha: float = swept(0.0)
     """alpha of the value-difference intrinsic reward alpha*(V_s(s')-V_s(s)); 0 turns it off"""
     intrinsic_zero_at_episode_end: bool = False
     """no intrinsic reward on an episode's last step (the authors' code; the paper: False)"""
@@ -236,7 +252,7 @@ class CEMConfig:
     """fraction of the population that refits the sampling Gaussian"""
     iterations: int = 1
     """CEM iterations; 1 with init_std=None is the authors' uniform random shooting"""
-    init_std: float | None = None
+    init_std: float | None = swept(None, place="cem_init_std")
     """None: first population uniform over the box; else Gaussian at the box centre with
     this std as a fraction of the box width"""
 
@@ -284,24 +300,24 @@ class ReductionConfig:
 class BCConfig:
     """Advantage-weighted behaviour cloning of the offline phase (own Adam state)."""
 
-    beta: float = 1.0
+    beta: float = swept(1.0)
     """temperature of the weight exp((R - V) / beta)"""
-    weight_clip: float | None = None
+    weight_clip: float | None = swept(None)
     """upper bound on the weight; None = no clip (the authors' code)"""
-    ent_coef: float = 0.01
+    ent_coef: float = swept(0.01)
     """entropy bonus coefficient in the BC loss"""
-    log_prob_floor: float | None = -14.0
+    log_prob_floor: float | None = swept(-14.0)
     """log pi(a|s,g) is floored here before weighting (the authors' stacking config:
     -4 x 3.5, for 4 heads of 21 bins); None: no floor (their PAIR's default, -inf)"""
     epochs: int = 10
     """passes over the dataset per offline phase (M_epoch)"""
     batch_size: int = 64
     """transitions per BC minibatch (m)"""
-    learning_rate: float = 2.5e-4
+    learning_rate: float = swept(2.5e-4)
     """Adam learning rate of the offline phase"""
     adam_eps: float = 1e-5
     """Adam epsilon of the offline phase"""
-    max_grad_norm: float | None = 0.5
+    max_grad_norm: float | None = swept(0.5)
     """global-norm gradient clipping of the offline phase; None: no clipping (the
     authors' train_from_dataset only measures the norm)"""
 
@@ -338,20 +354,20 @@ class AWACConfig:
     """transitions per AWAC gradient step"""
     replay_capacity: int = 1_000_000
     """online transitions kept in the replay buffer (a ring)"""
-    actor_lr: float = 3e-4
+    actor_lr: float = swept(3e-4)
     """Adam learning rate of the actor"""
-    critic_lr: float = 3e-4
+    critic_lr: float = swept(3e-4)
     """Adam learning rate of the twin Q critics"""
     max_grad_norm: float = 10.0
     """global-norm gradient clipping (actor and critics apart)"""
-    tau: float = 0.005
+    tau: float = swept(0.005)
     """Polyak rate of the target critics"""
-    temperature: float = 1.0
+    temperature: float = swept(1.0)
     """lambda of the actor's weight exp(A(s, a) / lambda)"""
     normalize_weights: bool = True
     """weights as a softmax over the minibatch times its size (the reference code) instead
     of raw exp(A / lambda)"""
-    weight_clip: float | None = None
+    weight_clip: float | None = swept(None)
     """upper bound on the actor's weight; None = no clip"""
     num_action_samples: int = 16
     """policy samples estimating E_pi Q where the joint actions are too many to enumerate
@@ -447,9 +463,9 @@ class PAIRConfig:
     """no augmentation (relabeling, reduction) and no offline phase until the curriculum's
     level is at least this (authors' stacking: 2, their pair.py lines 123-128 and 150-154);
     1, or an env without a curriculum: from the first phase"""
-    sl_coef: float = 0.1
+    sl_coef: float = swept(0.1)
     """c_SL: weight of the SL loss joined to PPO's loss (sil, sir)"""
-    sl_value_coef: float = 0.01
+    sl_value_coef: float = swept(0.01)
     """weight of SIL's value loss 0.5 max(R - V_s, 0)^2 on demonstrations (sil, sir)"""
     self_success_ratio: float | None = None
     """keep floor(this x reduction episodes) online successes in the dataset (all when it
@@ -511,7 +527,7 @@ class RunConfig:
     leading vmap axis of the whole state); metrics get a 'seed' column"""
     sweep: tuple[str, ...] = ()
     """hyperparameter variants trained in the same compiled program, as FIELD=v1,v2,...
-    entries (pair_jax.sweep.SWEEPABLE: scalars that change no shape); the variants are
+    entries (SWEEPABLE: scalars that change no shape); the variants are
     the grid of the entries' values, each with every seed; metrics get a 'variant' column
     and the fields' values"""
     total_env_steps: int = 200_000
@@ -662,6 +678,11 @@ class TrainConfig:
     def _validate_variants(self) -> None:
         """Every variant of ``run.sweep`` is a valid config of its own (ConfigError naming
         the variant and its field)."""
+        for name, _ in sweep.parse(self.run.sweep):
+            if name not in SWEEPABLE:
+                raise ConfigError(
+                    f"run.sweep: {name} cannot be swept (only scalars that change no shape, "
+                    f"loop length or switch are); sweepable: {', '.join(sorted(SWEEPABLE))}")
         for values in sweep.variants(self.run.sweep):
             if not values:
                 continue
@@ -744,6 +765,45 @@ def batch_size(cfg: TrainConfig) -> int:
 def minibatch_size(cfg: TrainConfig) -> int:
     """Transitions per PPO minibatch."""
     return batch_size(cfg) // cfg.ppo.num_minibatches
+
+
+@dataclass(frozen=True)
+class Sweepable:
+    """A sweepable field, as its declaration (``swept``) gives it."""
+
+    place: str
+    """its leaf in ``pair_jax.hyper.Hyper`` (``section.leaf`` or a top-level ``leaf``)"""
+    doc: str
+    """its attribute docstring, on one line"""
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """A dataclass's attribute docstrings (the string right after each field, what tyro
+    shows as ``--help``), each on one line."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
+            and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)}
+
+
+def sweepable_fields(cls: type = None, prefix: str = "") -> dict[str, Sweepable]:
+    """Every field declared with ``swept`` under ``cls`` (default ``TrainConfig``), by
+    dotted path, in declaration order."""
+    cls = TrainConfig if cls is None else cls
+    docs, out = field_docs(cls), {}
+    for f in dataclasses.fields(cls):
+        path = prefix + f.name
+        if SWEPT in f.metadata:
+            out[path] = Sweepable(f.metadata[SWEPT] or path.removeprefix("pair."),
+                                  docs.get(f.name, ""))
+        elif dataclasses.is_dataclass(f.default_factory):
+            out.update(sweepable_fields(f.default_factory, path + "."))
+    return out
+
+
+SWEEPABLE: dict[str, Sweepable] = sweepable_fields()
+"""the fields ``run.sweep`` may vary (declared with ``swept``), by dotted path"""
 
 
 def replace(cfg: Any, **changes: Any) -> Any:

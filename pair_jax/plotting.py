@@ -22,7 +22,7 @@ import re
 from collections import defaultdict
 from typing import Any
 
-from pair_jax import sweep
+from pair_jax import config, sweep
 
 
 class MissingDependency(ImportError):
@@ -61,7 +61,7 @@ def load_lanes(path: str, metric: str) -> list[tuple[int, str, list[float], list
     """``(variant, label, env_steps, metric)`` per lane of one run, by variant then seed:
     a sweep run's CSV (a ``variant`` column) gives each lane its variant's index and
     label (``sweep.label`` of the row's swept-field columns; ``variant V`` if it has
-    none of ``sweep.SWEEPABLE``); any other run has variant 0 and label ``""``, one lane
+    none of ``config.SWEEPABLE``); any other run has variant 0 and label ``""``, one lane
     per seed (a ``seed`` column) or the file's one curve."""
     csv_path = os.path.join(path, "metrics.csv") if os.path.isdir(path) else path
     if not os.path.exists(csv_path):
@@ -71,7 +71,7 @@ def load_lanes(path: str, metric: str) -> list[tuple[int, str, list[float], list
     if not rows or "seed" not in rows[0]:
         return [(0, "", *load(path, metric))]
     swept = "variant" in rows[0]
-    fields = [c for c in rows[0] if c in sweep.SWEEPABLE] if swept else []
+    fields = [c for c in rows[0] if c in config.SWEEPABLE] if swept else []
     lanes: dict[tuple[int, float], tuple[str, list[float], list[float]]] = {}
     for row in rows:
         variant = int(float(row["variant"])) if swept else 0

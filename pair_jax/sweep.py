@@ -9,13 +9,14 @@ run of ``variant_config(cfg, variants(cfg)[v])`` with that seed would (the value
 the compiled step as traced leaves of its hyperparameters, ``pair_jax.hyper.Hyper``: see
 ``pair_jax.trainers.program``).
 
-Only the fields of ``SWEEPABLE`` (``hyper.FIELDS``) may be swept: each is read by
-arithmetic alone inside the compiled step (no Python branch, no shape). A field that sizes
-an array or a loop (``ppo.num_envs``, ``pair.online_steps``, ...) or switches a block on or
-off is refused with one line naming it.
+Only the fields of ``pair_jax.config.SWEEPABLE`` (declared with ``config.swept``) may be
+swept: each is read by arithmetic alone inside the compiled step (no Python branch, no
+shape). A field that sizes an array or a loop (``ppo.num_envs``, ``pair.online_steps``,
+...) or switches a block on or off is refused with one line naming it, by
+``TrainConfig.validate``.
 
 This module knows nothing of ``TrainConfig`` but its field names (it sits below
-``pair_jax.config``, whose ``validate`` checks every variant).
+``pair_jax.config``, whose ``validate`` checks the swept names and every variant).
 """
 
 from __future__ import annotations
@@ -25,11 +26,7 @@ import itertools
 import math
 from typing import Any
 
-from pair_jax import hyper
 from pair_jax.errors import ConfigError
-
-SWEEPABLE: dict[str, str] = {name: what for name, (_, what) in hyper.FIELDS.items()}
-"""the fields ``run.sweep`` may vary, with what each is"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,8 +45,8 @@ def _field(name: str) -> str:
 
 def parse(entries: tuple[str, ...]) -> tuple[tuple[str, tuple[float, ...]], ...]:
     """``run.sweep``'s entries as ``((field, values), ...)``; ``ConfigError`` naming the
-    entry that is malformed, names a field ``SWEEPABLE`` lacks, has fewer than two
-    values, or repeats a field."""
+    entry that is malformed, has fewer than two values, or repeats a field (which fields
+    may be swept is ``TrainConfig.validate``'s check: this module knows no config)."""
     out: list[tuple[str, tuple[float, ...]]] = []
     for entry in entries:
         name, eq, rest = entry.partition("=")
@@ -57,10 +54,6 @@ def parse(entries: tuple[str, ...]) -> tuple[tuple[str, tuple[float, ...]], ...]
         if not eq or not name or not rest.strip():
             raise ConfigError(f"run.sweep: {entry!r} is not FIELD=v1,v2,... "
                               "(e.g. ppo.intrinsic-alpha=0,0.5)")
-        if name not in SWEEPABLE:
-            raise ConfigError(
-                f"run.sweep: {name} cannot be swept (only scalars that change no shape, loop "
-                f"length or switch are); sweepable: {', '.join(sorted(SWEEPABLE))}")
         try:
             values = tuple(float(v) for v in rest.split(","))
         except ValueError:

@@ -20,10 +20,10 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 LAYERS = [
-    ("pair_jax.errors", "pair_jax.algorithms", "pair_jax.hyper"),
+    ("pair_jax.errors", "pair_jax.algorithms"),
     ("pair_jax.env_options", "pair_jax.sweep"),
     ("pair_jax.config",),
-    ("pair_jax.presets",),
+    ("pair_jax.presets", "pair_jax.hyper"),
     ("pair_jax.nets",),
     ("pair_jax.blocks",),
     ("pair_jax.trainers",),

@@ -2,6 +2,8 @@
 its variant alone, bit for bit; resume; refused fields; every sweepable field traces."""
 
 import csv
+import dataclasses
+import functools
 import io
 from pathlib import Path
 
@@ -168,14 +170,14 @@ def _trace(cfg, fields):
     assert metrics["finite_params"].shape == (2,)
 
 
-PPO_FIELDS = [f for f in sweep.SWEEPABLE if f.startswith(("ppo.", "curriculum."))]
-PAIR_FIELDS = [f for f in sweep.SWEEPABLE if f.startswith(("ppo.", "pair.bc.", "pair.reduction."))]
+PPO_FIELDS = [f for f in config.SWEEPABLE if f.startswith(("ppo.", "curriculum."))]
+PAIR_FIELDS = [f for f in config.SWEEPABLE if f.startswith(("ppo.", "pair.bc.", "pair.reduction."))]
 SIL_FIELDS = ["pair.sl_coef", "pair.sl_value_coef", "pair.bc.log_prob_floor", "ppo.gamma"]
-AWAC_FIELDS = [f for f in sweep.SWEEPABLE if f.startswith("pair.awac.")] + ["ppo.gamma"]
+AWAC_FIELDS = [f for f in config.SWEEPABLE if f.startswith("pair.awac.")] + ["ppo.gamma"]
 
 
 def test_every_sweepable_field_is_traced_somewhere():
-    assert set(sweep.SWEEPABLE) == set(PPO_FIELDS + PAIR_FIELDS + SIL_FIELDS + AWAC_FIELDS)
+    assert set(config.SWEEPABLE) == set(PPO_FIELDS + PAIR_FIELDS + SIL_FIELDS + AWAC_FIELDS)
 
 
 def test_ppo_and_curriculum_fields_trace(tmp_path):
@@ -234,3 +236,42 @@ def test_the_lanes_start_one_after_another_without_a_batched_qr():
     jaxpr = jax.make_jaxpr(program.init_lanes)(program.keys, program.values)
     qr = [e for e in _primitives(jaxpr.jaxpr) if e.primitive.name in ("geqrf", "qr")]
     assert qr and all(v.aval.ndim == 2 for e in qr for v in e.invars)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Declared:
+    documented: float = config.swept(1.0)
+    """a swept field with its doc"""
+    bare: float = config.swept(2.0, place="x.bare")
+    plain: int = 3
+    """not swept"""
+
+
+def _hyper_leaves(cls, prefix=""):
+    out = []
+    for f in dataclasses.fields(cls):
+        sub = hyper.SECTIONS.get(f.name) if not prefix else None
+        out += _hyper_leaves(sub, f.name + ".") if sub else [prefix + f.name]
+    return out
+
+
+def test_one_declaration_per_swept_setting():
+    """A sweepable setting is declared once, on its config field (``config.swept``):
+    ``SWEEPABLE`` (the sweep's list and the CLI's help) and ``Hyper``'s leaves are derived
+    from it; every one has its doc, its place is a leaf of ``Hyper`` holding the field's
+    value, and no leaf of ``Hyper`` lacks a declaration."""
+    assert config.sweepable_fields(_Declared) == {
+        "documented": config.Sweepable("documented", "a swept field with its doc"),
+        "bare": config.Sweepable("x.bare", "")}  # what the check below refuses
+    cfg = config.TrainConfig()
+    hp = hyper.of(cfg)
+    places = [s.place for s in config.SWEEPABLE.values()]
+    assert sorted(places) == sorted(_hyper_leaves(hyper.Hyper))
+    for name, s in config.SWEEPABLE.items():
+        assert s.doc, f"{name}: a swept field without its docstring"
+        section, _, leaf = s.place.rpartition(".")
+        held = getattr(getattr(hp, section) if section else hp, leaf)
+        assert held == functools.reduce(getattr, name.split("."), cfg), name
+    assert set(config.SWEEPABLE) >= {"ppo.learning_rate", "pair.bc.beta", "pair.sl_coef",
+                                     "pair.reduction.cem.init_std", "curriculum.current_prob"}
+    assert "ppo.num_envs" not in config.SWEEPABLE
