@@ -18,8 +18,8 @@ every ``eval_every`` calls and at the end of every stage (deterministic policy o
 ``run.eval_episodes`` fresh tasks, the env's named tasks, and a curriculum's top level).
 A run stops at ``total_env_steps`` or once its seeds' mean evaluation success has been at
 least ``stop_success`` for ``stop_after`` evaluations in a row. No stage starts that
-would pass ``--time-budget`` seconds (judged from the last stage of the same program, or,
-for a program's first stage, from the time already spent); the next command continues
+would pass ``--time-budget`` seconds (judged from 1.2 times the last stage of the same
+program less its compilation, or, for a program's first stage, from the time already spent); the next command continues
 where this one stopped (same machine: the run directories are the state). On a fresh
 machine, ``--resume-from DIR`` continues every program from ``DIR/<label>.pair``: after
 every stage the runner leaves each program's portable file (pair_jax.run.portable:
@@ -740,6 +740,7 @@ def train_group(name: str, exp: Experiment, group: Group, args, extra: list[str]
     from pair_jax.run.build import make_trainer
     from pair_jax.run import loop
     from pair_jax.run import portable
+    from pair_jax.run.logs import CompileClock
 
     cfg = group_config(name, exp, group, args, extra)
     cfg.validate()
@@ -769,16 +770,18 @@ def train_group(name: str, exp: Experiment, group: Group, args, extra: list[str]
         target = min(total, done + stage)
         if trainer is None:
             trainer = make_trainer(cfg)
-        t0 = time.time()
+        clock, t0 = CompileClock(), time.time()
         # train() returns once every seed has spent `target` samples
         result = loop.train(config.replace(cfg, **{"run.total_env_steps": target}),
                              trainer=trainer)
         ts = result["state"]
         last_stage = time.time() - t0
+        first = first or last_stage  # what the next program's first stage may take
+        last_stage -= clock.seconds()  # this program's next stage compiles nothing
+        clock.close()
         if trainer.curriculum is not None:
             evaluate_levels(trainer, ts, run_dir)
         export_stage(cfg, group.label, ts, result["calls"], run_dir, args.out)
-        first = first or last_stage
         write_report(name, exp, args)
 
 
