@@ -58,6 +58,10 @@ class CurriculumConfig:
     """empty the all-level window when the level advances (the code keeps its deque)"""
     start_level: int = 1
     """level to start from"""
+    cl_ratio_step: float = 0.25
+    """with the stacking env's cl_ratio > 0 (its task_params then end with it): the
+    schedule to 0; while cl_ratio > 0 the level stays at 1 (the authors' rule) and when
+    the rule would advance, cl_ratio drops by this step instead (windows emptied)"""
 
     def validate(self) -> None:
         """Raises ``ValueError`` naming the first impossible field."""
@@ -77,6 +81,8 @@ class CurriculumConfig:
             raise ValueError("CurriculumConfig.min_level_episodes must be in 1..level_window")
         if not 1 <= self.start_level <= self.n_levels:
             raise ValueError("CurriculumConfig.start_level must be in 1..n_levels")
+        if not 0.0 <= self.cl_ratio_step <= 1.0:
+            raise ValueError("CurriculumConfig.cl_ratio_step must be in [0, 1]")
 
 
 @dataclass(frozen=True)

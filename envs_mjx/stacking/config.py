@@ -92,6 +92,14 @@ class StackingConfig(BackendOptions):
     """largest distance (m) the eef target may lead the measured eef"""
 
     # tasks
+    task: Literal["stack", "pick_and_place"] = "stack"
+    """'stack' (the paper's, a curriculum over n_to_stack) or 'pick_and_place' (the
+    authors' BulletPickAndPlace-v1: the target within pick_place_threshold of a goal on
+    the table or in the air; no clearance, no rest check)"""
+    pick_place_threshold: float = 0.05
+    """'pick_and_place': target-goal distance (m) under which it succeeds (the original's)"""
+    pick_place_max_height: float = 0.425
+    """'pick_and_place': highest goal (m) of the in-air half (the original's)"""
     eef_height: float = 0.15
     """initial eef height (m)"""
     eef_base_min_dist: float = 0.05
@@ -112,6 +120,10 @@ class StackingConfig(BackendOptions):
     """target-goal distance (m) under which the cube is in place"""
     eef_clearance: float = 0.1
     """the eef must be farther than this (m) from the goal for success"""
+    cl_ratio: float = 0.0
+    """the authors' ArmStack.cl_ratio: at n_to_stack = 1 the clearance is eef_clearance *
+    (1 - cl_ratio) (0: the paper's); > 0 also lets task_params carry the episode's value
+    as an extra last entry (a curriculum's schedule: --curriculum.cl-ratio-step)"""
     rest_check: Literal["velocity", "simulate"] = "velocity"
     """'velocity' (speeds over the last control step) or 'simulate' (the original)"""
     rest_lin_speed: float = 0.005
@@ -163,6 +175,12 @@ def validate(cfg: StackingConfig) -> None:
         raise ValueError(f"StackingConfig.variant must be 'gripper' or 'arm', got {cfg.variant!r}")
     if cfg.rest_check not in ("velocity", "simulate"):
         raise ValueError("StackingConfig.rest_check must be 'velocity' or 'simulate'")
+    if cfg.task not in ("stack", "pick_and_place"):
+        raise ValueError(f"StackingConfig.task must be 'stack' or 'pick_and_place', got {cfg.task!r}")
+    if not 0.0 <= cfg.cl_ratio <= 1.0:
+        raise ValueError(f"StackingConfig.cl_ratio must be in [0, 1], got {cfg.cl_ratio!r}")
+    if cfg.cl_ratio > 0 and cfg.task != "stack":
+        raise ValueError("StackingConfig.cl_ratio applies to task='stack' only")
     if cfg.subgoal_heights not in ("placeable", "box"):
         raise ValueError("StackingConfig.subgoal_heights must be 'placeable' or 'box'")
     if cfg.cone not in ("pyramidal", "elliptic"):

@@ -44,6 +44,14 @@ kept in ``info['cube_rest']``); task reduction judges sub-goals and goals by it.
 Task reduction's sub-goals (``project_subgoal``) name a present non-base cube and lie
 on the table, or on top of the goal's tower when their xy is within
 ``subgoal_tower_radius`` of the goal's (``subgoal_heights="box"``: anywhere in the box).
+``task="pick_and_place"`` (the authors' ``BulletPickAndPlace-v1``): tasks from
+``tasks.sample_pick_place``, success (and reward) the target within
+``pick_place_threshold`` (5 cm) of the goal, with no clearance or rest condition.
+``cl_ratio > 0`` (the authors' ``ArmStack.cl_ratio``): at ``n_to_stack = 1`` the eef
+clearance is ``eef_clearance * (1 - cl_ratio)``; the episode's value is the last entry of
+``task_params`` when it has ``n_cubes + 1`` entries (a curriculum's schedule), else the
+option's, and rides in the start vector (one more entry), ``info['cl_ratio']`` and the
+snapshots.
 ``info['time_limit']`` holds the episode's own limit (``tasks.time_limit``) and
 truncation uses it; ``episode_length`` is the largest (for wrappers that need one number).
 """
@@ -79,7 +87,13 @@ from envs_mjx.stacking.kinematics import (
     quat_to_euler,
 )
 from envs_mjx.stacking.scene import stacking_xml
-from envs_mjx.stacking.tasks import Layout, sample_layout, time_limit, tower_height
+from envs_mjx.stacking.tasks import (
+    Layout,
+    sample_layout,
+    sample_pick_place,
+    time_limit,
+    tower_height,
+)
 
 
 class Stacking(GoalEnv):
@@ -96,9 +110,13 @@ class Stacking(GoalEnv):
         n = config.n_cubes
         self.n_cubes = n
         self.goal_size = 3 + n
-        self.start_size = 5 + 5 * n
+        self._pick_place = config.task == "pick_and_place"
+        self._relax = config.cl_ratio > 0
+        self.start_size = 5 + 5 * n + int(self._relax)
         self.action_bins = config.action_bins
-        self.success_threshold = config.goal_threshold
+        self.success_threshold = (
+            config.pick_place_threshold if self._pick_place else config.goal_threshold
+        )
         self.episode_length = int(time_limit(n, config))
         self.xml = stacking_xml(config)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
@@ -113,7 +131,7 @@ class Stacking(GoalEnv):
         park[:, 3] = 1.0
         self._park = jnp.asarray(park)
         self._rest_sim_steps = max(1, math.ceil(config.rest_sim_time / config.timestep))
-        self.tasks = {"stack_all": self._stack_all_task()}
+        self.tasks = {} if self._pick_place else {"stack_all": self._stack_all_task()}
 
     # -------------------------------------------------------------- sizes
     @property
@@ -131,15 +149,28 @@ class Stacking(GoalEnv):
 
     # -------------------------------------------------------------- tasks
     def default_task_params(self) -> jax.Array:
-        """Level probabilities over ``n_to_stack = 1..n_cubes``: uniform.
+        """Level probabilities over ``n_to_stack = 1..n_cubes``: uniform, and with
+        ``cl_ratio > 0`` the option's ``cl_ratio`` as an extra last entry.
 
-        Training passes the curriculum's probabilities instead.
+        Training passes the curriculum's instead (pick-and-place ignores them).
         """
-        return jnp.full((self.n_cubes,), 1.0 / self.n_cubes, jnp.float32)
+        probs = jnp.full((self.n_cubes,), 1.0 / self.n_cubes, jnp.float32)
+        if self._relax:
+            return jnp.append(probs, jnp.float32(self.config.cl_ratio))
+        return probs
 
     def sample_task(self, rng, task_params=None):
-        probs = self.default_task_params() if task_params is None else task_params
-        return self.compose(sample_layout(rng, probs, self.config))
+        params = self.default_task_params() if task_params is None else task_params
+        params = jnp.asarray(params, jnp.float32)
+        if self._pick_place:
+            layout = sample_pick_place(rng, self.config)
+        else:
+            layout = sample_layout(rng, params[: self.n_cubes], self.config)
+        start, goal = self.compose(layout)
+        if self._relax:
+            ratio = params[self.n_cubes] if params.shape[-1] > self.n_cubes else self.config.cl_ratio
+            start = start.at[-1].set(ratio)  # compose wrote the option's
+        return start, goal
 
     def compose(self, layout: Layout) -> tuple[jax.Array, jax.Array]:
         """``(start, goal)`` of a layout; the goal tops the base tower by ``n_to_stack``.
@@ -149,6 +180,8 @@ class Stacking(GoalEnv):
         """
         n_base = jnp.sum(layout.base_mask).astype(jnp.int32)
         height = tower_height(n_base + layout.n_to_stack - 1)
+        if layout.goal_height is not None:
+            height = jnp.asarray(layout.goal_height, jnp.float32)
         goal = jnp.concatenate(
             [layout.base_xy, height[None], jax.nn.one_hot(layout.target, self.n_cubes)]
         )
@@ -162,6 +195,8 @@ class Stacking(GoalEnv):
                 jnp.reshape(layout.n_to_stack, (1,)).astype(jnp.float32),
             ]
         ).astype(jnp.float32)
+        if self._relax:  # the option's cl_ratio (sample_task writes the episode's)
+            start = jnp.append(start, jnp.float32(self.config.cl_ratio))
         return start, goal.astype(jnp.float32)
 
     def _parse_start(self, start: jax.Array) -> dict:
@@ -173,6 +208,7 @@ class Stacking(GoalEnv):
             "cube_mask": start[4 + 3 * n : 4 + 4 * n],
             "base_mask": start[4 + 4 * n : 4 + 5 * n],
             "n_to_stack": jnp.round(start[4 + 5 * n]).astype(jnp.int32),
+            **({"cl_ratio": start[5 + 5 * n]} if self._relax else {}),
         }
 
     def reset_task(self, rng, start, goal):
@@ -201,6 +237,7 @@ class Stacking(GoalEnv):
             "cube_mask": mask,
             "base_mask": s["base_mask"],
             "n_to_stack": s["n_to_stack"],
+            **({"cl_ratio": s["cl_ratio"]} if self._relax else {}),
         }
         return self._start(qpos, jnp.zeros(self.sys.nv), extra, goal)
 
@@ -224,6 +261,7 @@ class Stacking(GoalEnv):
             "n_to_stack": extra["n_to_stack"],
             "time_limit": time_limit(extra["n_to_stack"], self.config),
             "eef_target": extra["eef_target"],
+            **({"cl_ratio": extra["cl_ratio"]} if self._relax else {}),
             "at_rest": cube_rest[self.goal_id(goal)],
             "cube_rest": cube_rest,
             **self.physics.info(),
@@ -248,6 +286,14 @@ class Stacking(GoalEnv):
         )
         start, goal = self.compose(layout)
         return tuple(np.asarray(start).tolist()), tuple(np.asarray(goal).tolist())
+
+    def clearance(self, info: dict) -> jax.Array:
+        """The episode's eef clearance: ``eef_clearance``, times ``1 - cl_ratio`` at
+        ``n_to_stack = 1`` when the relaxation is on."""
+        c = jnp.float32(self.config.eef_clearance)
+        if not self._relax:
+            return c
+        return jnp.where(info["n_to_stack"] == 1, c * (1.0 - info["cl_ratio"]), c)
 
     # ---------------------------------------------------------------- step
     def step(self, state: State, action: jax.Array) -> State:
@@ -355,15 +401,17 @@ class Stacking(GoalEnv):
         )
         return jnp.linalg.norm(pos(future) - pos(data), axis=-1) < self.config.rest_sim_tol
 
-    def _success(self, obs: jax.Array, goal: jax.Array, rest: jax.Array) -> jax.Array:
-        """In place (position and id), eef clear of the goal and at rest (float 0/1).
+    def _success(self, obs: jax.Array, goal: jax.Array, rest: jax.Array,
+                 clearance: jax.Array) -> jax.Array:
+        """In place (position and id), eef farther than ``clearance`` from the goal and at
+        rest (float 0/1); pick-and-place: in place only.
 
         ``obs`` must be seen under ``goal`` (its achieved goal names the goal's cube).
         """
         in_place = self.reward(self.achieved_goal(obs), goal)
-        eef_clear = (jnp.linalg.norm(obs[:3] - goal[:3]) > self.config.eef_clearance).astype(
-            jnp.float32
-        )
+        if self._pick_place:
+            return in_place
+        eef_clear = (jnp.linalg.norm(obs[:3] - goal[:3]) > clearance).astype(jnp.float32)
         return in_place * eef_clear * rest
 
     def finish_stack_step(self, state, data, obs, achieved_goal, *, at_rest=None,
@@ -380,7 +428,8 @@ class Stacking(GoalEnv):
         if cube_rest is None:
             cube_rest = jnp.full((self.n_cubes,), rest, jnp.float32)
         return self.finish_step(state, data, obs, achieved_goal,
-                                self._success(obs, goal, rest), state.info["time_limit"],
+                                self._success(obs, goal, rest, self.clearance(state.info)),
+                                state.info["time_limit"],
                                 {"at_rest": rest, "cube_rest": cube_rest,
                                  **self.physics.info(overflow)})
 
@@ -389,7 +438,7 @@ class Stacking(GoalEnv):
         more than ``eef_clearance`` from the goal and that cube at rest (its
         ``info['cube_rest']``); equals ``info['success']`` under the state's own goal."""
         rest = state.info["cube_rest"][self.goal_id(goal)]
-        return self._success(self.relabel(state.obs, goal), goal, rest)
+        return self._success(self.relabel(state.obs, goal), goal, rest, self.clearance(state.info))
 
     def task_time_limit(self, state: State) -> jax.Array:
         """The episode's own limit (``info['time_limit']``: by its ``n_to_stack``)."""
@@ -510,6 +559,7 @@ class Stacking(GoalEnv):
             "cube_mask": info["cube_mask"],
             "base_mask": info["base_mask"],
             "n_to_stack": info["n_to_stack"],
+            **({"cl_ratio": info["cl_ratio"]} if self._relax else {}),
         }
         return Snapshot(qpos=d.qpos, qvel=d.qvel, extra=extra)
 

@@ -16,6 +16,13 @@ from the base (per axis). Which slot plays which role is a random permutation
 (``shuffle_ids``): the original always used the lowest ids for the base.
 
 Time limit: 100 steps for ``n_to_stack <= 2``, else ``50 n_to_stack``.
+
+``task="pick_and_place"`` (the authors' ``BulletPickAndPlace-v1``, ``ArmPickAndPlace``):
+``sample_pick_place`` draws ``n_active ~ U{max(min_active, 1) .. n_cubes}`` cubes, all on
+the table (no base), clear of the goal's footprint; the goal is uniform in the
+workspace's xy, on the table (z = 0.025) half the time, else at a height uniform in
+``[0.025, pick_place_max_height]``; when it is in the air, half the episodes start with
+the target in the gripper. ``n_to_stack = 1`` (100 steps, the original's limit).
 """
 
 from __future__ import annotations
@@ -60,6 +67,7 @@ class Layout:
       target: id of the cube to place ``[]`` (int32).
       n_to_stack: cubes still to stack, target included ``[]`` (int32).
       base_xy: xy of the tower (and the goal) ``[2]``.
+      goal_height: the goal's height ``[]`` (pick-and-place), or None: the tower's top.
     """
 
     eef: jax.Array
@@ -70,6 +78,7 @@ class Layout:
     target: jax.Array
     n_to_stack: jax.Array
     base_xy: jax.Array
+    goal_height: jax.Array | None = None
 
 
 def _first_valid(candidates: jax.Array, valid: jax.Array) -> jax.Array:
@@ -187,4 +196,43 @@ def sample_layout(rng: jax.Array, level_probs: jax.Array, cfg: StackingConfig) -
         target=jnp.argmax(is_target).astype(jnp.int32),
         n_to_stack=n_to_stack,
         base_xy=base_xy,
+    )
+
+
+def sample_pick_place(rng: jax.Array, cfg: StackingConfig) -> Layout:
+    """A pick-and-place scene as the authors' ``ArmPickAndPlace`` reset (module docstring):
+    no base tower; the goal's xy is ``base_xy`` (the table placement keeps every cube off
+    its footprint), its height ``goal_height``."""
+    n = cfg.n_cubes
+    ks = jax.random.split(rng, 9)
+    min_active = 1 if cfg.min_active is None else cfg.min_active
+    n_active = jax.random.randint(ks[0], (), min_active, n + 1)
+    target_free = jax.random.randint(ks[1], (), 0, n_active)
+    role = jax.random.permutation(ks[2], n) if cfg.shuffle_ids else jnp.arange(n)
+    goal_xy = _uniform_xy(ks[3], ())
+    in_air = jax.random.bernoulli(ks[4], 0.5)
+    height = jnp.where(
+        in_air,
+        jax.random.uniform(ks[5], (), minval=HALF, maxval=cfg.pick_place_max_height),
+        HALF,
+    )
+    table = place_on_table(ks[6], goal_xy, jnp.zeros((), bool), cfg)  # slot 1: the target's
+    holding = in_air & jax.random.bernoulli(ks[7], cfg.in_gripper_prob)
+    eef = _eef_start(ks[8], goal_xy, jnp.zeros((), jnp.int32), holding, cfg)
+    is_active = role < n_active
+    is_target = is_active & (role == target_free)
+    slot = jnp.clip(jnp.where(is_target, 1, 2 + role - (role > target_free)), 0, n)
+    pos = jnp.concatenate([table[slot], jnp.full((n, 1), HALF)], axis=-1)
+    pos = jnp.where((is_target & holding)[:, None], eef, pos)
+    pos = jnp.where(is_active[:, None], pos, jnp.asarray(PARK))
+    return Layout(
+        eef=eef,
+        finger=jnp.where(holding, HALF, 0.0),
+        cube_pos=pos,
+        cube_mask=is_active.astype(jnp.float32),
+        base_mask=jnp.zeros((n,), jnp.float32),
+        target=jnp.argmax(is_target).astype(jnp.int32),
+        n_to_stack=jnp.ones((), jnp.int32),
+        base_xy=goal_xy,
+        goal_height=height,
     )

@@ -31,6 +31,14 @@ the step, since ``AutoReset`` replaces it with the new episode's (the env's
 ``GoalEnv.episode_level`` reads it; stacking's is ``info['n_to_stack']``).
 This module is learning-side code; ``envs_mjx`` never imports it.
 
+The hand-clearance relaxation (the stacking env's ``cl_ratio``, the authors'
+``ArmStack.cl_ratio``): when the env's task parameters have ``n_levels + 1`` entries,
+the last is the relaxation; ``init(cfg, cl_ratio)`` starts the schedule there
+(``CurriculumState.cl_ratio``, None without one), the emitted task parameters end
+with the current value, and while it is above 0 the level does not pass 1: where
+the rule would advance, ``cl_ratio`` drops by ``cl_ratio_step`` (to 0 at the least)
+and the all-level window is emptied as on an advance.
+
 In training (``pair_jax.trainers``), ``CurriculumConfig.enabled`` turns it on: the
 state lives in the run's state (checkpointed), every PPO iteration ends with one
 ``update`` on the episodes that ended in its rollout, whose level is the env's
@@ -102,6 +110,7 @@ class CurriculumState:
       advanced: whether the last ``update`` advanced the level.
       switch_offline: the paper's signal, raised by the ``update`` that advanced when
         success at the new level was below ``offline_threshold``.
+      cl_ratio: the current hand-clearance relaxation ``[]``, or None (no schedule).
     """
 
     level: jax.Array
@@ -109,10 +118,12 @@ class CurriculumState:
     per_level: Ring
     advanced: jax.Array
     switch_offline: jax.Array
+    cl_ratio: jax.Array | None = None
 
 
-def init(cfg: CurriculumConfig) -> CurriculumState:
-    """The curriculum at ``start_level`` with empty windows (``cfg`` validated first)."""
+def init(cfg: CurriculumConfig, cl_ratio: float | None = None) -> CurriculumState:
+    """The curriculum at ``start_level`` with empty windows (``cfg`` validated first);
+    ``cl_ratio``: the relaxation's start (the env's task parameters' last entry), or None."""
     cfg.validate()
     false = jnp.zeros((), bool)
     return CurriculumState(
@@ -121,7 +132,24 @@ def init(cfg: CurriculumConfig) -> CurriculumState:
         per_level=ring_init(cfg.level_window, (cfg.n_levels,)),
         advanced=false,
         switch_offline=false,
+        cl_ratio=None if cl_ratio is None else jnp.asarray(cl_ratio, jnp.float32),
     )
+
+
+def initial_cl_ratio(cfg: CurriculumConfig, default_task_params) -> float | None:
+    """The relaxation's start from an env's default task parameters: their last entry
+    when they have ``n_levels + 1`` (None when they have ``n_levels``)."""
+    shape = getattr(default_task_params, "shape", None)
+    if shape == (cfg.n_levels + 1,):
+        return float(default_task_params[-1])
+    return None
+
+
+def _task_params(state: CurriculumState, probs: jax.Array) -> jax.Array:
+    """``probs``, followed by the relaxation when there is one."""
+    if state.cl_ratio is None:
+        return probs
+    return jnp.append(probs, state.cl_ratio)
 
 
 def level_probs(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper) -> jax.Array:
@@ -135,8 +163,8 @@ def level_probs(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper) ->
 
 
 def probs(cfg: CurriculumConfig, state: CurriculumState, hp: CurriculumHyper) -> jax.Array:
-    """The current level probabilities (the env's ``task_params``)."""
-    return level_probs(cfg, state.level, hp)
+    """The env's ``task_params``: the current level probabilities (and the relaxation)."""
+    return _task_params(state, level_probs(cfg, state.level, hp))
 
 
 def level_threshold(cfg: CurriculumConfig, level: jax.Array, hp: CurriculumHyper) -> jax.Array:
@@ -171,7 +199,8 @@ def update(
 
     Returns:
       the new state (``advanced`` / ``switch_offline`` describe this update) and the
-      new level probabilities ``[n_levels]``.
+      new task parameters: the level probabilities ``[n_levels]`` (then the relaxation,
+      ``[n_levels + 1]``, with one: module docstring).
     """
     state = record(cfg, state, levels, successes, valid)
     n = state.level
@@ -185,14 +214,20 @@ def update(
         counted = state.per_level.count[n - 1] >= cfg.min_level_episodes
         ready = (mean > hp.advance_threshold) & (at_n > level_threshold(cfg, n, hp)) & counted
     advance = enough & ready & (n < cfg.n_levels)
+    cl_ratio, relax = state.cl_ratio, jnp.zeros((), bool)
+    if cl_ratio is not None:  # no level past 1 while relaxed: lower the relaxation instead
+        relax = enough & ready & (cl_ratio > 0)
+        advance = advance & ~relax & ~((cl_ratio > 0) & (n == 1))
+        cl_ratio = jnp.where(relax, jnp.maximum(cl_ratio - cfg.cl_ratio_step, 0.0), cl_ratio)
     level = n + advance.astype(jnp.int32)
     switch = advance & (per_level[level - 1] < hp.offline_threshold)
     recent = state.recent
     if cfg.clear_on_advance:
         empty = ring_init(cfg.window)
-        recent = jax.tree.map(lambda e, r: jnp.where(advance, e, r), empty, recent)
-    state = state.replace(level=level, recent=recent, advanced=advance, switch_offline=switch)
-    return state, level_probs(cfg, level, hp)
+        recent = jax.tree.map(lambda e, r: jnp.where(advance | relax, e, r), empty, recent)
+    state = state.replace(level=level, recent=recent, advanced=advance, switch_offline=switch,
+                          cl_ratio=cl_ratio)
+    return state, _task_params(state, level_probs(cfg, level, hp))
 
 
 def metrics(cfg: CurriculumConfig, state: CurriculumState) -> dict[str, jax.Array]:
@@ -205,6 +240,8 @@ def metrics(cfg: CurriculumConfig, state: CurriculumState) -> dict[str, jax.Arra
     }
     for i in range(cfg.n_levels):
         out[f"curriculum/success_level_{i + 1}"] = per_level[i]
+    if state.cl_ratio is not None:
+        out["curriculum/cl_ratio"] = state.cl_ratio
     return out
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs_mjx.base import GoalEnv
@@ -60,6 +61,10 @@ class Trainer:
         self.hp = hyper.of(cfg)
         """the config's hyperparameters (Python numbers: constants of a one-lane program)"""
         self.curriculum = cfg.curriculum if cfg.curriculum.enabled else None
+        self.cl_ratio0 = None if self.curriculum is None else curriculum.initial_cl_ratio(
+            self.curriculum, np.asarray(env.default_task_params()))
+        """the curriculum's first hand-clearance relaxation (the env's task parameters'
+        extra last entry; None without one)"""
         self.optimizer = ppo.make_optimizer(cfg.ppo, self.hp.ppo) if optimizer is None \
             else optimizer
         """PPO's optimiser at the config's numbers: what ``init`` makes its state with
@@ -93,7 +98,7 @@ class Trainer:
         keys = jax.random.split(k_env, self.cfg.ppo.num_envs)
         cur_state, task_params = None, None
         if self.curriculum is not None:
-            cur_state = curriculum.init(self.curriculum)
+            cur_state = curriculum.init(self.curriculum, self.cl_ratio0)
             task_params = curriculum.probs(self.curriculum, cur_state, hp.curriculum)
         env_state = jax.vmap(self.auto_env.reset, in_axes=(0, None))(keys, task_params)
         return strong_types(TrainState(

@@ -52,10 +52,10 @@ def curriculum_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
         return (f"curriculum.enabled: env {cfg.env!r} has no curriculum levels (its "
                 "episode_level is None)")
     shape = getattr(jax.eval_shape(env.default_task_params), "shape", None)
-    if shape != (cur.n_levels,):
+    if shape not in ((cur.n_levels,), (cur.n_levels + 1,)):
         return (f"curriculum.n_levels: {cur.n_levels} levels, but env {cfg.env!r} takes "
                 f"task_params of shape {shape} (stacking: one probability per cube count, "
-                f"set --curriculum.n-levels to its n_cubes; antmaze: len(goal_radii) + 1)")
+                f"set --curriculum.n-levels to its n_cubes (then its cl_ratio, if > 0); antmaze: len(goal_radii) + 1)")
     return None
 
 
