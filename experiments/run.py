@@ -236,6 +236,24 @@ EXPERIMENTS: dict[str, Experiment] = {
         total_env_steps=150_000_000, stage_env_steps=10_000_000, cpu_total_env_steps=4096,
         note="Table 1 (6 cubes, 7.5e7 / 1.5e8 samples): PAIR 0.693 / 0.955, PAIR w/o r_int "
              "0.493 / 0.952, SIR 0.026 / 0.815, SIR w/o r_int 0.003 / 0.688, SIL 0 / 0"),
+    "stacking-bootstrap": Experiment(
+        # the authors' route to level 1 (issue 43; experiments/results/stacking.md): their
+        # pick-and-place task (PPO, as their config/pick_and_place.py; PAIR with relabeling,
+        # whose BC learns from the relabelled episodes) and level 1 with the hand clearance
+        # relaxed, scheduled to 0 by the curriculum (then the curriculum goes on)
+        "stacking",
+        (Run("pickplace-ppo", "ppo", ("--curriculum.no-enabled",),
+             env_options=("task=pick_and_place",)),
+         Run("pickplace-pair", "pair", ("--curriculum.no-enabled", "--pair.no-online-adaptive",
+                                        "--pair.relabel.enabled"),
+             env_options=("task=pick_and_place",)),
+         Run("cl-pair", "pair", ("--curriculum.cl-ratio-step", "0.25"),
+             env_options=("cl_ratio=0.5",))),
+        total_env_steps=20_000_000, stage_env_steps=10_000_000, seeds=1,
+        cpu_total_env_steps=4096,
+        note="not a paper figure: the authors' bootstrap (their stack-6 run starts from a "
+             "pretrained stack-1 model, after a pick-and-place policy); from scratch, PAIR "
+             "stayed at 0.000 on level 1 for 1.05e7 samples (H200, 2026-12-22)"),
 }
 """every named experiment"""
 
