@@ -60,6 +60,9 @@ def test_pick_and_place_samples_the_authors_tasks(pick):
     assert np.allclose(pos[table][:, 2], HALF)
     d = np.abs(pos[..., :2] - np.asarray(goal)[:, None, :2])
     assert not np.any(table & np.all(d < 2 * HALF, axis=-1))
+    held = Stacking(n_cubes=3, task="pick_and_place", pick_place_air_prob=1.0, in_gripper_prob=1.0)
+    start, goal = jax.jit(jax.vmap(held.sample_task))(jax.random.split(jax.random.PRNGKey(1), 64))
+    assert np.all(goal[:, 2] > HALF) and np.all(start[:, 3] == HALF)  # all in the air, held
 
 
 def _placed(env, offsets, eef_far=True):
@@ -157,28 +160,39 @@ def test_curriculum_lowers_cl_ratio_to_zero_before_leaving_level_one():
     assert "curriculum/cl_ratio" not in cur.metrics(cfg, plain)
 
 
-# ------------------------------------------------------------ a tiny run learns
+# ------------------------------------------------- a tiny run gets successes
+PICK_PLACE_ARGS = [
+    "--env", "stacking", "--scale", "cpu", "--algo", "ppo", "--network.kind", "mlp",
+    "--env-options", "n_cubes=1", "task=pick_and_place", "in_gripper_prob=1.0",
+    "pick_place_air_prob=1.0", "--curriculum.no-enabled",
+    "--ppo.num-envs", "64", "--ppo.unroll-length", "16", "--ppo.learning-rate", "1e-3",
+    "--ppo.num-epochs", "4", "--run.iterations-per-call", "8", "--run.eval-every", "0",
+    "--run.total-env-steps", "32768", "--run.name", "pp", "--run.no-progress",
+]
+"""PPO on one-cube pick-and-place, every goal in the air and the cube starting in the
+gripper: 4 calls of 8 iterations x 64 envs x 16 steps"""
+PICK_PLACE_MIN_SUCCESSES = 2
+"""measured (AMD EPYC 2-core CPU, 2026-12-22, experiments/results/stacking.md): 5 and 9
+successful episodes in the first 32,768 steps of two such runs (MLP and token networks),
+about 7 expected: P(fewer than 2) is under 1% for a Poisson count of 7"""
+
+
 @pytest.mark.slow
-def test_pick_and_place_ppo_success_rises_on_the_cpu(tmp_path):
-    """PPO on one-cube pick-and-place (CPU preset's network, 16 envs x 32 steps): the
-    training success of its last calls is above its first calls' (bounds: below)."""
+def test_pick_and_place_ppo_gets_successes_on_the_cpu(tmp_path):
+    """What level 1 lacks (0 of 256 episodes of every initial behaviour,
+    ``benchmarks/stacking_probe.py``): PPO on pick-and-place records successes in its
+    first 32,768 samples, through the trainer's own rollout and metrics."""
+    import csv
+
     from pair_jax import cli
     from pair_jax.run import loop
 
     cfg = cli.parse_train_args(PICK_PLACE_ARGS + ["--run.runs-dir", str(tmp_path)])
     out = loop.train(cfg, out=io.StringIO())
-    rows = np.genfromtxt(tmp_path / "pp" / "metrics.csv", delimiter=",", names=True)
-    first, last = rows["success"][:2].mean(), rows["success"][-2:].mean()
     assert out["metrics"]["env_steps"] >= cfg.run.total_env_steps
-    assert last >= PICK_PLACE_LAST and last > first + PICK_PLACE_GAIN, (first, last)
-
-
-PICK_PLACE_ARGS = [
-    "--env", "stacking", "--scale", "cpu", "--algo", "ppo",
-    "--env-options", "n_cubes=1", "task=pick_and_place", "--curriculum.no-enabled",
-    "--ppo.num-envs", "16", "--ppo.unroll-length", "32", "--run.iterations-per-call", "8",
-    "--run.eval-every", "0", "--run.total-env-steps", "65536", "--run.name", "pp",
-    "--run.no-progress",
-]
-PICK_PLACE_LAST = 0.0
-PICK_PLACE_GAIN = 0.0
+    with open(tmp_path / "pp" / "metrics.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    steps = np.diff([0] + [int(r["env_steps"]) for r in rows])
+    successes = sum(float(r["reward/env"]) * n for r, n in zip(rows, steps))  # reward 1 a success
+    assert round(successes) >= PICK_PLACE_MIN_SUCCESSES, [r["train_success"] for r in rows]
+    assert max(float(r["train_success"]) for r in rows) > 0

@@ -100,6 +100,9 @@ class StackingConfig(BackendOptions):
     """'pick_and_place': target-goal distance (m) under which it succeeds (the original's)"""
     pick_place_max_height: float = 0.425
     """'pick_and_place': highest goal (m) of the in-air half (the original's)"""
+    pick_place_air_prob: float = 0.5
+    """'pick_and_place': P(the goal is in the air) (the original's 0.5); in_gripper_prob
+    is then P(the target starts in the gripper | the goal is in the air)"""
     eef_height: float = 0.15
     """initial eef height (m)"""
     eef_base_min_dist: float = 0.05

@@ -20,9 +20,9 @@ Time limit: 100 steps for ``n_to_stack <= 2``, else ``50 n_to_stack``.
 ``task="pick_and_place"`` (the authors' ``BulletPickAndPlace-v1``, ``ArmPickAndPlace``):
 ``sample_pick_place`` draws ``n_active ~ U{max(min_active, 1) .. n_cubes}`` cubes, all on
 the table (no base), clear of the goal's footprint; the goal is uniform in the
-workspace's xy, on the table (z = 0.025) half the time, else at a height uniform in
-``[0.025, pick_place_max_height]``; when it is in the air, half the episodes start with
-the target in the gripper. ``n_to_stack = 1`` (100 steps, the original's limit).
+workspace's xy, on the table (z = 0.025) half the time (``pick_place_air_prob``), else
+at a height uniform in ``[0.025, pick_place_max_height]``; when it is in the air, half
+the episodes (``in_gripper_prob``) start with the target in the gripper. ``n_to_stack = 1`` (100 steps, the original's limit).
 """
 
 from __future__ import annotations
@@ -210,7 +210,7 @@ def sample_pick_place(rng: jax.Array, cfg: StackingConfig) -> Layout:
     target_free = jax.random.randint(ks[1], (), 0, n_active)
     role = jax.random.permutation(ks[2], n) if cfg.shuffle_ids else jnp.arange(n)
     goal_xy = _uniform_xy(ks[3], ())
-    in_air = jax.random.bernoulli(ks[4], 0.5)
+    in_air = jax.random.bernoulli(ks[4], cfg.pick_place_air_prob)
     height = jnp.where(
         in_air,
         jax.random.uniform(ks[5], (), minval=HALF, maxval=cfg.pick_place_max_height),
