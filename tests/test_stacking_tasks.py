@@ -160,6 +160,20 @@ def test_curriculum_lowers_cl_ratio_to_zero_before_leaving_level_one():
     assert "curriculum/cl_ratio" not in cur.metrics(cfg, plain)
 
 
+def test_the_curriculum_check_tells_a_relaxation_from_a_missing_level():
+    import dataclasses
+
+    from pair_jax import presets
+    from pair_jax.trainers.checks import curriculum_problem
+
+    cfg = presets.preset("stacking", "cpu")  # 2 levels
+    cfg = dataclasses.replace(cfg, curriculum=dataclasses.replace(cfg.curriculum, n_levels=2))
+    assert curriculum_problem(cfg, Stacking(n_cubes=2, cl_ratio=0.5)) is None
+    assert curriculum_problem(cfg, Stacking(n_cubes=2)) is None
+    # 3 cubes, no relaxation: 3 probabilities are not 2 levels and a cl_ratio
+    assert "curriculum.n_levels: 2 levels" in curriculum_problem(cfg, Stacking(n_cubes=3))
+
+
 # ------------------------------------------------- a tiny run gets successes
 PICK_PLACE_ARGS = [
     "--env", "stacking", "--scale", "cpu", "--algo", "ppo", "--network.kind", "mlp",

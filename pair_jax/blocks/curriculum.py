@@ -52,6 +52,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from pair_jax.config import CurriculumConfig
@@ -138,11 +139,12 @@ def init(cfg: CurriculumConfig, cl_ratio: float | None = None) -> CurriculumStat
 
 def initial_cl_ratio(cfg: CurriculumConfig, default_task_params) -> float | None:
     """The relaxation's start from an env's default task parameters: their last entry
-    when they have ``n_levels + 1`` (None when they have ``n_levels``)."""
-    shape = getattr(default_task_params, "shape", None)
-    if shape == (cfg.n_levels + 1,):
-        return float(default_task_params[-1])
-    return None
+    when they have ``n_levels + 1`` whose first ``n_levels`` are probabilities summing to
+    1 (None otherwise: no relaxation, or levels that do not match)."""
+    if np.shape(default_task_params) != (cfg.n_levels + 1,):
+        return None
+    params = np.asarray(default_task_params, np.float64)
+    return float(params[-1]) if abs(params[:-1].sum() - 1.0) < 1e-4 else None
 
 
 def _task_params(state: CurriculumState, probs: jax.Array) -> jax.Array:

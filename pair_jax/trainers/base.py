@@ -18,7 +18,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from envs_mjx.base import GoalEnv
@@ -62,7 +61,7 @@ class Trainer:
         """the config's hyperparameters (Python numbers: constants of a one-lane program)"""
         self.curriculum = cfg.curriculum if cfg.curriculum.enabled else None
         self.cl_ratio0 = None if self.curriculum is None else curriculum.initial_cl_ratio(
-            self.curriculum, np.asarray(env.default_task_params()))
+            self.curriculum, env.default_task_params())
         """the curriculum's first hand-clearance relaxation (the env's task parameters'
         extra last entry; None without one)"""
         self.optimizer = ppo.make_optimizer(cfg.ppo, self.hp.ppo) if optimizer is None \

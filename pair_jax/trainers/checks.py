@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 import envs_mjx
 from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
+from pair_jax.blocks import curriculum
 from pair_jax.config import TrainConfig
 from pair_jax.env_options import env_overrides, with_physics_batch
 from pair_jax.errors import ConfigError
@@ -52,10 +54,12 @@ def curriculum_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
         return (f"curriculum.enabled: env {cfg.env!r} has no curriculum levels (its "
                 "episode_level is None)")
     shape = getattr(jax.eval_shape(env.default_task_params), "shape", None)
-    if shape not in ((cur.n_levels,), (cur.n_levels + 1,)):
+    relaxed = shape == (cur.n_levels + 1,) and curriculum.initial_cl_ratio(
+        cur, np.asarray(env.default_task_params())) is not None
+    if shape != (cur.n_levels,) and not relaxed:
         return (f"curriculum.n_levels: {cur.n_levels} levels, but env {cfg.env!r} takes "
                 f"task_params of shape {shape} (stacking: one probability per cube count, "
-                f"set --curriculum.n-levels to its n_cubes (then its cl_ratio, if > 0); antmaze: len(goal_radii) + 1)")
+                f"set --curriculum.n-levels to its n_cubes; antmaze: len(goal_radii) + 1)")
     return None
 
 
