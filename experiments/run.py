@@ -238,14 +238,16 @@ EXPERIMENTS: dict[str, Experiment] = {
              "0.493 / 0.952, SIR 0.026 / 0.815, SIR w/o r_int 0.003 / 0.688, SIL 0 / 0"),
     "stacking-bootstrap": Experiment(
         # the authors' route to level 1 (issue 43; experiments/results/stacking.md): their
-        # pick-and-place task (PPO, as their config/pick_and_place.py; PAIR with relabeling,
-        # whose BC learns from the relabelled episodes) and level 1 with the hand clearance
-        # relaxed, scheduled to 0 by the curriculum (then the curriculum goes on)
+        # pick-and-place task (PPO, as their config/pick_and_place.py; PAIR with relabeling
+        # and every failure reducible: sub-goals on the table) and level 1 with the hand
+        # clearance relaxed, scheduled to 0 by the curriculum (then the curriculum goes on)
         "stacking",
         (Run("pickplace-ppo", "ppo", ("--curriculum.no-enabled",),
              env_options=("task=pick_and_place",)),
+         # relabeling on and every failure reducible (the preset reduces only >= 2 cubes)
          Run("pickplace-pair", "pair", ("--curriculum.no-enabled", "--pair.no-online-adaptive",
-                                        "--pair.relabel.enabled"),
+                                        "--pair.relabel.enabled", "--pair.reduction.min-level",
+                                        "1"),
              env_options=("task=pick_and_place",)),
          Run("cl-pair", "pair", ("--curriculum.cl-ratio-step", "0.25"),
              env_options=("cl_ratio=0.5",))),

@@ -179,7 +179,9 @@ def validate(cfg: StackingConfig) -> None:
     if cfg.rest_check not in ("velocity", "simulate"):
         raise ValueError("StackingConfig.rest_check must be 'velocity' or 'simulate'")
     if cfg.task not in ("stack", "pick_and_place"):
-        raise ValueError(f"StackingConfig.task must be 'stack' or 'pick_and_place', got {cfg.task!r}")
+        raise ValueError(
+            f"StackingConfig.task must be 'stack' or 'pick_and_place', got {cfg.task!r}"
+        )
     if not 0.0 <= cfg.cl_ratio <= 1.0:
         raise ValueError(f"StackingConfig.cl_ratio must be in [0, 1], got {cfg.cl_ratio!r}")
     if cfg.cl_ratio > 0 and cfg.task != "stack":

@@ -168,8 +168,8 @@ class Stacking(GoalEnv):
             layout = sample_layout(rng, params[: self.n_cubes], self.config)
         start, goal = self.compose(layout)
         if self._relax:
-            ratio = params[self.n_cubes] if params.shape[-1] > self.n_cubes else self.config.cl_ratio
-            start = start.at[-1].set(ratio)  # compose wrote the option's
+            extra = params.shape[-1] > self.n_cubes  # a schedule's value, else the option's
+            start = start.at[-1].set(params[self.n_cubes] if extra else self.config.cl_ratio)
         return start, goal
 
     def compose(self, layout: Layout) -> tuple[jax.Array, jax.Array]:

@@ -22,7 +22,8 @@ Time limit: 100 steps for ``n_to_stack <= 2``, else ``50 n_to_stack``.
 the table (no base), clear of the goal's footprint; the goal is uniform in the
 workspace's xy, on the table (z = 0.025) half the time (``pick_place_air_prob``), else
 at a height uniform in ``[0.025, pick_place_max_height]``; when it is in the air, half
-the episodes (``in_gripper_prob``) start with the target in the gripper. ``n_to_stack = 1`` (100 steps, the original's limit).
+the episodes (``in_gripper_prob``) start with the target in the gripper.
+``n_to_stack = 1`` (100 steps, the original's limit).
 """
 
 from __future__ import annotations
