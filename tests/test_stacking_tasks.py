@@ -186,9 +186,10 @@ PICK_PLACE_ARGS = [
 """PPO on one-cube pick-and-place, every goal in the air and the cube starting in the
 gripper: 4 calls of 8 iterations x 64 envs x 16 steps"""
 PICK_PLACE_MIN_SUCCESSES = 2
-"""measured (AMD EPYC 2-core CPU, 2026-12-22, experiments/results/stacking.md): 5 and 9
-successful episodes in the first 32,768 steps of two such runs (MLP and token networks),
-about 7 expected: P(fewer than 2) is under 1% for a Poisson count of 7"""
+"""measured (AMD EPYC 2-core CPU, 2026-12-22, experiments/results/stacking.md): this
+run had 5 successful episodes (2, 1, 0, 2 a call; it repeats exactly on one machine),
+the same settings with the token network 9: about 7 expected, and fewer than 2 has
+probability under 1% for a Poisson count of 7"""
 
 
 @pytest.mark.slow
