@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs_mjx.stacking import HALF, PARK, Stacking, tower_height
+from envs_mjx.stacking import HALF, PARK, Stacking
 from envs_mjx.stacking.checks import layout, stack_layouts
 from pair_jax.blocks import curriculum as cur
 from pair_jax.config import CurriculumConfig
