@@ -22,7 +22,7 @@ would pass ``--time-budget`` seconds (judged from the last stage of the same pro
 for a program's first stage, from the time already spent); the next command continues
 where this one stopped (same machine: the run directories are the state). On a fresh
 machine, ``--resume-from DIR`` continues every program from ``DIR/<label>.pair``: after
-every stage the runner leaves each program's portable file (pair_jax.run.portable:
+every stage the runner leaves each program's portable file (pair_jax.run.ckpt.portable:
 parameters, optimisers, counters, RNG, config and its metrics CSV so far; no env states
 or stores) in ``<out>/ckpt/``, so a long experiment is a chain of bounded commands, each
 on a fresh machine, each given the previous command's ``ckpt/`` folder.
@@ -307,7 +307,7 @@ def sweep_group(runs: list[Run], cfgs: list) -> Group | None:
     import math
 
     from pair_jax import sweep
-    from pair_jax.run.checkpoint import flat_config
+    from pair_jax.run.ckpt.store import flat_config
 
     flat = [flat_config(c.to_dict()) for c in cfgs]
     fields = [f for f in sweep.SWEEPABLE if len({fl[f] for fl in flat}) > 1]
@@ -330,7 +330,7 @@ def plan(name: str, exp: Experiment, runs: list[Run], args, extra: list[str]) ->
     in the experiment's order, which names it), trained where its first selected member
     stands; every other run on its own (all of them with ``--no-group``)."""
     from pair_jax import sweep
-    from pair_jax.run.checkpoint import flat_config
+    from pair_jax.run.ckpt.store import flat_config
 
     if getattr(args, "no_group", False):
         return [Group((r,)) for r in runs]
@@ -371,7 +371,7 @@ def portable_name(label: str) -> str:
     """A program's portable file name: its label with a group's ``+`` written ``__``
     (``a__b.pair``), since the device machine does not send back a file whose name holds
     ``+``."""
-    from pair_jax.run import portable
+    from pair_jax.run.ckpt import portable
 
     return label.replace("+", "__") + portable.SUFFIX
 
@@ -379,7 +379,7 @@ def portable_name(label: str) -> str:
 def portable_source(resume_from: str, label: str) -> str:
     """The program's portable file in ``--resume-from`` (``""``: none there); a group's
     file written before 2026-12-22 as ``a+b.pair`` is read too."""
-    from pair_jax.run import portable
+    from pair_jax.run.ckpt import portable
 
     for name in (portable_name(label), label + portable.SUFFIX):
         path = os.path.join(resume_from, name)
@@ -691,7 +691,7 @@ def train_group(name: str, exp: Experiment, group: Group, args, extra: list[str]
     from pair_jax import config
     from pair_jax.run.build import make_trainer
     from pair_jax.run import loop
-    from pair_jax.run import portable
+    from pair_jax.run.ckpt import portable
 
     cfg = group_config(name, exp, group, args, extra)
     cfg.validate()
@@ -743,7 +743,7 @@ def export_stage(cfg, label: str, ts, calls: int, run_dir: str, out: str) -> str
     import jax
     import numpy as np
 
-    from pair_jax.run import portable
+    from pair_jax.run.ckpt import portable
 
     steps = [int(x) for x in np.atleast_1d(np.asarray(jax.device_get(ts.env_steps)))]
     path = os.path.join(out, CKPT, portable_name(label))
@@ -816,7 +816,7 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from pair_jax import config
     from pair_jax.run import loop
-    from pair_jax.run import checkpoint
+    from pair_jax.run.ckpt import store
 
     deadline = time.time() + args.time_budget
     status, first_stage_s = {}, 0.0
@@ -846,7 +846,7 @@ def main(argv: list[str] | None = None) -> int:
             except config.ConfigError as e:
                 print(f"error: {group.label}: invalid config: {e}", file=sys.stderr)
                 return 2
-            except (checkpoint.CheckpointError, loop.NonFiniteError) as e:
+            except (store.CheckpointError, loop.NonFiniteError) as e:
                 print(f"error: {group.label}: {e}", file=sys.stderr)
                 return 1
             print(f"[{args.experiment}] {group.label}: {status[group.label]}", flush=True)

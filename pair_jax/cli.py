@@ -142,6 +142,8 @@ def _pre_args(argv: list[str]):
     pre.add_argument("--scale", default="auto", choices=_SCALES)
     pre.add_argument("--sweep", action="append", default=[], metavar="FIELD=V1,V2",
                      help="train variants with these values in one program (run.sweep)")
+    pre.add_argument("--init-from", default=None, metavar="PATH",
+                     help="start from another run's networks (run.init_from)")
     return pre.parse_known_args(argv)
 
 
@@ -153,6 +155,8 @@ def train_config(argv: list[str]):
     known, rest = _pre_args(argv)
     if known.sweep:  # --sweep FIELD=... (repeatable) is --run.sweep's entries
         rest = [*rest, "--run.sweep", *known.sweep]
+    if known.init_from is not None:  # --init-from PATH is --run.init-from PATH
+        rest = [*rest, "--run.init-from", known.init_from]
     scale = _default_scale() if known.scale == "auto" else known.scale
     default = presets.preset(known.env, scale)  # ConfigError for an unknown env: exit 2
     description = (
@@ -160,7 +164,8 @@ def train_config(argv: list[str]):
         f"(choose with --env {{{','.join(sorted(presets.PRESETS))}}} and --scale "
         f"{{{','.join(_SCALES)}}}). "
         "--sweep FIELD=v1,v2,... (repeatable; run.sweep) trains the grid of the values as "
-        "variants beside the seeds in one program."
+        "variants beside the seeds in one program. --init-from PATH (run.init_from) starts "
+        "from another run's networks."
     )
     return _tyro_cli(config.TrainConfig, default=default, args=rest, prog="pair-jax train",
                      description=description)
@@ -208,7 +213,8 @@ def _variant_flag(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def cmd_evaluate(argv: list[str]) -> int:
-    from pair_jax.run import restore
+    from pair_jax import sweep
+    from pair_jax.run.ckpt import load
 
     p = Parser(prog="pair-jax evaluate",
                description="Success of a run's latest checkpoint on fresh tasks, for every "
@@ -224,9 +230,9 @@ def cmd_evaluate(argv: list[str]) -> int:
         raise UsageError("pair-jax evaluate: --episodes must be >= 1")
     # not a run directory, no such --variant (ConfigError): exit 2; no or a damaged
     # checkpoint, an unreadable portable file (CheckpointError): exit 1 (main)
-    trainer, params, meta = restore.load_policy(args.run_dir,
+    trainer, params, meta = load.load_policy(args.run_dir,
                                                 **{"run.eval_episodes": args.episodes})
-    lanes = restore.variant_lanes(trainer.cfg, args.variant)
+    lanes = sweep.variant_lanes(trainer.cfg, args.variant)
     _evaluate_params(args, trainer, params, meta, lanes)
     return 0
 
@@ -261,7 +267,7 @@ def cmd_export(argv: list[str]) -> int:
     import numpy as np
 
     from pair_jax import sweep
-    from pair_jax.run import portable, restore
+    from pair_jax.run.ckpt import load, portable
 
     p = Parser(
         prog="pair-jax export",
@@ -277,8 +283,8 @@ def cmd_export(argv: list[str]) -> int:
                      "set, no sweep), to resume or evaluate as such (default: the whole run)")
     args = p.parse_args(argv)
     if args.variant is not None:  # refused before the checkpoint is read or anything written
-        restore.variant_lanes(restore.run_config(args.run_dir), args.variant)
-    trainer, ts, meta = restore.load_state(args.run_dir)
+        sweep.variant_lanes(load.run_config(args.run_dir), args.variant)
+    trainer, ts, meta = load.load_state(args.run_dir)
     cfg = trainer.cfg
     out = args.output or portable.run_file(cfg)
     counters = {k: meta[k] for k in ("calls", "env_steps", "seed_env_steps") if k in meta}
@@ -287,7 +293,7 @@ def cmd_export(argv: list[str]) -> int:
     logs, of = portable.read_logs(args.run_dir), ""
     if args.variant is not None:  # the variant as a run of its own
         values = trainer.variants[args.variant]
-        cfg, ts, counters, logs = restore.one_variant(cfg, ts, counters, logs, args.variant)
+        cfg, ts, counters, logs = load.one_variant(cfg, ts, counters, logs, args.variant)
         if args.output is None:
             root, ext = os.path.splitext(out)
             out = f"{root}-variant{args.variant}{ext}"

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -525,10 +526,13 @@ class RunConfig:
     """orbax max_to_keep"""
     export_every: int = 0
     """write the portable checkpoint runs/<name>/<name>.pair (one small file, see
-    pair_jax.run.portable) every this many calls and at the end; 0 = off"""
+    pair_jax.run.ckpt.portable) every this many calls and at the end; 0 = off"""
     resume_from: str = ""
     """a portable checkpoint (.pair file) to continue from, on any machine: fresh env
     tasks, counters and metrics.csv continue; a checkpoint in the run directory wins"""
+    init_from: str = ""
+    """start a new run from another run's networks (a .pair file or a run directory):
+    parameters only, fresh optimiser, counters at 0; resume_from and a checkpoint win"""
     eval_episodes: int = 64
     """episodes (fresh tasks) for each evaluation"""
     eval_every: int = 10
@@ -612,6 +616,9 @@ class TrainConfig:
         _positive(self, "ppo.num_envs", "ppo.unroll_length", "ppo.num_minibatches",
                   "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
                   "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
+        if r.init_from and not os.path.exists(r.init_from):
+            raise ConfigError(f"run.init_from: {r.init_from!r} does not exist: name a portable "
+                              "file (.pair) or a run directory, or leave --init-from out")
         if r.export_every < 0:
             raise ConfigError(f"run.export_every: must be >= 0 (0 = off), got {r.export_every}")
         batch = p.num_envs * p.unroll_length

@@ -348,12 +348,12 @@ def resolve(path: str) -> tuple[str, int | None]:
 
 def load_policy(path: str, variant: int | None = None):
     """``(trainer, params, meta)`` of a run's checkpoint (see ``resolve``) or a portable
-    file, by ``pair_jax.run.restore.load_policy``; a several-lane run (``run.num_seeds``
+    file, by ``pair_jax.run.ckpt.load.load_policy``; a several-lane run (``run.num_seeds``
     seeds, a sweep's variants) shows its first lane, or with ``variant`` that variant's
     first seed (``pick_lane``). ``meta["lane"]`` is the lane shown, ``meta["lane_name"]``
     it in words (``""`` for a one-lane run)."""
-    from pair_jax.run import portable, restore
-    from pair_jax.run.checkpoint import CheckpointError
+    from pair_jax.run.ckpt import load, portable
+    from pair_jax.run.ckpt import CheckpointError
     from pair_jax.run.loop import lane_name
 
     if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
@@ -361,7 +361,7 @@ def load_policy(path: str, variant: int | None = None):
     else:
         run_dir, step = resolve(path)
     try:
-        trainer, params, meta = restore.load_policy(run_dir, step)
+        trainer, params, meta = load.load_policy(run_dir, step)
     except CheckpointError as e:  # PortableError too
         raise RenderError(str(e)) from None
     k = pick_lane(trainer.cfg, variant)
@@ -372,10 +372,10 @@ def load_policy(path: str, variant: int | None = None):
 def pick_lane(cfg, variant: int | None) -> int:
     """The lane ``render`` shows: the first (``variant`` None), else the first seed of
     ``variant``; ``ConfigError`` naming ``--variant`` and its range when the run has no
-    such variant (``pair_jax.run.restore.variant_lanes``)."""
-    from pair_jax.run import restore
+    such variant (``pair_jax.sweep.variant_lanes``)."""
+    from pair_jax import sweep
 
-    return restore.variant_lanes(cfg, variant)[0]
+    return sweep.variant_lanes(cfg, variant)[0]
 
 
 def render(path: str, out: str | None = None, episodes: int = 4, task: str | None = None,
@@ -461,7 +461,7 @@ def main(argv: list[str] | None = None, prog: str = "pair-jax render") -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     from pair_jax.errors import ConfigError
-    from pair_jax.run.checkpoint import CheckpointError
+    from pair_jax.run.ckpt import CheckpointError
 
     try:
         render(args.path, args.out, args.episodes, args.task, args.seed, args.max_steps,

@@ -111,3 +111,20 @@ def variant_config(cfg: Any, values: dict[str, float]) -> Any:
 def label(values: dict[str, float]) -> str:
     """``field=value`` of a variant, comma separated (``""``: no sweep)."""
     return ",".join(f"{name}={value:g}" for name, value in values.items())
+
+
+def variant_lanes(cfg: Any, variant: int | None) -> list[int]:
+    """The lanes (positions on the state's leading axis, ``lanes``) of ``variant`` of
+    ``cfg``'s sweep, in seed order; every lane for None. ``ConfigError`` naming
+    ``--variant`` and the valid range when the run has no such variant or no sweep."""
+    if variant is None:
+        return list(range(len(lanes(cfg))))
+    grid = variants(cfg.run.sweep)
+    if len(grid) == 1:
+        raise ConfigError(f"--variant {variant}: this run has no sweep (run.sweep is empty), "
+                          "so there is no variant to pick; leave --variant out")
+    if not 0 <= variant < len(grid):
+        listed = "; ".join(f"{v}: {label(values)}" for v, values in enumerate(grid))
+        raise ConfigError(f"--variant {variant}: out of range; this run's sweep has variants "
+                          f"0 to {len(grid) - 1} ({listed})")
+    return [k for k, lane in enumerate(lanes(cfg)) if lane.variant == variant]

@@ -15,7 +15,7 @@ from pair_jax.blocks import curriculum
 from pair_jax.run import logs
 from pair_jax.run import loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import config_differences
+from pair_jax.run.ckpt import config_differences
 from tests.level_env import LevelLine
 from tests.test_phase import assert_same_run_state
 from tests import one_lane

@@ -128,9 +128,10 @@ def test_progress_eta_and_first_line_compilation_on_fake_timings(monkeypatch):
                                                   "run.eval_every": 0, "run.name": "x"})
     out = io.StringIO()
     ts = SimpleNamespace(env_steps=np.int32(0), iteration=np.int32(0))
-    ckpt = SimpleNamespace(save=lambda *a: None)
-    loop._loop(cfg, _FakeTrainer(clock), ckpt, "unused", out, ts, 0, logs.NullLog(),
-                [logs.NullLog()], clock)
+    ckpt = SimpleNamespace(save=lambda *a: None)  # the Checkpointer, faked
+    run = loop.start(loop.Run(cfg, _FakeTrainer(clock), ckpt, "unused", out, clock,
+                              logs.NullLog(), [logs.NullLog()]), ts)
+    loop.run_to_end(run, ts)
     etas = [line.split("| ETA ")[1] for line in out.getvalue().splitlines()]
     # call 1: 10 s of work for 1000 steps, 3000 left; then 20 s / 2000, 30 s / 3000, done
     assert etas == ["0m30s (compilation 50s, not counted)", "0m20s", "0m10s", "0m00s"]
@@ -175,7 +176,7 @@ def test_a_refused_checkpoint_leaves_no_event_loop_is_closed_behind(tmp_path, mo
     import sys
     import time
 
-    from pair_jax.run.checkpoint import CheckpointError, Checkpointer
+    from pair_jax.run.ckpt import CheckpointError, Checkpointer
 
     seen = []
     monkeypatch.setattr(sys, "unraisablehook", seen.append)

@@ -12,7 +12,7 @@ import pytest
 
 from pair_jax import config
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import Checkpointer
+from pair_jax.run.ckpt import Checkpointer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ARGS = [

@@ -17,7 +17,8 @@ from jax.sharding import PartitionSpec
 
 import envs_mjx
 from pair_jax import config
-from pair_jax.run import checkpoint, loop
+from pair_jax.run import loop
+from pair_jax.run.ckpt import store
 from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
@@ -31,10 +32,10 @@ PER_CALL = 2 * 8 * 8  # tiny_push: 2 iterations of 8 envs x 8 steps
 
 def assert_close(a, b, what=""):
     """Leaves equal to float tolerance, but the physics fields a checkpoint leaves out (the
-    next step recomputes them; ``checkpoint.derived_physics``)."""
+    next step recomputes them; ``store.derived_physics``)."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                             strict=True):
-        if checkpoint.derived_physics(jax.tree_util.keystr(path)):
+        if store.derived_physics(jax.tree_util.keystr(path)):
             continue
         x, y = np.asarray(x), np.asarray(y)
         msg = what + jax.tree_util.keystr(path)

@@ -13,9 +13,10 @@ import jax
 import numpy as np
 import pytest
 
-from pair_jax.run import checkpoint, loop
+from pair_jax.run import loop
+from pair_jax.run.ckpt import store
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import Checkpointer
+from pair_jax.run.ckpt import Checkpointer
 from tests.multiprocess_driver import STEPS
 from tests.test_train import tiny_push
 
@@ -65,7 +66,7 @@ def test_two_processes_equal_one(tmp_path):
     assert meta["env_steps"] == STEPS
     for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(one), jax.tree_util.tree_leaves(state),
                             strict=True):
-        if checkpoint.derived_physics(jax.tree_util.keystr(path)):
+        if store.derived_physics(jax.tree_util.keystr(path)):
             continue  # not in a checkpoint: the next step recomputes it
         if np.issubdtype(np.asarray(a).dtype, np.inexact):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=jax.tree_util.keystr(path))

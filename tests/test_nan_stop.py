@@ -14,7 +14,7 @@ import envs_mjx
 from pair_jax import config
 from pair_jax.run import loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import Checkpointer
+from pair_jax.run.ckpt import Checkpointer
 from tests.probe_env import LineReach
 
 PER_CALL = 2 * 8 * 8  # 2 iterations of 8 envs x 8 steps

@@ -30,7 +30,7 @@ from pair_jax.blocks.episodes import ONLINE, RELABELED, episode_start, store_ini
 from pair_jax.nets.networks import ActionDist, make_networks
 from pair_jax.run import loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import Checkpointer
+from pair_jax.run.ckpt import Checkpointer
 from pair_jax.nets import dt as dt_nets
 from pair_jax.trainers import awac, parts
 from pair_jax.trainers import dt

@@ -370,7 +370,7 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
     resumed = loop.train(tiny_line(tmp_path / "b", **{"run.total_env_steps": 1000}),
                           out=log)["state"]
     assert "resuming" in log.getvalue()
-    # the checkpoints leave out the stores that the next phase clears (pair_jax.run.portable)
+    # the checkpoints leave out the stores that the next phase clears (pair_jax.run.ckpt.portable)
     assert_same_run_state(full, resumed, make_trainer(tiny_line(tmp_path / "a")))
     assert int(resumed.reduction_steps) > 0 and int(resumed.demos.valid.sum()) > 0
     rows = (tmp_path / "b" / "tiny" / "metrics.csv").read_text().strip().splitlines()
@@ -383,7 +383,7 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
 def assert_same_run_state(a, b, trainer) -> None:
     """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots, the
     episodes in progress only on their recorded steps."""
-    from pair_jax.run import compact  # noqa: PLC0415
+    from pair_jax.run.ckpt import compact  # noqa: PLC0415
 
     dead = compact.dead_fields(trainer)
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),

@@ -25,9 +25,9 @@ import pytest
 import envs_mjx
 from pair_jax import algorithms, cli, config, presets
 from pair_jax.blocks import sharding
-from pair_jax.run import checkpoint
+from pair_jax.run.ckpt import store
 from pair_jax.run import loop
-from pair_jax.run import compact, portable
+from pair_jax.run.ckpt import compact, portable
 from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_offline import TINY_AWAC, TINY_DT
@@ -234,7 +234,7 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     assert sorted(os.listdir(run / "checkpoints"), key=int) == ["3", "4", "5"]  # calls go on
     # learns as the uninterrupted run of test_train.test_ppo_learns_line_reach must
     trainer = make_trainer(second)
-    ckpt = checkpoint.Checkpointer(str(run / "checkpoints"), 10)
+    ckpt = store.Checkpointer(str(run / "checkpoints"), 10)
     ts, meta = compact.restore_full(ckpt, 5, trainer, second)
     ckpt.close()
     after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])

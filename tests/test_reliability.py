@@ -19,12 +19,11 @@ import numpy as np
 import pytest
 
 from pair_jax import cli
-from pair_jax.run import checkpoint
-from pair_jax.run import ckpt_integrity
+from pair_jax.run.ckpt import store
 from pair_jax.run import loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import CheckpointError, CorruptCheckpointError
-from pair_jax.run.runlock import RunLock, RunLockedError
+from pair_jax.run.ckpt import CheckpointError, CorruptCheckpointError
+from pair_jax.run.ckpt.lock import RunLock, RunLockedError
 from tests.test_train import tiny_push
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -41,7 +40,7 @@ def run(tmp_path_factory):
 
 
 def restore_last(cfg, run_dir):
-    ckpt = checkpoint.Checkpointer(os.path.join(run_dir, "checkpoints"), 3)
+    ckpt = store.Checkpointer(os.path.join(run_dir, "checkpoints"), 3)
     try:
         return ckpt.restore(3, make_trainer(cfg).program.abstract_state(), cfg)[0]
     finally:
@@ -55,7 +54,7 @@ def files_of(step_dir):
             rel = os.path.relpath(os.path.join(dirpath, name), step_dir)
             if "/d/" in rel or rel.startswith("state/d/"):
                 kinds["array data"].append(rel)
-            elif "manifest" in rel or rel in (ckpt_integrity.FILES,) or "commit_success" in rel:
+            elif "manifest" in rel or rel in (store.FILES,) or "commit_success" in rel:
                 kinds["manifests"].append(rel)
             else:
                 kinds["metadata"].append(rel)
@@ -120,7 +119,7 @@ def test_array_digests_catch_what_the_file_record_would(run, tmp_path):
         copy = str(tmp_path / f"tiny{i}")
         shutil.copytree(run_dir, copy)
         step_dir = os.path.join(copy, "checkpoints", "3")
-        os.remove(os.path.join(step_dir, ckpt_integrity.FILES))
+        os.remove(os.path.join(step_dir, store.FILES))
         flip(os.path.join(step_dir, names[int(rng.integers(len(names)))]), rng)
         try:
             got = restore_last(cfg, copy)
@@ -130,7 +129,7 @@ def test_array_digests_catch_what_the_file_record_would(run, tmp_path):
             # holds: the physics fields the next step recomputes come back as zeros)
             for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(got),
                                     jax.tree_util.tree_leaves(state), strict=True):
-                if not checkpoint.derived_physics(jax.tree_util.keystr(path)):
+                if not store.derived_physics(jax.tree_util.keystr(path)):
                     np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
     assert refused > 0
 
@@ -149,7 +148,7 @@ def test_evaluate_exits_nonzero_on_a_damaged_checkpoint(run, tmp_path, capsys):
 # ------------------------------------------------------------------------ run lock
 HOLDER = textwrap.dedent("""
     import sys, time
-    from pair_jax.run.runlock import RunLock
+    from pair_jax.run.ckpt.lock import RunLock
     with RunLock(sys.argv[1]):
         print("held", flush=True)
         time.sleep(120)

@@ -25,7 +25,8 @@ import envs_mjx
 from envs_mjx.base import MJX_INTEGRATION
 from pair_jax import algorithms, config, presets
 from pair_jax.blocks.episodes import EpisodeAssembler, Episodes
-from pair_jax.run import checkpoint, compact, loop
+from pair_jax.run import loop
+from pair_jax.run.ckpt import compact, store
 from pair_jax.run.build import make_trainer
 from tests.test_offline import TINY_AWAC, TINY_DT
 from tests.test_phase import assert_same_run_state
@@ -86,8 +87,8 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path, env, monkeypatch):
     trainer, whole, part, resumed, part_cfg = interrupted_and_whole(env, tmp_path)
     assert_same_run_state(whole, resumed, trainer)
     assert int(np.asarray(part.assembler.current.length).max()) > 0  # episodes in progress
-    ckpt = checkpoint.Checkpointer(str(tmp_path / "p" / "tiny" / "checkpoints"), 10)
-    saved = ckpt.saved_keys(2)
+    ckpt = store.Checkpointer(str(tmp_path / "p" / "tiny" / "checkpoints"), 10)
+    saved = set(ckpt.record(2)[1]["arrays"])  # the integrity record names every array
     ckpt.close()
     physics = {k for k in saved if k.startswith(".env_state.pipeline_state.")}
     assert physics and all(k.split(".")[3] in MJX_INTEGRATION for k in physics)

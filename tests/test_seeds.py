@@ -12,7 +12,8 @@ import pytest
 
 import envs_mjx
 from pair_jax import plotting
-from pair_jax.run import checkpoint, loop
+from pair_jax.run import loop
+from pair_jax.run.ckpt import store
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
 from tests.test_train import tiny_push
@@ -31,11 +32,11 @@ def _read_csv(path):
 
 def _assert_close_trees(a, b, rtol=1e-5, atol=1e-6, what=""):
     """Leaves equal to float tolerance, but the physics fields that a checkpoint leaves out
-    (``checkpoint.derived_physics``: the next step recomputes them; a restored state has
+    (``store.derived_physics``: the next step recomputes them; a restored state has
     zeros there)."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                             strict=True):
-        if checkpoint.derived_physics(jax.tree_util.keystr(path)):
+        if store.derived_physics(jax.tree_util.keystr(path)):
             continue
         x, y = np.asarray(x), np.asarray(y)
         if np.issubdtype(x.dtype, np.inexact):

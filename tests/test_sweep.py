@@ -12,9 +12,10 @@ import pytest
 
 import envs_mjx
 from pair_jax import cli, config, hyper, sweep
-from pair_jax.run import checkpoint, loop, portable
+from pair_jax.run import loop
+from pair_jax.run.ckpt import portable, store
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import CheckpointError
+from pair_jax.run.ckpt import CheckpointError
 from tests.level_env import LevelLine
 from tests.probe_env import LineReach
 from tests.test_phase import tiny_line
@@ -32,11 +33,11 @@ COMPARED = ("env_steps", "iteration", "seed", "train_success", "loss/total", "en
 
 def assert_same_lanes(a, b, what=""):
     """Leaves equal bit for bit, but the physics a restored state recomputes
-    (``checkpoint.derived_physics``)."""
+    (``store.derived_physics``)."""
     for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves(b),
                             strict=True):
         name = jax.tree_util.keystr(path)
-        if not checkpoint.derived_physics(name):
+        if not store.derived_physics(name):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=what + name)
 
 

@@ -19,9 +19,10 @@ import jax
 import numpy as np
 import pytest
 
-from pair_jax import cli, config, plotting, render
+from pair_jax import cli, config, plotting, render, sweep
 from pair_jax.errors import ConfigError
-from pair_jax.run import loop, portable, restore
+from pair_jax.run import logs, loop
+from pair_jax.run.ckpt import load, portable
 from tests.test_train import tiny_push
 
 PER_CALL = 2 * 8 * 8  # tiny_push: 2 iterations of 8 envs x 8 steps
@@ -54,18 +55,18 @@ def _assert_trees_equal(a, b):
 # ------------------------------------------------------------- picking a variant
 def test_variant_lanes_and_their_refusals():
     cfg = tiny_push("/nonexistent", **SWEEP)
-    assert restore.variant_lanes(cfg, None) == [0, 1, 2, 3]
-    assert restore.variant_lanes(cfg, 0) == [0, 1]
-    assert restore.variant_lanes(cfg, 1) == [2, 3]
+    assert sweep.variant_lanes(cfg, None) == [0, 1, 2, 3]
+    assert sweep.variant_lanes(cfg, 0) == [0, 1]
+    assert sweep.variant_lanes(cfg, 1) == [2, 3]
     for bad in (2, 5, -1):
         with pytest.raises(ConfigError) as e:
-            restore.variant_lanes(cfg, bad)
+            sweep.variant_lanes(cfg, bad)
         assert str(e.value) == (f"--variant {bad}: out of range; this run's sweep has variants "
                                 f"0 to 1 (0: {LABELS[0]}; 1: {LABELS[1]})")
     plain = tiny_push("/nonexistent", **{"run.num_seeds": 2})
-    assert restore.variant_lanes(plain, None) == [0, 1]
+    assert sweep.variant_lanes(plain, None) == [0, 1]
     with pytest.raises(ConfigError, match=r"^--variant 0: this run has no sweep"):
-        restore.variant_lanes(plain, 0)
+        sweep.variant_lanes(plain, 0)
 
 
 def test_evaluate_variant_prints_only_its_lanes(sweep_run, capsys):
@@ -126,12 +127,12 @@ def test_export_variant_is_a_run_of_that_variant_alone(sweep_run, capsys):
         [(r["env_steps"], r["seed"], r["loss/total"]) for r in theirs]
     assert len(mine) == 2 * 2
     # read back (evaluate / render read it so): a two-lane run, lanes 2 and 3's parameters
-    trainer, params, meta = restore.load_policy(path)
+    trainer, params, meta = load.load_policy(path)
     assert trainer.cfg.run.sweep == () and trainer.num_lanes == 2 and meta["env_steps"] == 2 * PER_CALL
     _assert_trees_equal(params, _lanes_of(state.params, [2, 3]))
     # without --variant: the whole sweep, every lane
     assert cli.main(["export", run, "-o", os.path.join(run, "all.pair")]) == 0
-    trainer, params, _ = restore.load_policy(os.path.join(run, "all.pair"))
+    trainer, params, _ = load.load_policy(os.path.join(run, "all.pair"))
     assert trainer.cfg.run.sweep == SWEEP["run.sweep"] and trainer.num_lanes == 4
     _assert_trees_equal(params, state.params)
 
@@ -139,7 +140,7 @@ def test_export_variant_is_a_run_of_that_variant_alone(sweep_run, capsys):
 def test_variant_logs_of_a_one_seed_variant_drop_the_seed_column():
     text = ("env_steps,seed,variant,ppo.gamma,loss\r\n"
             "1,0,0,0.9,a\r\n1,0,1,0.99,b\r\n2,0,0,0.9,c\r\n2,0,1,0.99,d\r\n")
-    got = portable.variant_logs({"metrics.csv": text, "levels.csv": "x\r\n1\r\n"}, 1,
+    got = logs.variant_logs({"metrics.csv": text, "levels.csv": "x\r\n1\r\n"}, 1,
                                 ["ppo.gamma"], seed_column=False)
     assert got == {"metrics.csv": "env_steps,loss\r\n1,b\r\n2,d\r\n", "levels.csv": "x\r\n1\r\n"}
 
@@ -147,7 +148,7 @@ def test_variant_logs_of_a_one_seed_variant_drop_the_seed_column():
 # ---------------------------------------------------------------------- render
 def test_render_shows_the_variants_first_seed(sweep_run):
     run, state = sweep_run
-    cfg = restore.run_config(run)
+    cfg = load.run_config(run)
     assert [render.pick_lane(cfg, v) for v in (None, 0, 1)] == [0, 0, 2]
     with pytest.raises(ConfigError, match=r"^--variant 2: out of range"):
         render.pick_lane(cfg, 2)

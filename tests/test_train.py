@@ -12,7 +12,7 @@ import envs_mjx
 from pair_jax import cli, config, presets
 from pair_jax.run import loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import CheckpointError
+from pair_jax.run.ckpt import CheckpointError
 from tests.probe_env import LineReach
 from tests import one_lane
 

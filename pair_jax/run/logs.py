@@ -9,6 +9,7 @@ is the one line printed per compiled call.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import sys
@@ -243,3 +244,25 @@ def tensorboard_logs(run_dir: str, lanes: list, resume: dict | None, out) -> lis
         os.makedirs(path, exist_ok=True)
         tbs.append(TensorBoardLog(path, None if resume is None else resume[(v, s)], out))
     return tbs
+
+
+def variant_logs(logs: dict[str, str], variant: int, fields: list[str], seed_column: bool
+                 ) -> dict[str, str]:
+    """A sweep run's logs (``read_logs``) as a run of variant ``variant`` alone writes
+    them: a CSV with a ``variant`` column keeps that variant's rows, without the
+    ``variant`` column and the swept ``fields`` (and without ``seed`` unless
+    ``seed_column``: the variant has several seeds); other logs are kept as they are."""
+    out = {}
+    for name, text in logs.items():
+        rows = list(csv.DictReader(io.StringIO(text)))
+        if not rows or "variant" not in rows[0]:
+            out[name] = text
+            continue
+        drop = {"variant", *fields, *(() if seed_column else ("seed",))}
+        columns = [c for c in rows[0] if c not in drop]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, columns, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(r for r in rows if int(float(r["variant"])) == variant)
+        out[name] = buf.getvalue()
+    return out

@@ -1,17 +1,28 @@
 """The run: compiled calls in a host loop, evaluation, logs, checkpoints, resume.
 
-``train(cfg)`` builds the trainer (``make_trainer``), then calls its compiled call
-until ``run.total_env_steps``; between calls the host only checks for NaN/inf (before
-anything of that call is logged or saved), evaluates, logs and checkpoints. A run
-resumed from its last checkpoint continues exactly as if it had not stopped:
-everything that evolves (parameters, optimisers, env states, RNG, counters, the
-curriculum) lives in the trainer's state and is saved (``run.checkpoint``); a portable
-file (``run.portable``) resumes from fresh env tasks on any machine.
+``train(cfg)`` builds the trainer (``make_trainer``) and holds the run directory's lock,
+then goes through four stages, read top to bottom in ``_train``:
+
+1. ``prepare``: the starting state (the run directory's last checkpoint; else
+   ``run.resume_from``'s portable file; else a new state, its networks from
+   ``run.init_from`` if set), ``config.json`` and the logs, as a ``Run``;
+2. ``iterate``: one compiled call, checked for NaN/inf before anything of it is logged
+   or saved (a ``Call``);
+3. ``evaluate`` (every ``run.eval_every`` calls and at the end), and ``record``: the
+   rows of the logs and the progress line;
+4. ``save``: the full checkpoint and the portable file, every ``run.checkpoint_every`` /
+   ``run.export_every`` calls and at the end;
+
+call after call (``run_to_end``) until ``run.total_env_steps``. A run resumed from its last checkpoint continues exactly
+as if it had not stopped: everything that evolves (parameters, optimisers, env states,
+RNG, counters, the curriculum) lives in the trainer's state and is saved (``run.ckpt``);
+a portable file resumes from fresh env tasks on any machine.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import sys
@@ -25,9 +36,10 @@ from envs_mjx.physics import CONTACTS, ROWS, CapacityError, overflow_message
 from pair_jax import sweep
 from pair_jax.blocks.rollout import ENDED
 from pair_jax.config import TrainConfig
-from pair_jax.run import compact, parallel, portable
+from pair_jax.run import ckpt, parallel
 from pair_jax.run.build import make_trainer
-from pair_jax.run.checkpoint import Checkpointer, config_differences
+from pair_jax.run.ckpt import Checkpointer, config_differences, load, portable
+from pair_jax.run.ckpt.lock import RunLock
 from pair_jax.run.logs import (
     CompileClock,
     MetricsLog,
@@ -38,7 +50,6 @@ from pair_jax.run.logs import (
     progress_line,
     tensorboard_logs,
 )
-from pair_jax.run.runlock import RunLock
 from pair_jax.trainers.base import Trainer
 
 
@@ -99,31 +110,109 @@ def train(cfg: TrainConfig, out=None, trainer: Trainer | None = None) -> dict[st
 
 
 def _train(cfg: TrainConfig, out, trainer: Trainer | None, clock: CompileClock) -> dict:
-    if trainer is None:
-        trainer = make_trainer(cfg)
-    else:
-        diffs = config_differences(trainer.cfg.to_dict(), cfg)
-        if diffs:
-            raise ValueError("train(trainer=...): the trainer was built for another config:\n"
-                             + "\n".join(diffs))
+    trainer = _built(cfg, trainer)
     run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
     os.makedirs(run_dir, exist_ok=True)
     # one writer per run directory (several-process runs: the first process holds it)
     lock = RunLock(run_dir) if parallel.is_main_process() else contextlib.nullcontext()
     with lock:
-        ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
+        checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
         try:
-            return _run(cfg, trainer, ckpt, run_dir, out, clock)
+            run, ts = prepare(cfg, trainer, checkpointer, run_dir, out, clock)
+            try:
+                return run_to_end(run, ts)
+            finally:
+                for tb in run.tbs:
+                    tb.close()
         finally:
-            ckpt.close()
+            checkpointer.close()
 
 
-def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out,
-         clock: CompileClock) -> dict:
+def run_to_end(run: Run, ts) -> dict[str, Any]:
+    """The stages after ``prepare``, call after call, until every lane has spent
+    ``run.total_env_steps``; returns the last state, row, run directory and calls."""
+    last: dict[str, Any] = {}
+    while min(_per_seed(ts.env_steps)) < run.cfg.run.total_env_steps:
+        ts, call = iterate(run, ts)
+        evals = evaluate(run, ts) if run.evaluates(call) else None
+        last = record(run, call, evals)
+        save(run, ts, call)
+    return {"state": ts, "metrics": last, "run_dir": run.run_dir, "calls": run.calls}
+
+
+def _built(cfg: TrainConfig, trainer: Trainer | None) -> Trainer:
+    """``trainer``, checked to be one of ``cfg`` (but for resumable fields), or a new one."""
+    if trainer is None:
+        return make_trainer(cfg)
+    diffs = config_differences(trainer.cfg.to_dict(), cfg)
+    if diffs:
+        raise ValueError("train(trainer=...): the trainer was built for another config:\n"
+                         + "\n".join(diffs))
+    return trainer
+
+
+@dataclasses.dataclass
+class Run:
+    """What the stages of one run share: its config, trainer, checkpointer, directory and
+    logs, the calls made so far, and the clocks of the progress line."""
+
+    cfg: TrainConfig
+    trainer: Trainer
+    checkpointer: Checkpointer
+    run_dir: str
+    out: Any
+    clock: CompileClock | None
+    log: Any
+    """the run's ``MetricsLog`` (``NullLog`` on processes other than the first)"""
+    tbs: list
+    """one TensorBoard log per lane"""
+    calls: int = 0
+    resumed_from: str = ""
+    """the portable file the run resumed from (its rows say so), else ''"""
+    t_start: float = 0.0
+    compile_at_start: float = 0.0
+    steps_at_start: int = 0
+    first_line: bool = True
+
+    @property
+    def many(self) -> bool:
+        return len(self.trainer.lanes) > 1
+
+    @property
+    def swept(self) -> bool:
+        return len(self.trainer.variants) > 1
+
+    def evaluates(self, call: Call) -> bool:
+        every = self.cfg.run.eval_every
+        return bool(every and (self.calls % every == 0 or call.final))
+
+
+@dataclasses.dataclass
+class Call:
+    """One compiled call as the later stages read it: its metrics (per lane), which lanes
+    advanced, each lane's env steps before and after, iterations, and its seconds."""
+
+    metrics: dict[str, Any]
+    advanced: Any
+    steps_before: list[int]
+    env_steps: list[int]
+    iterations: list[int]
+    seconds: float
+    final: bool
+    """the run has spent ``run.total_env_steps``: evaluate, checkpoint and export now"""
+
+
+# ------------------------------------------------------------------ 1. prepare
+def prepare(cfg: TrainConfig, trainer: Trainer, checkpointer: Checkpointer, run_dir: str, out,
+            clock: CompileClock | None) -> tuple[Run, Any]:
+    """The ``Run`` and its starting state: the run directory's last checkpoint; else
+    ``run.resume_from``'s portable file (fresh env tasks, its logs copied in); else a new
+    state (its networks from ``run.init_from`` when set). Writes ``config.json`` and opens
+    the logs (on the first process only: the others log nowhere)."""
     main = parallel.is_main_process()  # several processes: the first one logs
     if not main:
         out = io.StringIO()
-    step = ckpt.latest_step()
+    step = checkpointer.latest_step()
     source = cfg.run.resume_from if step is None else ""  # a local checkpoint wins
     if source:  # refused (PortableError) before anything is written
         header, leaves = portable.load(source)
@@ -135,11 +224,10 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         print(f"[{cfg.run_name()}] resuming from {source} at {int(np.min(ts.env_steps)):,} "
               "env steps (fresh env tasks)", file=out)
     elif step is None:
-        ts = trainer.program.init()
-        calls = 0
+        ts, calls = _new_state(cfg, trainer, out), 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
-        ts, meta = compact.restore_full(ckpt, step, trainer, cfg)
+        ts, meta = ckpt.restore(checkpointer, step, trainer, cfg)
         calls = int(meta["calls"])
         print(f"[{cfg.run_name()}] resuming from {run_dir} at {int(np.min(ts.env_steps)):,} "
               "env steps", file=out)
@@ -156,12 +244,134 @@ def _run(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, o
         log = MetricsLog(os.path.join(run_dir, "metrics.csv"),
                          resume if resume is None or len(lanes) > 1 else resume[(0, cfg.run.seed)])
         tbs = tensorboard_logs(run_dir, lanes, resume, out)
-    try:
-        return _loop(cfg, trainer, ckpt, run_dir, out, ts, calls, log, tbs, clock,
-                     os.path.basename(source))
-    finally:
-        for tb in tbs:
-            tb.close()
+    return start(Run(cfg, trainer, checkpointer, run_dir, out, clock, log, tbs, calls,
+                     os.path.basename(source)), ts), ts
+
+
+def _new_state(cfg: TrainConfig, trainer: Trainer, out) -> Any:
+    """A new run's state; with ``run.init_from``, its networks are that run's (fresh
+    optimiser state and counters: the parameters alone are replaced)."""
+    ts = trainer.program.init()
+    if cfg.run.init_from:
+        params, fresh = load.init_params(ts.params, cfg.run.init_from, trainer.stacked)
+        ts = ts.replace(params=params)
+        kept = f" ({', '.join(fresh)} fresh: {cfg.run.init_from} has none)" if fresh else ""
+        print(f"[{cfg.run_name()}] networks from {cfg.run.init_from}{kept}", file=out)
+    return ts
+
+
+def start(run: Run, ts) -> Run:
+    """``run`` with its clocks started (the progress line's ETA counts from here)."""
+    run.t_start = time.time()
+    run.compile_at_start = run.clock.seconds() if run.clock is not None else 0.0
+    run.steps_at_start = min(_per_seed(ts.env_steps))
+    return run
+
+
+# ------------------------------------------------------------------ 2. iterate
+def iterate(run: Run, ts) -> tuple[Any, Call]:
+    """One compiled call of ``run.trainer``; ``NonFiniteError`` / ``CapacityError`` (naming
+    the lane) before anything of it is logged or saved."""
+    trainer, total = run.trainer, run.cfg.run.total_env_steps
+    t0 = time.time()
+    steps_before = _per_seed(ts.env_steps)
+    ts, metrics, advanced = trainer.program.step(ts, total)
+    seconds = time.time() - t0
+    run.calls += 1
+    env_steps, iterations = _per_seed(ts.env_steps), _per_seed(ts.iteration)
+    for k in range(len(trainer.lanes)):
+        if advanced[k]:
+            check_finite({key: v[k] for key, v in metrics.items()}, iterations[k],
+                         lane_name(trainer, k) if run.many else None)
+    return ts, Call(metrics, advanced, steps_before, env_steps, iterations, seconds,
+                    min(env_steps) >= total)
+
+
+# ----------------------------------------------------------------- 3. evaluate, record
+def evaluate(run: Run, ts) -> dict[str, Any]:
+    """Success on fresh tasks (and what tells a stalled policy), on each named task, and
+    on the curriculum's hardest level: per lane."""
+    program, trainer = run.trainer.program, run.trainer
+    fresh = program.evaluate(ts, 1)
+    evals = {"eval_success": fresh["success"],
+             **{f"eval_{k}": v for k, v in fresh.items()
+                if k not in ("success", "episode_length")}}
+    for task in sorted(trainer.env.tasks):
+        evals[f"eval_success_{task}"] = program.evaluate(ts, 2, task=task)["success"]
+    if trainer.curriculum is not None:  # the hardest level's fresh tasks
+        top = trainer.curriculum.n_levels
+        evals[f"eval_success_level_{top}"] = program.evaluate(
+            ts, 3, task_params=jax.nn.one_hot(top - 1, top))["success"]
+    return evals
+
+
+def record(run: Run, call: Call, evals: dict[str, Any] | None) -> dict[str, Any]:
+    """Appends each advanced lane's row to the metrics CSV and TensorBoard, prints the
+    progress line; returns the row (of several lanes: ``mean_row``)."""
+    trainer, rows = run.trainer, []
+    for k, lane in enumerate(trainer.lanes):
+        if not call.advanced[k]:  # this lane had already finished: no new row
+            continue
+        m = {key: v[k] for key, v in call.metrics.items()}
+        row = {"env_steps": call.env_steps[k], "iteration": call.iterations[k]}
+        if run.many:
+            row["seed"] = lane.seed
+        if run.swept:  # the variant and its values
+            row["variant"] = lane.variant
+            row.update(trainer.variants[lane.variant])
+        row.update({
+            "wall_s": time.time() - run.t_start,
+            "steps_per_s": (call.env_steps[k] - call.steps_before[k]) / call.seconds,
+            "train_success": float(m["successes"]) / max(float(m["episodes"]), 1.0),
+        })
+        row.update(row_metrics(m))
+        if evals is not None:
+            row.update({key: float(v[k]) for key, v in evals.items()})
+        if run.resumed_from:  # rows after a resume from a portable file say so
+            row["resumed_from"] = run.resumed_from
+        run.log.append(row)
+        run.tbs[k].append({key: v for key, v in row.items()
+                           if key not in ("seed", "variant") and key not in trainer.variants[0]})
+        rows.append(row)
+    last = rows[0] if not run.many else mean_row(rows)
+    if run.cfg.run.progress:
+        print(progress(run, call, rows, last), file=run.out, flush=True)
+    return last
+
+
+def progress(run: Run, call: Call, rows: list[dict[str, Any]], last: dict[str, Any]) -> str:
+    """The progress line of a call: its (mean) row, per variant of a sweep, and the ETA
+    (the first line says how much was compilation)."""
+    trainer, clock, total = run.trainer, run.clock, run.cfg.run.total_env_steps
+    compiling = clock.seconds() - run.compile_at_start if clock is not None else 0.0
+    eta = eta_seconds(time.time() - run.t_start, compiling,
+                      min(call.env_steps) - run.steps_at_start, total - min(call.env_steps))
+    seeds_part = f"{len(rows)} seeds | " if run.many else ""
+    if run.swept:
+        seeds_part = (f"{len(trainer.variants)} variants x {trainer.num_seeds} "
+                      f"seed{'s' if trainer.num_seeds > 1 else ''} | ")
+    tail = f"ETA {fmt_time(eta)}"
+    if run.first_line and clock is not None:  # the run so far is mostly compilation
+        tail += f" (compilation {clock.seconds():.0f}s, not counted)"
+    run.first_line = False
+    per_variant = f" | {variants_part(trainer, rows)}" if run.swept else ""
+    return f"[{run.cfg.run_name()}] {seeds_part}{progress_line(last)}{per_variant} | {tail}"
+
+
+# ------------------------------------------------------------------ 4. save
+def save(run: Run, ts, call: Call) -> None:
+    """The full checkpoint every ``run.checkpoint_every`` calls and the portable file every
+    ``run.export_every`` calls (first process only), both at the end."""
+    cfg, calls, env_steps = run.cfg, run.calls, call.env_steps
+    if calls % cfg.run.checkpoint_every == 0 or call.final:
+        counters = {"calls": calls, "env_steps": min(env_steps)}
+        if run.many:
+            counters["seed_env_steps"] = env_steps
+        ckpt.save(run.checkpointer, calls, run.trainer, ts, cfg, counters)
+    if cfg.run.export_every and (calls % cfg.run.export_every == 0 or call.final) and \
+            parallel.is_main_process():
+        counters = {"calls": calls, "env_steps": min(env_steps), "seed_env_steps": env_steps}
+        ckpt.export(portable.run_file(cfg), ts, cfg, counters, run.run_dir)
 
 
 def lane_name(trainer: Trainer, k: int) -> str:
@@ -228,91 +438,3 @@ def mean_row(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if key in out:
             out[key] = round(out[key])
     return out
-
-
-def _loop(cfg: TrainConfig, trainer: Trainer, ckpt: Checkpointer, run_dir: str, out, ts,
-          calls: int, log: MetricsLog, tbs: list[TensorBoardLog],
-          clock: CompileClock | None = None, resumed_from: str = "") -> dict:
-    lanes, swept = trainer.lanes, len(trainer.variants) > 1
-    many = len(lanes) > 1
-    total = cfg.run.total_env_steps
-    last: dict[str, Any] = {}
-    t_start = time.time()
-    compile_at_start = clock.seconds() if clock is not None else 0.0
-    steps_at_start = min(_per_seed(ts.env_steps))
-    first_line = True
-    while min(_per_seed(ts.env_steps)) < total:
-        t0 = time.time()
-        steps_before = _per_seed(ts.env_steps)
-        ts, metrics, advanced = trainer.program.step(ts, total)
-        dt = time.time() - t0
-        calls += 1
-        env_steps, iterations = _per_seed(ts.env_steps), _per_seed(ts.iteration)
-        for k, lane in enumerate(lanes):
-            if advanced[k]:
-                check_finite({key: v[k] for key, v in metrics.items()}, iterations[k],
-                             lane_name(trainer, k) if many else None)
-        final = min(env_steps) >= total
-        evaluate = cfg.run.eval_every and (calls % cfg.run.eval_every == 0 or final)
-        if evaluate:
-            fresh = trainer.program.evaluate(ts, 1)  # and what tells a stalled policy
-            evals = {"eval_success": fresh["success"],
-                     **{f"eval_{k}": v for k, v in fresh.items()
-                        if k not in ("success", "episode_length")}}
-            for task in sorted(trainer.env.tasks):
-                evals[f"eval_success_{task}"] = trainer.program.evaluate(ts, 2, task=task)["success"]
-            if trainer.curriculum is not None:  # the hardest level's fresh tasks
-                top = trainer.curriculum.n_levels
-                evals[f"eval_success_level_{top}"] = trainer.program.evaluate(
-                    ts, 3, task_params=jax.nn.one_hot(top - 1, top))["success"]
-        rows = []
-        for k, lane in enumerate(lanes):
-            if not advanced[k]:  # this lane had already finished: no new row
-                continue
-            m = {key: v[k] for key, v in metrics.items()}
-            row = {"env_steps": env_steps[k], "iteration": iterations[k]}
-            if many:
-                row["seed"] = lane.seed
-            if swept:  # the variant and its values
-                row["variant"] = lane.variant
-                row.update(trainer.variants[lane.variant])
-            row.update({
-                "wall_s": time.time() - t_start,
-                "steps_per_s": (env_steps[k] - steps_before[k]) / dt,
-                "train_success": float(m["successes"]) / max(float(m["episodes"]), 1.0),
-            })
-            row.update(row_metrics(m))
-            if evaluate:
-                row.update({key: float(v[k]) for key, v in evals.items()})
-            if resumed_from:  # rows after a resume from a portable file say so
-                row["resumed_from"] = resumed_from
-            log.append(row)
-            tbs[k].append({key: v for key, v in row.items()
-                           if key not in ("seed", "variant") and key not in trainer.variants[0]})
-            rows.append(row)
-        last = rows[0] if not many else mean_row(rows)
-        if cfg.run.progress:
-            compiling = clock.seconds() - compile_at_start if clock is not None else 0.0
-            eta = eta_seconds(time.time() - t_start, compiling, min(env_steps) - steps_at_start,
-                              total - min(env_steps))
-            seeds_part = f"{len(rows)} seeds | " if many else ""
-            if swept:
-                seeds_part = (f"{len(trainer.variants)} variants x {trainer.num_seeds} "
-                              f"seed{'s' if trainer.num_seeds > 1 else ''} | ")
-            tail = f"ETA {fmt_time(eta)}"
-            if first_line and clock is not None:  # the run so far is mostly compilation
-                tail += f" (compilation {clock.seconds():.0f}s, not counted)"
-            first_line = False
-            per_variant = f" | {variants_part(trainer, rows)}" if swept else ""
-            print(f"[{cfg.run_name()}] {seeds_part}{progress_line(last)}{per_variant} | {tail}",
-                  file=out, flush=True)
-        if calls % cfg.run.checkpoint_every == 0 or final:
-            counters = {"calls": calls, "env_steps": min(env_steps)}
-            if many:
-                counters["seed_env_steps"] = env_steps
-            ckpt.save(calls, compact.strip(trainer, ts), cfg, counters)
-        if cfg.run.export_every and (calls % cfg.run.export_every == 0 or final) and \
-                parallel.is_main_process():
-            counters = {"calls": calls, "env_steps": min(env_steps), "seed_env_steps": env_steps}
-            portable.export(portable.run_file(cfg), ts, cfg, counters, run_dir)
-    return {"state": ts, "metrics": last, "run_dir": run_dir, "calls": calls}

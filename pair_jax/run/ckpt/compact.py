@@ -1,37 +1,19 @@
-"""Compacting full checkpoints: a checkpoint holds only the state that the next call
-reads, exactly.
+"""What a full checkpoint holds: only the state that the next call reads, exactly.
 
-Full checkpoints (``pair_jax.run.checkpoint``) resume a run bit for bit on the same kind of
-machine. Between two compiled calls some of the state is dead: every phase starts by
-clearing the failure buffer, and the demonstration dataset too unless the algorithm
-keeps it (``Algorithm.keep_dataset``). ``dead_fields`` names those leaves; ``strip``
-replaces them by empty arrays (which ``Checkpointer`` does not write) and ``fill``
-re-creates them as zeros, an empty store, on restore. The stores' ``added`` counters
-and ``next_index`` are kept.
+``strip`` turns a state into what ``Checkpointer.save`` writes and ``fill`` undoes it on
+restore (``pair_jax.run.ckpt.save`` / ``restore``):
 
-Two more parts are held in fewer bytes, exactly (``strip`` / ``fill`` again):
-
+* dead stores (``dead_fields``): every phase starts by clearing the failure buffer, and
+  the dataset too unless the algorithm keeps it; held empty, back as zeros (their
+  ``added`` counters and ``next_index`` are kept).
 * env physics: of each env's ``mjx.Data`` only MuJoCo's integration state (the env's
-  ``GoalEnv.integration_fields``, ``envs_mjx.base.MJX_INTEGRATION``: time, qpos, qvel, act,
-  history, qacc_warmstart, plugin_state, ctrl, applied forces, eq_active, mocap,
-  userdata), which is all ``mjx.step`` reads; every
-  derived field (kinematics, inertia, contacts, constraint Jacobians, forces) is
-  recomputed by the next step from it, and comes back as zeros. The envs read no other
-  field of the state before stepping (``Stacking``, ``AntMaze`` and ``Push`` read qpos,
-  qvel and ctrl).
-* the episodes in progress (``pack_episodes``): the observation columns that the env's
-  ``relabel`` rewrites from the goal and the other columns (``GoalEnv.relabel_columns``:
-  the desired goal, and for
-  stacking the achieved goal and the is-target flags) are left out and recomputed by
-  ``relabel`` under the episode's goal; the achieved goals are left out where the
-  observation holds them (``GoalEnv.achieved_goal``); the rewards (0 on every
-  recorded step of an episode still in progress: success ends an episode) and the
-  assembler's mask (never set) are left out; discrete actions are held as int8. Only
-  the recorded steps are kept exactly (the stale steps past each ``length`` are read by
-  nothing). ``strip`` checks on the data that the columns come back bit for bit and
-  writes the episodes whole where they would not.
-
-``restore_full`` restores a ``Checkpointer`` step onto a trainer's state with them.
+  ``GoalEnv.integration_fields``), all that ``mjx.step`` reads; the derived fields are
+  recomputed by the next step and come back as zeros.
+* the episodes in progress (``pack_episodes``): the observation columns the env's
+  ``relabel`` rewrites (``GoalEnv.relabel_columns``) are left out and recomputed under the
+  episode's goal, the achieved goals where the observation holds them, the rewards (0 on
+  every recorded step of an episode in progress) and the mask; discrete actions as int8.
+  ``strip`` checks that they come back bit for bit and writes them whole where not.
 """
 
 from __future__ import annotations
@@ -46,7 +28,7 @@ from flax import struct
 
 from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.config import TrainConfig
-from pair_jax.run.checkpoint import CheckpointError, derived_physics
+from pair_jax.run.ckpt.store import derived_physics
 
 
 def dead_fields(trainer) -> tuple[str, ...]:
@@ -243,31 +225,17 @@ def unpack_episodes(trainer, packed: Any, current_obs: Any, like: Any) -> Any:
     if getattr(like.obs, "sharding", None) is not None:  # the run's mesh
         return jax.jit(fn, out_shardings=jax.tree.map(lambda a: a.sharding, like))(
             packed, current_obs)
-    # uncommitted, as ``checkpoint._unpack`` places leaves (else the step compiles again)
+    # uncommitted, as ``store.unpack`` places leaves (else the step compiles again)
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), jax.jit(fn)(packed, current_obs))
 
 
 def restore_full(ckpt, step: int, trainer, cfg: TrainConfig):
     """``Checkpointer.restore`` of a checkpoint written with ``strip``: ``(state, meta)``."""
     abstract = trainer.program.abstract_state()
-    saved = ckpt.saved_keys(step)  # None: a checkpoint without an integrity record
-    packed = saved is None or any(k.startswith(".assembler.packed.") for k in saved)
-    want = strip(trainer, abstract, pack=packed)
-    if saved is not None and not packed:  # an older pair-jax's: what it wrote, as it wrote it
-        want = jax.tree_util.tree_map_with_path(
-            lambda p, x, a: a if not int(np.prod(x.shape)) and jax.tree_util.keystr(p) in saved
-            else x, want, abstract)
+    saved = set(ckpt.record(step)[1].get("arrays", {}))
+    packed = any(k.startswith(".assembler.packed.") for k in saved)
     physics = physics_fields(trainer, abstract)
     may_lack = (lambda name: False) if physics is None else partial(derived_physics,
                                                                     kept=physics)
-    try:
-        state, meta = ckpt.restore(step, want, cfg, may_lack)
-    except CheckpointError as e:
-        if saved is not None or "could not be read" not in str(e):
-            raise
-        return ckpt.restore(step, abstract, cfg, may_lack)  # with the stores (older pair-jax)
+    state, meta = ckpt.restore(step, strip(trainer, abstract, pack=packed), cfg, may_lack)
     return fill(trainer, state, abstract), meta
-
-
-__all__ = ["PackedAssembler", "dead_fields", "fill", "obs_codec", "pack_episodes",
-           "physics_fields", "restore_full", "strip", "unpack_episodes"]

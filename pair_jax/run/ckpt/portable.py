@@ -17,7 +17,6 @@ of header and payload, so a truncated or foreign file is refused with
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import io
 import json
@@ -34,7 +33,7 @@ from flax import struct
 from pair_jax.blocks import sharding
 from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.config import TrainConfig
-from pair_jax.run.checkpoint import CheckpointError, config_differences
+from pair_jax.run.ckpt.store import CheckpointError, config_differences
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
@@ -99,28 +98,6 @@ def read_logs(run_dir: str) -> dict[str, str]:
         if os.path.exists(path):
             with open(path) as f:
                 out[name] = f.read()
-    return out
-
-
-def variant_logs(logs: dict[str, str], variant: int, fields: list[str], seed_column: bool
-                 ) -> dict[str, str]:
-    """A sweep run's logs (``read_logs``) as a run of variant ``variant`` alone writes
-    them: a CSV with a ``variant`` column keeps that variant's rows, without the
-    ``variant`` column and the swept ``fields`` (and without ``seed`` unless
-    ``seed_column``: the variant has several seeds); other logs are kept as they are."""
-    out = {}
-    for name, text in logs.items():
-        rows = list(csv.DictReader(io.StringIO(text)))
-        if not rows or "variant" not in rows[0]:
-            out[name] = text
-            continue
-        drop = {"variant", *fields, *(() if seed_column else ("seed",))}
-        columns = [c for c in rows[0] if c not in drop]
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, columns, extrasaction="ignore")
-        w.writeheader()
-        w.writerows(r for r in rows if int(float(r["variant"])) == variant)
-        out[name] = buf.getvalue()
     return out
 
 
@@ -230,7 +207,7 @@ def is_portable(path: str) -> bool:
 def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
     """The parameters of every lane that a portable file's ``leaves`` hold, shaped and
     placed like ``trainer``'s (``PortableError`` naming the first missing one);
-    ``pair_jax.run.restore.load_policy`` reads a file with it."""
+    ``load.load_policy`` reads a file with it."""
     abstract = trainer.program.abstract_state().params
     flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
     values = []
@@ -252,7 +229,3 @@ def restore_logs(header: dict, run_dir: str) -> list[str]:
                 f.write(text)
             written.append(name)
     return written
-
-
-__all__ = ["PortableError", "dumps", "export", "load", "params_of", "resume_state",
-           "variant_logs"]

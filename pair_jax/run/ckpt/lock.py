@@ -1,9 +1,9 @@
 """One writer per run directory: ``runs/<name>/run.lock``, held with ``fcntl.flock``.
 
-The lock file names its holder (pid, host, start time). The kernel releases a flock
-when its process ends, however it ends (kill -9 included), so a lock file whose
-holder is gone is simply taken over, with a message naming the old holder; a
-second live writer is refused at once. Readers (evaluate, render) take no lock.
+The file names its holder (pid, host, start time). The kernel releases a flock when its
+process ends, however it ends (kill -9 included), so a file whose holder is gone is taken
+over with a message naming the old holder; a second live writer is refused at once.
+Readers (evaluate, render) take no lock.
 """
 
 from __future__ import annotations
@@ -34,22 +34,18 @@ class RunLock:
     """``with RunLock(run_dir):`` holds ``run_dir`` for this process."""
 
     def __init__(self, run_dir: str, out=sys.stderr):
-        self.path = os.path.join(run_dir, LOCK_FILE)
-        self.out = out
-        self._f = None
+        self.path, self.out, self._f = os.path.join(run_dir, LOCK_FILE), out, None
 
     def __enter__(self) -> RunLock:
         f = open(self.path, "a+")  # noqa: SIM115  (held open until release)
+        f.seek(0)
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            f.seek(0)
             holder = _holder(f.read())
             f.close()
-            raise RunLockedError(
-                f"{os.path.dirname(self.path)} is in use by {holder}: stop that run first, "
-                "or choose another run.name") from None
-        f.seek(0)
+            raise RunLockedError(f"{os.path.dirname(self.path)} is in use by {holder}: stop "
+                                 "that run first, or choose another run.name") from None
         previous = f.read().strip()
         if previous:  # its writer ended without releasing (killed): the kernel freed the lock
             print(f"[run lock] taking over {self.path} from {_holder(previous)}, "
@@ -63,9 +59,9 @@ class RunLock:
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._f is not None:
+        if self._f is not None:  # emptied: released cleanly (the file stays: no unlink race)
             self._f.seek(0)
-            self._f.truncate()  # empty: released cleanly (the file stays: no unlink race)
+            self._f.truncate()
             self._f.flush()
             fcntl.flock(self._f, fcntl.LOCK_UN)
             self._f.close()
