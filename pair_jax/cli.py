@@ -268,6 +268,7 @@ def cmd_export(argv: list[str]) -> int:
 
     from pair_jax import sweep
     from pair_jax.run.ckpt import load, portable
+    from pair_jax.run.logs import variant_logs
 
     p = Parser(
         prog="pair-jax export",
@@ -293,7 +294,9 @@ def cmd_export(argv: list[str]) -> int:
     logs, of = portable.read_logs(args.run_dir), ""
     if args.variant is not None:  # the variant as a run of its own
         values = trainer.variants[args.variant]
-        cfg, ts, counters, logs = load.one_variant(cfg, ts, counters, logs, args.variant)
+        lanes = sweep.variant_lanes(cfg, args.variant)
+        logs = variant_logs(logs, args.variant, sweep.swept_fields(cfg), len(lanes) > 1)
+        cfg, ts, counters = sweep.one_variant(cfg, ts, counters, args.variant)
         if args.output is None:
             root, ext = os.path.splitext(out)
             out = f"{root}-variant{args.variant}{ext}"

@@ -25,6 +25,9 @@ import itertools
 import math
 from typing import Any
 
+import jax
+import numpy as np
+
 from pair_jax import hyper
 from pair_jax.errors import ConfigError
 
@@ -128,3 +131,25 @@ def variant_lanes(cfg: Any, variant: int | None) -> list[int]:
         raise ConfigError(f"--variant {variant}: out of range; this run's sweep has variants "
                           f"0 to {len(grid) - 1} ({listed})")
     return [k for k, lane in enumerate(lanes(cfg)) if lane.variant == variant]
+
+
+def take_lanes(tree: Any, lanes_: list[int], num_lanes: int) -> Any:
+    """The part of a run's state (or parameters) that lanes ``lanes_`` hold, as a run of
+    those lanes alone holds it: one lane without the lane axis, several with it."""
+    if lanes_ == list(range(num_lanes)):
+        return tree
+    if len(lanes_) == 1:
+        return jax.tree.map(lambda x: x[lanes_[0]], tree)
+    return jax.tree.map(lambda x: x[np.asarray(lanes_)], tree)
+
+
+def one_variant(cfg: Any, state: Any, counters: dict[str, Any], variant: int
+                ) -> tuple[Any, Any, dict[str, Any]]:
+    """Variant ``variant`` of a sweep run as a run of its own (what ``pair-jax export
+    --variant`` writes): its config (its values set, no sweep), its lanes' state and
+    counters (``seed_env_steps`` cut to its lanes, ``env_steps`` their least)."""
+    mine = variant_lanes(cfg, variant)
+    steps = [int(counters["seed_env_steps"][k]) for k in mine]
+    return (variant_config(cfg, variants(cfg.run.sweep)[variant]),
+            take_lanes(state, mine, len(lanes(cfg))),
+            {**counters, "seed_env_steps": steps, "env_steps": min(steps)})

@@ -19,10 +19,9 @@ import numpy as np
 import pytest
 
 from pair_jax import cli
-from pair_jax.run.ckpt import store
-from pair_jax.run import loop
+from pair_jax.run import ckpt, loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.ckpt import CheckpointError, CorruptCheckpointError
+from pair_jax.run.ckpt import CheckpointError, CorruptCheckpointError, store
 from pair_jax.run.ckpt.lock import RunLock, RunLockedError
 from tests.test_train import tiny_push
 
@@ -99,12 +98,14 @@ def test_random_byte_corruptions_are_refused(run, tmp_path):
         for _ in range(20):
             rel = names[int(rng.integers(len(names)))]
             undo = flip(os.path.join(step_dir, rel), rng)
+            assert any(rel in d for d in ckpt.verify(step_dir)), rel  # without a trainer
             with pytest.raises(CorruptCheckpointError) as e:
                 restore_last(cfg, copy)
             undo()
             assert f"{rel}" in str(e.value) and "older checkpoints: 1, 2" in str(e.value), kind
             assert f"remove {step_dir}" in str(e.value)
     restore_last(cfg, copy)  # all undone: accepted again
+    assert ckpt.verify(step_dir) == []
 
 
 def test_array_digests_catch_what_the_file_record_would(run, tmp_path):

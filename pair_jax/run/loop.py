@@ -44,7 +44,6 @@ from pair_jax.run.logs import (
     CompileClock,
     MetricsLog,
     NullLog,
-    TensorBoardLog,
     eta_seconds,
     fmt_time,
     progress_line,
@@ -55,41 +54,6 @@ from pair_jax.trainers.base import Trainer
 
 class NonFiniteError(FloatingPointError):
     """NaN or inf appeared in observations, losses or parameters."""
-
-
-def check_capacity(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
-    """Raises ``envs_mjx.physics.CapacityError`` (one line naming the env option to raise)
-    when an impl=warp env's physics overflowed MuJoCo Warp's capacities (its
-    ``finite_contacts`` / ``finite_rows`` flags); nothing is saved from that call."""
-    bits = (CONTACTS * (not bool(metrics.get("finite_contacts", True)))
-            | ROWS * (not bool(metrics.get("finite_rows", True))))
-    if bits:
-        of_lane = "" if lane is None else f" ({lane})"
-        raise CapacityError(f"{overflow_message(bits)}{of_lane}, during the call ending at "
-                            f"iteration {iteration}; stopping without saving")
-
-
-def check_finite(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
-    """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
-    ``lane`` (of a several-lane run: ``lane_name``, e.g. ``seed 3``) is named in the message.
-    A Warp capacity overflow is checked first (``check_capacity``): it is what makes the
-    physics go wrong."""
-    check_capacity(metrics, iteration, lane)
-    where = []
-    if not bool(metrics["finite_obs"]):
-        where.append("observations (the physics produced NaN/inf)")
-    bad_losses = [k for k, v in metrics.items() if k.startswith("loss/") and not np.isfinite(v)]
-    if bad_losses:
-        where.append("losses " + ", ".join(bad_losses))
-    if not bool(metrics["finite_params"]):
-        where.append("parameters")
-    if where:
-        of_lane = "" if lane is None else f" of {lane}"
-        raise NonFiniteError(
-            f"NaN/inf in {' and '.join(where)}{of_lane} during the call ending at iteration "
-            f"{iteration}; "
-            "stopping without saving: the last good checkpoint is kept."
-        )
 
 
 def train(cfg: TrainConfig, out=None, trainer: Trainer | None = None) -> dict[str, Any]:
@@ -287,6 +251,41 @@ def iterate(run: Run, ts) -> tuple[Any, Call]:
                     min(env_steps) >= total)
 
 
+def check_capacity(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
+    """Raises ``envs_mjx.physics.CapacityError`` (one line naming the env option to raise)
+    when an impl=warp env's physics overflowed MuJoCo Warp's capacities (its
+    ``finite_contacts`` / ``finite_rows`` flags); nothing is saved from that call."""
+    bits = (CONTACTS * (not bool(metrics.get("finite_contacts", True)))
+            | ROWS * (not bool(metrics.get("finite_rows", True))))
+    if bits:
+        of_lane = "" if lane is None else f" ({lane})"
+        raise CapacityError(f"{overflow_message(bits)}{of_lane}, during the call ending at "
+                            f"iteration {iteration}; stopping without saving")
+
+
+def check_finite(metrics: dict[str, Any], iteration: int, lane: str | None = None) -> None:
+    """Raises NonFiniteError saying where NaN/inf appeared (before anything is saved);
+    ``lane`` (of a several-lane run: ``lane_name``, e.g. ``seed 3``) is named in the message.
+    A Warp capacity overflow is checked first (``check_capacity``): it is what makes the
+    physics go wrong."""
+    check_capacity(metrics, iteration, lane)
+    where = []
+    if not bool(metrics["finite_obs"]):
+        where.append("observations (the physics produced NaN/inf)")
+    bad_losses = [k for k, v in metrics.items() if k.startswith("loss/") and not np.isfinite(v)]
+    if bad_losses:
+        where.append("losses " + ", ".join(bad_losses))
+    if not bool(metrics["finite_params"]):
+        where.append("parameters")
+    if where:
+        of_lane = "" if lane is None else f" of {lane}"
+        raise NonFiniteError(
+            f"NaN/inf in {' and '.join(where)}{of_lane} during the call ending at iteration "
+            f"{iteration}; "
+            "stopping without saving: the last good checkpoint is kept."
+        )
+
+
 # ----------------------------------------------------------------- 3. evaluate, record
 def evaluate(run: Run, ts) -> dict[str, Any]:
     """Success on fresh tasks (and what tells a stalled policy), on each named task, and
@@ -374,6 +373,7 @@ def save(run: Run, ts, call: Call) -> None:
         ckpt.export(portable.run_file(cfg), ts, cfg, counters, run.run_dir)
 
 
+# ------------------------------------------------------------------ the rows' parts
 def lane_name(trainer: Trainer, k: int) -> str:
     """Lane ``k`` in words: ``seed 3``, or with a sweep ``variant 1 (ppo.intrinsic_alpha=0.5)
     seed 3``."""

@@ -13,13 +13,12 @@ from typing import Any
 import jax
 import numpy as np
 
-from pair_jax import config, sweep
+from pair_jax import config
 from pair_jax.config import TrainConfig
 from pair_jax.errors import ConfigError
 from pair_jax.run.build import make_trainer
 from pair_jax.run.ckpt import compact, portable
 from pair_jax.run.ckpt.store import CheckpointError, Checkpointer, read_run_config
-from pair_jax.run.logs import variant_logs
 
 
 def run_config(run_dir: str, **changes) -> TrainConfig:
@@ -63,30 +62,6 @@ def load_policy(path: str, step: int | None = None, **changes) -> tuple[Any, Any
     counters = header["counters"]
     return trainer, portable.params_of(trainer, path, leaves), {
         **counters, "step": counters.get("calls"), "run_dir": run_dir}
-
-
-def take_lanes(tree: Any, lanes: list[int], num_lanes: int) -> Any:
-    """The part of a run's state (or parameters) that ``lanes`` hold, as a run of those
-    lanes alone holds it: one lane without the lane axis, several with it."""
-    if lanes == list(range(num_lanes)):
-        return tree
-    if len(lanes) == 1:
-        return jax.tree.map(lambda x: x[lanes[0]], tree)
-    return jax.tree.map(lambda x: x[np.asarray(lanes)], tree)
-
-
-def one_variant(cfg: TrainConfig, state: Any, counters: dict[str, Any], logs: dict[str, str],
-                variant: int) -> tuple[TrainConfig, Any, dict[str, Any], dict[str, str]]:
-    """Variant ``variant`` of a sweep run as a run of its own (what ``pair-jax export
-    --variant`` writes): its config (its values set, no sweep), its lanes' state, counters
-    (``env_steps`` the least of its lanes') and rows of the logs."""
-    lanes = sweep.variant_lanes(cfg, variant)
-    mine = [int(counters["seed_env_steps"][k]) for k in lanes]
-    counters = {**counters, "seed_env_steps": mine, "env_steps": min(mine)}
-    logs = variant_logs(logs, variant, sweep.swept_fields(cfg), len(lanes) > 1)
-    values = sweep.variants(cfg.run.sweep)[variant]
-    return (sweep.variant_config(cfg, values), take_lanes(state, lanes, len(sweep.lanes(cfg))),
-            counters, logs)
 
 
 def params_leaves(path: str) -> dict[str, np.ndarray]:

@@ -1,18 +1,16 @@
 """The portable checkpoint: one small file per run, to continue it anywhere.
 
-A portable checkpoint (``export`` / ``load``) is one file holding what a run learned:
-parameters, optimiser states, observation statistics, the curriculum, counters
-(env steps, iteration, phase, calls), RNG and the config, plus the run's metrics CSV
-so far. It holds no env physics, no episodes in progress, no stores and no replay
-buffer: a run resumed from it (``run.resume_from``) starts fresh tasks in every env,
-on any machine and any device count. Layout::
+One file (``export`` / ``load``) of what a run learned: parameters, optimiser states,
+observation statistics, the curriculum, counters, RNG and the config, with the run's
+CSVs so far; no env physics, episodes in progress, stores or replay buffer, so a run
+resumed from it (``run.resume_from``) starts fresh tasks in every env, on any machine
+and device count. Layout::
 
     b"PAIRJAX-PORTABLE\\n" | 8-byte little-endian header length | header JSON | payload
 
-The payload is an ``.npz`` of the kept leaves keyed by their tree path; the header
-holds the format version, config, counters, logs, the payload's length and a sha256
-of header and payload, so a truncated or foreign file is refused with
-``PortableError``.
+The payload is an ``.npz`` of the kept leaves keyed by tree path; the header holds the
+format version, config, counters, logs, the payload's length and a sha256 of header and
+payload: a truncated, corrupted or foreign file is refused (``PortableError``).
 """
 
 from __future__ import annotations
@@ -21,14 +19,13 @@ import hashlib
 import io
 import json
 import os
-import struct as _struct
+import struct
 from functools import partial
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from pair_jax.blocks import sharding
 from pair_jax.blocks.sharding import dotted, place, to_host, under
@@ -38,34 +35,27 @@ from pair_jax.run.ckpt.store import CheckpointError, config_differences
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
 SUFFIX = ".pair"
-
-#: tree paths (dotted prefixes) a portable file leaves out: per-env and per-episode data
 NOT_PORTABLE = ("env_state", "assembler", "demos.data", "demos.valid", "failures.data",
                 "failures.valid", "replay")
-
-#: logs of the run directory carried in the file (restored where the run has none)
+"""tree paths (dotted prefixes) a portable file leaves out: per-env and per-episode data"""
 LOGS = ("metrics.csv", "levels.csv")
-
-#: config fields a portable resume may change besides the full checkpoint's
+"""logs of the run directory carried in the file (restored where the run has none)"""
 PORTABLE_RESUMABLE = {"run.name", "run.resume_from", "run.export_every"}
+"""config fields a portable resume may change besides the full checkpoint's"""
 
 
 class PortableError(CheckpointError):
     """A portable checkpoint that cannot be read or used for the requested run."""
 
 
-def portable_leaves(state: Any) -> dict[str, np.ndarray]:
-    """The leaves a portable file holds, on the host, keyed by their tree path."""
-    out = {}
-    for path, x in jax.tree_util.tree_flatten_with_path(state)[0]:
-        if not under(dotted(path), NOT_PORTABLE):
-            out[jax.tree_util.keystr(path)] = to_host(x)
-    return out
-
-
 def run_file(cfg: TrainConfig) -> str:
     """Where ``run.export_every`` writes a run's portable file: ``runs/<name>/<name>.pair``."""
     return os.path.join(cfg.run.runs_dir, cfg.run_name(), cfg.run_name() + SUFFIX)
+
+
+def is_portable(path: str) -> bool:
+    """Whether ``path`` is a file (not a run directory): read as a portable checkpoint."""
+    return os.path.isfile(path)
 
 
 def _digest(header: dict, payload: bytes) -> str:
@@ -74,41 +64,21 @@ def _digest(header: dict, payload: bytes) -> str:
     return h.hexdigest()
 
 
-def dumps(state: Any, cfg: TrainConfig, counters: dict[str, Any],
-          logs: dict[str, str] | None = None) -> bytes:
-    """The bytes of a portable file of ``state``."""
-    buf = io.BytesIO()
-    leaves = portable_leaves(state)
-    names = list(leaves)
-    np.savez(buf, **{f"a{i}": leaves[k] for i, k in enumerate(names)})
-    payload = buf.getvalue()
-    header = {"format_version": FORMAT_VERSION, "config": cfg.to_dict(),
-              "counters": counters, "keys": names, "logs": logs or {},
-              "payload_bytes": len(payload)}
-    header["sha256"] = _digest(header, payload)
-    head = json.dumps(header).encode()
-    return MAGIC + _struct.pack("<Q", len(head)) + head + payload
-
-
-def read_logs(run_dir: str) -> dict[str, str]:
-    """The run directory's ``LOGS`` that exist, as text."""
-    out = {}
-    for name in LOGS:
-        path = os.path.join(run_dir, name)
-        if os.path.exists(path):
-            with open(path) as f:
-                out[name] = f.read()
-    return out
-
-
 def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
            run_dir: str | None = None, logs: dict[str, str] | None = None) -> int:
-    """Writes the portable file of ``state`` to ``path`` (atomically: a temporary file
-    renamed); it carries ``logs`` (name -> text), else ``run_dir``'s. Returns its size in
-    bytes."""
-    if logs is None and run_dir:
-        logs = read_logs(run_dir)
-    data = dumps(state, cfg, counters, logs)
+    """Writes the portable file of ``state`` to ``path`` (a temporary file, renamed); it
+    carries ``logs`` (name -> text), else ``run_dir``'s. Returns its size in bytes."""
+    leaves = {jax.tree_util.keystr(p): to_host(x) for p, x in
+              jax.tree_util.tree_flatten_with_path(state)[0] if not under(dotted(p), NOT_PORTABLE)}
+    buf = io.BytesIO()
+    np.savez(buf, **{f"a{i}": v for i, v in enumerate(leaves.values())})
+    payload = buf.getvalue()
+    header = {"format_version": FORMAT_VERSION, "config": cfg.to_dict(), "counters": counters,
+              "keys": list(leaves), "payload_bytes": len(payload),
+              "logs": (read_logs(run_dir) if logs is None and run_dir else logs) or {}}
+    header["sha256"] = _digest(header, payload)
+    head = json.dumps(header).encode()
+    data = MAGIC + struct.pack("<Q", len(head)) + head + payload
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "wb") as f:
@@ -118,8 +88,8 @@ def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
 
 
 def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
-    """``(header, leaves)`` of a portable file; raises ``PortableError`` if it is not
-    one, is truncated or corrupted, or has another format version."""
+    """``(header, leaves)`` of a portable file; ``PortableError`` if it is not one, is
+    truncated or corrupted, or has another format version."""
     try:
         with open(path, "rb") as f:
             data = f.read()
@@ -130,7 +100,7 @@ def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
     n = len(MAGIC)
     if len(data) < n + 8:
         raise PortableError(f"portable checkpoint {path} is truncated")
-    (size,) = _struct.unpack("<Q", data[n:n + 8])
+    (size,) = struct.unpack("<Q", data[n:n + 8])
     try:
         header = json.loads(data[n + 8:n + 8 + size])
     except ValueError:
@@ -148,13 +118,12 @@ def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
     if _digest(header, payload) != want:
         raise PortableError(f"portable checkpoint {path} is corrupted (sha256 differs)")
     with np.load(io.BytesIO(payload)) as z:
-        leaves = {k: z[f"a{i}"] for i, k in enumerate(header["keys"])}
-    return header, leaves
+        return header, {k: z[f"a{i}"] for i, k in enumerate(header["keys"])}
 
 
 def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
-    """Raises ``PortableError`` listing the fields where ``cfg`` differs from the file's
-    config beyond what a resume may change."""
+    """``PortableError`` listing the fields where ``cfg`` differs from the file's config
+    beyond what a resume may change."""
     diffs = [d for d in config_differences(header["config"], cfg)
              if d.split(":")[0].strip() not in PORTABLE_RESUMABLE]
     if diffs:
@@ -164,52 +133,36 @@ def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
             + "\nUse the file's settings to resume from it; nothing was written.")
 
 
-def fresh_state_fn(trainer):
-    """A jitted ``keys -> state`` of fresh envs and stores (no warm start), placed like
-    the run's state so that its step compiles once (every lane its own variant's)."""
-    program = trainer.program
-    jitted = sharding.OnMesh(trainer.mesh, partial(program.init_lanes, warm=False),
-                             out_shardings=program.state_sharding())
-    return lambda keys: jitted(keys, program.values)
-
-
 def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]) -> Any:
-    """The run's state from a portable file: fresh envs (tasks drawn from the file's RNG),
-    empty stores, and every leaf the file holds."""
-    rng = np.asarray(leaves.get(".rng"))
-    keys = jax.random.fold_in(jnp.asarray(rng), 0x5EED) if rng.ndim == 1 else \
-        jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(jnp.asarray(rng))
-    fresh = fresh_state_fn(trainer)(keys)
-    have = jax.tree_util.tree_flatten_with_path(fresh)
-    missing = [k for k in leaves if k not in {jax.tree_util.keystr(p) for p, _ in have[0]}]
+    """The run's state from a portable file: fresh envs and stores (no warm start; tasks
+    drawn from the file's RNG) placed like the run's state, and every leaf the file holds."""
+    del header  # the caller checked it (``check_config``)
+    program = trainer.program
+    rng = jnp.asarray(np.asarray(leaves.get(".rng")))
+    keys = jax.random.fold_in(rng, 0x5EED) if rng.ndim == 1 else \
+        jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(rng)
+    fresh = sharding.OnMesh(trainer.mesh, partial(program.init_lanes, warm=False),
+                            out_shardings=program.state_sharding())(keys, program.values)
+    flat, treedef = jax.tree_util.tree_flatten_with_path(fresh)
+    names = [jax.tree_util.keystr(p) for p, _ in flat]
+    missing = sorted(set(leaves) - set(names))
     if missing:
         raise PortableError(f"portable checkpoint {path} holds arrays this run lacks: "
                             f"{missing[:5]}")
     out = []
-    for p, x in have[0]:
-        k = jax.tree_util.keystr(p)
-        if k in leaves:
-            v = leaves[k]
-            if v.shape != x.shape or v.dtype != x.dtype:
-                raise PortableError(
-                    f"portable checkpoint {path}: {k} has shape {v.shape} {v.dtype}, this run "
-                    f"needs {x.shape} {x.dtype}")
-            x = place(v, x)
-        out.append(x)
-    return jax.tree_util.tree_unflatten(have[1], out)
-
-
-def is_portable(path: str) -> bool:
-    """Whether ``path`` is a file (not a run directory): read as a portable checkpoint."""
-    return os.path.isfile(path)
+    for k, (_, x) in zip(names, flat, strict=True):
+        v = leaves.get(k)
+        if v is not None and (v.shape != x.shape or v.dtype != x.dtype):
+            raise PortableError(f"portable checkpoint {path}: {k} has shape {v.shape} "
+                                f"{v.dtype}, this run needs {x.shape} {x.dtype}")
+        out.append(x if v is None else place(v, x))
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
     """The parameters of every lane that a portable file's ``leaves`` hold, shaped and
-    placed like ``trainer``'s (``PortableError`` naming the first missing one);
-    ``load.load_policy`` reads a file with it."""
-    abstract = trainer.program.abstract_state().params
-    flat, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    placed like ``trainer``'s (``PortableError`` naming the first missing one)."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(trainer.program.abstract_state().params)
     values = []
     for p, a in flat:
         k = ".params" + jax.tree_util.keystr(p)
@@ -219,12 +172,21 @@ def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
     return jax.tree_util.tree_unflatten(treedef, values)
 
 
+def read_logs(run_dir: str) -> dict[str, str]:
+    """The run directory's ``LOGS`` that exist, as text."""
+    out = {}
+    for name in LOGS:
+        if os.path.exists(path := os.path.join(run_dir, name)):
+            with open(path) as f:
+                out[name] = f.read()
+    return out
+
+
 def restore_logs(header: dict, run_dir: str) -> list[str]:
     """Writes the file's logs into ``run_dir`` where it has none; returns their names."""
     written = []
     for name, text in header.get("logs", {}).items():
-        path = os.path.join(run_dir, name)
-        if name in LOGS and not os.path.exists(path):
+        if name in LOGS and not os.path.exists(path := os.path.join(run_dir, name)):
             with open(path, "w") as f:
                 f.write(text)
             written.append(name)

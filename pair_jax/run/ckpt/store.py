@@ -1,18 +1,14 @@
 """Full checkpoints: orbax ``CheckpointManager`` steps, guarded by digests.
 
-``runs/<name>/checkpoints/<step>/`` holds three orbax items: ``state`` (the arrays of
-``pack(state)``, keyed by tree path), ``meta`` (format version, config, counters) and
-``integrity`` (the sha256 of every saved array and of ``meta``). Orbax writes a step in a
-temporary directory and renames it when complete (a run killed mid-save keeps its last
-complete step) and keeps the newest ``keep``. Once orbax has finalised a step,
-``files.sha256`` records the digest of each of its files (atomically).
-
-Restoring checks, in order: the file digests (before orbax reads anything, so a damaged
-file is named instead of surfacing as a TensorStore error), the format version, that the
-saved config differs from the requested one only in ``RESUMABLE_FIELDS``, the shapes, and
-the digests of the arrays read (data that loads is the data that was saved, even without
-``files.sha256``). A damaged step raises ``CorruptCheckpointError`` naming what is damaged
-and the older steps a resume could use instead.
+A step ``runs/<name>/checkpoints/<step>/`` holds three orbax items: ``state`` (the arrays
+of ``pack(state)``, keyed by tree path), ``meta`` (format version, config, counters) and
+``integrity`` (the sha256 of every array and of ``meta``). Orbax writes the step apart and
+renames it when complete, and keeps the newest ``keep``; then ``files.sha256`` records
+the digest of each of its files. Orbax checks no digest, so restoring does: the files
+(before orbax reads anything: a damaged file is named, not a TensorStore error), the
+format version, the config (only ``RESUMABLE_FIELDS`` may differ), the shapes and the
+arrays read (even without ``files.sha256``). ``CorruptCheckpointError`` names what is
+damaged and the older steps a resume could use instead.
 """
 
 from __future__ import annotations
