@@ -214,9 +214,10 @@ class Checkpointer:
                 meta=ocp.args.JsonRestore(), integrity=ocp.args.JsonRestore()))
         except Exception as e:  # noqa: BLE001  (orbax raises several types)
             if damaged is None and not os.path.isdir(os.path.join(where, "integrity")):
-                raise CheckpointError(f"checkpoint {where} has no integrity record (written by "
-                                      "an older pair-jax): continue from its portable file "
-                                      "instead (pair-jax export)") from e
+                raise CheckpointError(f"checkpoint {where} has no integrity record (an older "
+                                      "pair-jax wrote it): export it with that version "
+                                      "(pair-jax export) and resume from the file, or start "
+                                      "a new run") from e
             raise self.corrupt(step, ["metadata (unreadable)"]) from e
         if json_digest(got["meta"]) != got["integrity"].get("meta"):
             raise self.corrupt(step, ["item meta"])
