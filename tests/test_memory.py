@@ -191,3 +191,25 @@ def test_env_options_size_the_estimate():
     assert small_parts[ENVS] == 2 * _bytes(state.env_state) != parts[ENVS]
     length = trainer.env.episode_length
     assert small_parts[DEMOS] == _bytes(state.demos) + 2 * 16384 * length * 4 != parts[DEMOS]
+
+
+def test_memory_probe_reads_xla_analysis_of_the_step():
+    """benchmarks/memory_probe.py lowers the step on the abstract state and reports XLA's
+    analysis beside the estimate: the state is an argument and an output of the step
+    (it is not donated), and the estimate's parts are the ones ``estimate`` gives."""
+    import importlib.util
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks",
+                        "memory_probe.py")
+    spec = importlib.util.spec_from_file_location("memory_probe", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg = tiny_pair()
+    got = mod.probe(cfg)
+    # (a few leaves XLA does not read or write may drop out: 0.14% of this state)
+    assert got["xla"]["argument"] >= 0.99 * got["state"] > 0
+    assert got["xla"]["output"] >= 0.99 * got["state"]
+    assert got["xla_total"] >= got["xla"]["temp"] > 0
+    want = {k: v / mod.GiB for k, v in memory.estimate(cfg).items()}
+    assert got["estimate"] == pytest.approx(want)

@@ -16,7 +16,11 @@ per-device sum with the device's memory (``memory_stats()['bytes_limit']``, or
 ``run.memory_limit_gb``) and, when it does not fit, says so naming the fields of the
 largest parts. Activations are estimated from the networks' widths, not
 measured, so a config that passes can still run out of memory; one that fails cannot
-fit.
+fit. How far it is from XLA's own analysis of the compiled step is what
+``benchmarks/memory_probe.py`` prints: on the AntMaze GPU preset (PAIR, 2026-12-22) the
+CPU's analysis is 1.6x this estimate (the step's state is an argument and an output, not
+donated; the temporaries are larger), and three seeds that this estimated at 46 GiB ran
+out of an H100's 80 GB (``benchmarks/results/memory-probe-*.json``).
 """
 
 from __future__ import annotations
