@@ -186,18 +186,17 @@ def sample_layout(rng: jax.Array, level_probs: jax.Array, cfg: StackingConfig) -
         [jnp.broadcast_to(base_xy, (n, 2)), tower_height(role)[:, None]], axis=-1
     )
     pos = jnp.where(is_base[:, None], in_tower, on_table)
+    return _scene(eef, holding, pos, is_active, is_target,
+                  base_mask=is_base.astype(jnp.float32), n_to_stack=n_to_stack, base_xy=base_xy)
+
+
+def _scene(eef, holding, pos, is_active, is_target, **rest) -> Layout:
+    """The ``Layout`` of a drawn scene: a held target at the hand, absent cubes parked."""
     pos = jnp.where((is_target & holding)[:, None], eef, pos)
     pos = jnp.where(is_active[:, None], pos, jnp.asarray(PARK))
-    return Layout(
-        eef=eef,
-        finger=jnp.where(holding, HALF, 0.0),
-        cube_pos=pos,
-        cube_mask=is_active.astype(jnp.float32),
-        base_mask=is_base.astype(jnp.float32),
-        target=jnp.argmax(is_target).astype(jnp.int32),
-        n_to_stack=n_to_stack,
-        base_xy=base_xy,
-    )
+    return Layout(eef=eef, finger=jnp.where(holding, HALF, 0.0), cube_pos=pos,
+                  cube_mask=is_active.astype(jnp.float32),
+                  target=jnp.argmax(is_target).astype(jnp.int32), **rest)
 
 
 def sample_pick_place(rng: jax.Array, cfg: StackingConfig) -> Layout:
@@ -224,16 +223,5 @@ def sample_pick_place(rng: jax.Array, cfg: StackingConfig) -> Layout:
     is_target = is_active & (role == target_free)
     slot = jnp.clip(jnp.where(is_target, 1, 2 + role - (role > target_free)), 0, n)
     pos = jnp.concatenate([table[slot], jnp.full((n, 1), HALF)], axis=-1)
-    pos = jnp.where((is_target & holding)[:, None], eef, pos)
-    pos = jnp.where(is_active[:, None], pos, jnp.asarray(PARK))
-    return Layout(
-        eef=eef,
-        finger=jnp.where(holding, HALF, 0.0),
-        cube_pos=pos,
-        cube_mask=is_active.astype(jnp.float32),
-        base_mask=jnp.zeros((n,), jnp.float32),
-        target=jnp.argmax(is_target).astype(jnp.int32),
-        n_to_stack=jnp.ones((), jnp.int32),
-        base_xy=goal_xy,
-        goal_height=height,
-    )
+    return _scene(eef, holding, pos, is_active, is_target, base_mask=jnp.zeros((n,), jnp.float32),
+                  n_to_stack=jnp.ones((), jnp.int32), base_xy=goal_xy, goal_height=height)
