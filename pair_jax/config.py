@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import inspect
 import json
 import os
-import textwrap
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -790,10 +791,17 @@ class Sweepable:
     """its attribute docstring, on one line"""
 
 
+@functools.lru_cache(maxsize=None)
+def _class_bodies(module: str) -> dict[str, list[ast.stmt]]:
+    """The body of every class of a module, by name, from one parse of its source."""
+    tree = ast.parse(inspect.getsource(sys.modules[module]))
+    return {node.name: node.body for node in ast.walk(tree) if isinstance(node, ast.ClassDef)}
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """A dataclass's attribute docstrings (the string right after each field, what tyro
     shows as ``--help``), each on one line."""
-    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    body = _class_bodies(cls.__module__)[cls.__name__]
     return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
             if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name)
             and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
