@@ -320,13 +320,17 @@ SEED_APART = ".seed"
 """between a program's runs and its seed, for a seed trained apart (``pair.seed1``)"""
 
 
+def seeds_apart(exp: Experiment, args) -> bool:
+    """Whether the experiment (or ``--seeds-apart``) trains each seed as its own program."""
+    return exp.seeds_apart or getattr(args, "seeds_apart", False)
+
+
 def apart(exp: Experiment, group: Group, args) -> list[Group]:
-    """The programs of a group: itself, or one per seed where the experiment (or
-    ``--seeds-apart``) trains seeds apart."""
-    seeds = args.seeds or exp.seeds
-    if not (exp.seeds_apart or getattr(args, "seeds_apart", False)) or group.seed is not None:
+    """The programs of a group: itself, or one per seed where seeds train apart."""
+    if not seeds_apart(exp, args) or group.seed is not None:
         return [group]
-    return [dataclasses.replace(group, seed=args.seed + k) for k in range(seeds)]
+    return [dataclasses.replace(group, seed=args.seed + k)
+            for k in range(args.seeds or exp.seeds)]
 
 
 GROUP_FILE = "group.json"
@@ -693,7 +697,7 @@ def write_report(name: str, exp: Experiment, args) -> tuple[str, str | None, str
     json_path = os.path.join(args.out, f"{name}.json")
     with open(json_path, "w") as f:
         json.dump(summary(name, exp, per_run, success_columns + train_columns,
-                          exp.seeds_apart or getattr(args, "seeds_apart", False)), f, indent=2)
+                          seeds_apart(exp, args)), f, indent=2)
     return csv_path, png_path, json_path
 
 
