@@ -7,6 +7,7 @@ with PPO on the CPU until its success rises above 0."""
 from __future__ import annotations
 
 import io
+import types
 
 import jax
 import jax.numpy as jnp
@@ -160,6 +161,22 @@ def test_curriculum_lowers_cl_ratio_to_zero_before_leaving_level_one():
     assert "curriculum/cl_ratio" not in cur.metrics(cfg, plain)
 
 
+def test_evaluation_under_a_cl_ratio_schedule_is_of_the_task_itself(relaxed):
+    """Training draws the schedule's relaxation; an evaluation draws cl_ratio 0 (the
+    stacking task), on fresh tasks and at the hardest level, and none without a schedule."""
+    from pair_jax.run.loop import eval_task_params
+
+    trainer = types.SimpleNamespace(env=relaxed, cl_ratio0=0.5)
+    fresh = eval_task_params(trainer)
+    np.testing.assert_allclose(fresh, [1 / 3, 1 / 3, 1 / 3, 0.0], rtol=1e-6)
+    top = eval_task_params(trainer, jax.nn.one_hot(2, 3))
+    np.testing.assert_allclose(top, [0, 0, 1, 0])
+    state = jax.jit(relaxed.reset)(jax.random.PRNGKey(0), top)
+    assert float(state.info["cl_ratio"]) == 0.0
+    plain = types.SimpleNamespace(env=relaxed, cl_ratio0=None)
+    assert eval_task_params(plain) is None and eval_task_params(plain, top) is top
+
+
 def test_the_curriculum_check_tells_a_relaxation_from_a_missing_level():
     import dataclasses
 
@@ -211,3 +228,23 @@ def test_pick_and_place_ppo_gets_successes_on_the_cpu(tmp_path):
     successes = sum(float(r["reward/env"]) * n for r, n in zip(rows, steps))  # reward 1 a success
     assert round(successes) >= PICK_PLACE_MIN_SUCCESSES, [r["train_success"] for r in rows]
     assert max(float(r["train_success"]) for r in rows) > 0
+
+
+def test_no_episode_starts_with_the_fingers_in_the_tower():
+    """The hand starts above a tower it overlaps: its finger tips (1 cm below the eef
+    point) clear the tower's top wherever the gripper's footprint overlaps the tower."""
+    from envs_mjx.stacking import FINGER_HALF, FINGER_Z, PALM_HALF
+    from envs_mjx.stacking.config import StackingConfig
+    from envs_mjx.stacking.tasks import sample_layout
+
+    cfg = StackingConfig(n_cubes=6)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4096)
+    probs = jnp.full((6,), 1 / 6)
+    lay = jax.jit(jax.vmap(lambda k: sample_layout(k, probs, cfg)))(keys)
+    held = np.asarray(lay.finger) > 0
+    top = 2 * HALF * np.asarray(lay.base_mask).sum(-1)
+    tips = np.asarray(lay.eef)[:, 2] + FINGER_Z - FINGER_HALF[2]
+    d = np.abs(np.asarray(lay.eef)[:, :2] - np.asarray(lay.base_xy))
+    over = (d[:, 0] < PALM_HALF[0] + HALF) & (d[:, 1] < PALM_HALF[1] + HALF)
+    assert (~held & over).sum() > 0 and (top >= 0.15).sum() > 0  # both are drawn
+    assert not np.any(~held & over & (top > tips)), np.flatnonzero(~held & over & (top > tips))

@@ -144,7 +144,7 @@ def _eef_start(
     """
     xy = _uniform_xy(rng, (cfg.placement_candidates,))
     top = 2 * HALF * n_base.astype(jnp.float32)
-    bottom = cfg.eef_height - jnp.where(holding, HALF, FINGER_Z - FINGER_HALF[2])
+    bottom = cfg.eef_height - jnp.where(holding, HALF, FINGER_HALF[2] - FINGER_Z)  # tips
     hx = jnp.where(holding, HALF, PALM_HALF[0])
     d = jnp.abs(xy - base_xy)
     clash = (
