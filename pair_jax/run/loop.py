@@ -30,6 +30,7 @@ import time
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from envs_mjx.physics import CONTACTS, ROWS, CapacityError, overflow_message
@@ -291,7 +292,7 @@ def evaluate(run: Run, ts) -> dict[str, Any]:
     """Success on fresh tasks (and what tells a stalled policy), on each named task, and
     on the curriculum's hardest level: per lane."""
     program, trainer = run.trainer.program, run.trainer
-    fresh = program.evaluate(ts, 1)
+    fresh = program.evaluate(ts, 1, task_params=eval_task_params(trainer))
     evals = {"eval_success": fresh["success"],
              **{f"eval_{k}": v for k, v in fresh.items()
                 if k not in ("success", "episode_length")}}
@@ -300,8 +301,20 @@ def evaluate(run: Run, ts) -> dict[str, Any]:
     if trainer.curriculum is not None:  # the hardest level's fresh tasks
         top = trainer.curriculum.n_levels
         evals[f"eval_success_level_{top}"] = program.evaluate(
-            ts, 3, task_params=jax.nn.one_hot(top - 1, top))["success"]
+            ts, 3, task_params=eval_task_params(trainer, jax.nn.one_hot(top - 1, top)))["success"]
     return evals
+
+
+def eval_task_params(trainer: Trainer, probs: Any = None) -> Any:
+    """What an evaluation draws its tasks from: the level probabilities ``probs`` (None:
+    the env's default); under a curriculum's hand-clearance schedule
+    (``trainer.cl_ratio0``) with the relaxation at 0, the task itself, whatever the
+    schedule trains on now (None: the env's default task parameters)."""
+    if trainer.cl_ratio0 is None:
+        return probs
+    if probs is None:
+        probs = trainer.env.default_task_params()[:-1]  # its last entry: the relaxation
+    return jnp.append(probs, 0.0)
 
 
 def record(run: Run, call: Call, evals: dict[str, Any] | None) -> dict[str, Any]:
