@@ -226,13 +226,6 @@ class GoalEnv(Env, abc.ABC):
         """The observation ``obs`` seen under another desired ``goal``; any batch shape."""
         return jnp.concatenate([obs[..., : -self.goal_size], goal], axis=-1)
 
-    def relabel_columns(self) -> tuple[int, ...]:
-        """The observation columns that ``relabel`` writes from the goal and the other
-        columns: with any of them set to -1 (an absent object's value) its output is
-        the same. The default: the desired goal, the last ``goal_size`` columns. A
-        checkpoint leaves them out of the episodes in progress and refills them so."""
-        return tuple(range(self.observation_size - self.goal_size, self.observation_size))
-
     def integration_fields(self, pipeline_state: Any) -> tuple[str, ...] | None:
         """The fields of the physics state ``pipeline_state`` (``State.pipeline_state``,
         arrays or shapes) that the next ``step`` reads; the others are recomputed by it,
@@ -244,7 +237,7 @@ class GoalEnv(Env, abc.ABC):
     def achieved_goal(self, obs: jax.Array) -> jax.Array | None:
         """The achieved goal that observations ``obs [..., O]`` hold (``info['achieved_goal']``
         of the state seen), any batch shape; ``None`` (the default) where they do not hold
-        it. A checkpoint then leaves the achieved goals of the episodes in progress out."""
+        it."""
         return None
 
     def object_tokens(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -155,9 +155,6 @@ def test_the_toy_relabels_imagines_and_projects(env, fns, rollout):
     obs = env.relabel(s.obs, goal)
     np.testing.assert_array_equal(obs[:, :-2], s.obs[:, :-2])
     np.testing.assert_array_equal(env.desired_goal(obs), goal)
-    cols = list(env.relabel_columns())
-    assert cols == [4, 5]
-    np.testing.assert_array_equal(env.relabel(s.obs.at[:, cols].set(-1.0), goal), obs)
     assert_imagine_moves_only_the_xy(env, s, jnp.tile(jnp.array([0.25, 0.75]), (B, 1)))
     low, high = env.subgoal_bounds(None)
     np.testing.assert_array_equal(low, [-1.0, -1.0])

@@ -381,8 +381,7 @@ def test_pair_resume_equals_uninterrupted_run(tmp_path):
 
 
 def assert_same_run_state(a, b, trainer) -> None:
-    """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots, the
-    episodes in progress only on their recorded steps."""
+    """Every leaf equal; leaves of a store ``strip`` leaves out only on its valid slots."""
     from pair_jax.run.ckpt import compact  # noqa: PLC0415
 
     dead = compact.dead_fields(trainer)
@@ -394,16 +393,7 @@ def assert_same_run_state(a, b, trainer) -> None:
             valid = np.asarray(getattr(a, store).valid)
             np.testing.assert_array_equal(valid, np.asarray(getattr(b, store).valid))
             x, y = np.asarray(x)[valid], np.asarray(y)[valid]
-        if name.split(".")[-1] in STEP_FIELDS and name.startswith("assembler.current."):
-            length = np.asarray(a.assembler.current.length)  # the recorded steps only
-            np.testing.assert_array_equal(length, np.asarray(b.assembler.current.length))
-            steps = np.arange(np.shape(x)[length.ndim]) < length[..., None]
-            x, y = np.asarray(x)[steps], np.asarray(y)[steps]
         np.testing.assert_array_equal(x, y, err_msg=name)
-
-
-#: per-step fields of the episodes in progress: past each ``length`` stale and unread
-STEP_FIELDS = ("obs", "action", "achieved_goal", "reward", "mask")
 
 
 # --------------------------------------------------------------- the baselines

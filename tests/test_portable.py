@@ -59,16 +59,12 @@ def test_full_checkpoint_leaves_out_the_stores(tmp_path):
     cfg = tiny_line(tmp_path, **{"run.total_env_steps": 1})
     trainer = make_trainer(cfg)
     abstract = trainer.program.abstract_state()
-    stripped = compact.strip(trainer, abstract, pack=False)  # packed episodes: below
+    stripped = compact.strip(trainer, abstract)
     assert _nbytes(stripped) == _nbytes(abstract) - _nbytes(abstract.demos.data) \
         - _nbytes(abstract.demos.valid) - _nbytes(abstract.failures.data) \
         - _nbytes(abstract.failures.valid)
     assert _nbytes(stripped.demos.added) == _nbytes(abstract.demos.added)  # counters kept
-    # the episodes in progress: without the goal slice, the rewards and the mask
-    packed, cur = compact.strip(trainer, abstract).assembler.packed, abstract.assembler.current
-    assert packed.obs.shape == cur.obs.shape[:-1] + (cur.obs.shape[-1] - trainer.env.goal_size,)
-    assert packed.reward.shape == packed.mask.shape == (0,)
-    assert packed.achieved_goal.shape == cur.achieved_goal.shape  # not in the line's obs
+    assert stripped.assembler == abstract.assembler  # the episodes in progress, whole
 
 
 # ------------------------------------------------- exact resume, every algorithm
@@ -113,22 +109,17 @@ def test_gpu_preset_sizes(gpu_shapes, env):
                          if not sharding.under(sharding.dotted(path), portable.NOT_PORTABLE))
     assert portable_bytes < 16e6, portable_bytes
     full, stripped = _nbytes(abstract), compact.strip(trainer, abstract)
-    stores = _nbytes(abstract.demos) + _nbytes(abstract.failures)
-    assert _nbytes(compact.strip(trainer, abstract, pack=False)) < full - stores \
-        - 0.9 * _nbytes(abstract.env_state.pipeline_state) + 1e5  # no stores, 10% of physics
-    assert _nbytes(stripped) <= 0.10 * full  # the bound
+    assert _nbytes(stripped.demos.data) == _nbytes(stripped.failures.data) == 0  # no stores
     physics = _nbytes(stripped.env_state.pipeline_state)
-    episodes = _nbytes(stripped.assembler)
     assert physics < 0.05 * _nbytes(abstract.env_state.pipeline_state)
-    obs = abstract.assembler.current.obs.shape[-1]
-    left_out = {"stacking": 9 + 9 + 6, "antmaze": 2}[env]  # goal (+ achieved goal, flags)
-    assert stripped.assembler.packed.obs.shape[-1] == obs - left_out
-    assert (_nbytes(stripped.assembler.packed.achieved_goal) == 0) == (env == "stacking")
+    # in memory: antmaze 8.3%, stacking 13.1% (push 11.8%) of the full state; orbax
+    # compresses the arrays on disk (packing the episodes in progress bought 1% there)
+    assert _nbytes(stripped) <= 0.14 * full
     print(f"{env}: full checkpoint {full / 1e6:.1f} MB before, {_nbytes(stripped) / 1e6:.1f} "
           f"MB now ({100 * _nbytes(stripped) / full:.1f}%: physics "
           f"{_nbytes(abstract.env_state.pipeline_state) / 1e6:.1f} -> {physics / 1e6:.1f} MB, "
-          f"episodes in progress {_nbytes(abstract.assembler) / 1e6:.1f} -> "
-          f"{episodes / 1e6:.1f} MB); portable {portable_bytes / 1e6:.2f} MB")
+          f"episodes in progress {_nbytes(stripped.assembler) / 1e6:.1f} MB); "
+          f"portable {portable_bytes / 1e6:.2f} MB")
 
 
 # ------------------------------------------------------------ refusals

@@ -21,7 +21,7 @@ import pytest
 from pair_jax import cli
 from pair_jax.run import ckpt, loop
 from pair_jax.run.build import make_trainer
-from pair_jax.run.ckpt import CheckpointError, CorruptCheckpointError, store
+from pair_jax.run.ckpt import CorruptCheckpointError, store
 from pair_jax.run.ckpt.lock import RunLock, RunLockedError
 from tests.test_train import tiny_push
 
@@ -108,31 +108,20 @@ def test_random_byte_corruptions_are_refused(run, tmp_path):
     assert ckpt.verify(step_dir) == []
 
 
-def test_array_digests_catch_what_the_file_record_would(run, tmp_path):
-    """Without ``files.sha256`` (a save killed before writing it) changed array data is
-    still refused by the array digests inside the step, or reads back unchanged (many
-    bytes of OCDBT's files are never read back: 14 of these 20 when written)."""
-    cfg, run_dir, state = run
-    rng = np.random.default_rng(1)
-    names = files_of(os.path.join(run_dir, "checkpoints", "3"))["array data"]
-    refused = 0
-    for i in range(20):  # a fresh copy each time: TensorStore caches what it read by path
-        copy = str(tmp_path / f"tiny{i}")
-        shutil.copytree(run_dir, copy)
-        step_dir = os.path.join(copy, "checkpoints", "3")
-        os.remove(os.path.join(step_dir, store.FILES))
-        flip(os.path.join(step_dir, names[int(rng.integers(len(names)))]), rng)
-        try:
-            got = restore_last(cfg, copy)
-        except CheckpointError:
-            refused += 1
-        else:  # a byte nothing reads: the data must be the saved data (all a checkpoint
-            # holds: the physics fields the next step recomputes come back as zeros)
-            for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(got),
-                                    jax.tree_util.tree_leaves(state), strict=True):
-                if not store.derived_physics(jax.tree_util.keystr(path)):
-                    np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
-    assert refused > 0
+def test_a_step_without_its_files_record_is_refused(run, tmp_path):
+    """A step whose save was stopped between orbax's rename and ``files.sha256`` (nothing
+    vouches for its files) is refused before anything is read, naming the record and the
+    older checkpoints; ``verify`` says so without a trainer."""
+    cfg, run_dir, _ = run
+    copy = str(tmp_path / "tiny")
+    shutil.copytree(run_dir, copy)
+    step_dir = os.path.join(copy, "checkpoints", "3")
+    os.remove(os.path.join(step_dir, store.FILES))
+    assert ckpt.verify(step_dir) == [f"file {store.FILES} (missing: its save was stopped "
+                                     "before it finished)"]
+    with pytest.raises(CorruptCheckpointError, match=f"{store.FILES} \\(missing.*older "
+                       "checkpoints: 1, 2"):
+        restore_last(cfg, copy)
 
 
 def test_evaluate_exits_nonzero_on_a_damaged_checkpoint(run, tmp_path, capsys):

@@ -543,13 +543,6 @@ class Stacking(GoalEnv):
         flat = cubes.reshape(cubes.shape[:-2] + (n * CUBE_DIM,))
         return jnp.concatenate([robot, flat, achieved, goal], axis=-1)
 
-    def relabel_columns(self):
-        """The cubes' is-target flags, the achieved goal and the desired goal (``relabel``
-        writes them from the goal and the cubes' other columns)."""
-        n = self.n_cubes
-        flags = tuple(ROBOT_DIM + CUBE_DIM * i + CUBE_DIM - 1 for i in range(n))
-        return flags + tuple(range(ROBOT_DIM + CUBE_DIM * n, self.observation_size))
-
     def snapshot(self, state: State) -> Snapshot:
         d, info = state.pipeline_state, state.info
         extra = {

@@ -102,11 +102,14 @@ def to_host(x) -> np.ndarray:
     return np.asarray(jax.device_get(x))
 
 
-def place(value: np.ndarray, like: Any) -> jax.Array:
-    """``value`` on the devices with ``like``'s sharding (none: an uncommitted array)."""
+def place(value: Any, like: Any) -> jax.Array:
+    """``value`` on the devices with ``like``'s sharding (none: an uncommitted array, as
+    a jitted function's outputs without out_shardings are: no second compile)."""
     sharding = getattr(like, "sharding", None)
     if sharding is None:
-        return jnp.asarray(value)
+        return jnp.asarray(np.asarray(value))
+    if isinstance(value, jax.Array) and value.sharding == sharding:
+        return value  # already there (and maybe spanning processes: no host copy)
     return jax.device_put(value, sharding)
 
 

@@ -54,11 +54,10 @@ def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
 
 
 def verify(path: str) -> list[str]:
-    """The damaged entries of a checkpoint step directory (its ``files.sha256``; one
-    without it is reported so) or of a portable file; ``[]`` when intact."""
+    """The damaged entries of a checkpoint step directory (against its ``files.sha256``)
+    or of a portable file; ``[]`` when intact."""
     if os.path.isdir(path):
-        damaged = damaged_files(path)
-        return ["file files.sha256 (missing)"] if damaged is None else damaged
+        return damaged_files(path)
     try:
         portable.load(path)
     except PortableError as e:

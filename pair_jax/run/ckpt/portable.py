@@ -30,7 +30,8 @@ import numpy as np
 from pair_jax.blocks import sharding
 from pair_jax.blocks.sharding import dotted, place, to_host, under
 from pair_jax.config import TrainConfig
-from pair_jax.run.ckpt.store import CheckpointError, config_differences
+from pair_jax.run.ckpt import store
+from pair_jax.run.ckpt.store import CheckpointError
 
 MAGIC = b"PAIRJAX-PORTABLE\n"
 FORMAT_VERSION = 1
@@ -124,13 +125,9 @@ def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
 def check_config(path: str, header: dict, cfg: TrainConfig) -> None:
     """``PortableError`` listing the fields where ``cfg`` differs from the file's config
     beyond what a resume may change."""
-    diffs = [d for d in config_differences(header["config"], cfg)
-             if d.split(":")[0].strip() not in PORTABLE_RESUMABLE]
-    if diffs:
-        raise PortableError(
-            f"portable checkpoint {path} was written by a run with a different config:\n"
-            + "\n".join(diffs).replace("checkpoint has", "file has")
-            + "\nUse the file's settings to resume from it; nothing was written.")
+    store.check_config(f"portable checkpoint {path}", header["config"], cfg,
+                       "Use the file's settings to resume from it; nothing was written.",
+                       PortableError, store.RESUMABLE_FIELDS | PORTABLE_RESUMABLE, has="file")
 
 
 def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]) -> Any:
