@@ -110,7 +110,7 @@ def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, min
         changes.update({"network.policy_hidden": tuple(hidden), "network.value_hidden": tuple(hidden)})
     cfg = config.replace(cfg, **changes)
     if cfg.curriculum.enabled:  # one level per entry of the env's task_params
-        env = envs_mjx.make(env_name, **env_overrides(cfg))
+        env = envs_mjx.make(env_name, **env_overrides(cfg.env, cfg.env_options))
         levels = jax.eval_shape(env.default_task_params).shape[0]
         cfg = config.replace(cfg, **{"curriculum.n_levels": levels})
     return cfg.validate()

@@ -24,6 +24,7 @@ import json
 import os
 import sys
 from dataclasses import dataclass, field
+from operator import attrgetter
 from typing import Any, Literal
 
 import envs_mjx
@@ -636,9 +637,9 @@ class TrainConfig:
                 f"env: unknown env {self.env!r}; known envs: {sorted(envs_mjx.registry)}"
             )
         p, r, n = self.ppo, self.run, self.network
-        _positive(self, "ppo.num_envs", "ppo.unroll_length", "ppo.num_minibatches",
-                  "ppo.num_epochs", "run.total_env_steps", "run.iterations_per_call",
-                  "run.checkpoint_every", "run.keep_checkpoints", "run.num_seeds")
+        _positive(p, "num_envs", "unroll_length", "num_minibatches", "num_epochs", where="ppo")
+        _positive(r, "total_env_steps", "iterations_per_call", "checkpoint_every",
+                  "keep_checkpoints", "num_seeds", where="run")
         if r.init_from and not os.path.exists(r.init_from):
             raise ConfigError(f"run.init_from: {r.init_from!r} does not exist: name a portable "
                               "file (.pair) or a run directory, or leave --init-from out")
@@ -656,19 +657,19 @@ class TrainConfig:
                 f"{p.num_minibatches}"
             )
         for name, lo, hi in [("ppo.gamma", 0.0, 1.0), ("ppo.gae_lambda", 0.0, 1.0)]:
-            v = _get(self, name)
+            v = attrgetter(name)(self)
             if not lo <= v <= hi:
                 raise ConfigError(f"{name}: {v} is outside [{lo}, {hi}]")
         for name in ["ppo.learning_rate", "ppo.clip_eps", "ppo.max_grad_norm"]:
-            if not _get(self, name) > 0:
-                raise ConfigError(f"{name}: must be > 0, got {_get(self, name)}")
+            if not attrgetter(name)(self) > 0:
+                raise ConfigError(f"{name}: must be > 0, got {attrgetter(name)(self)}")
         for name in ["ppo.value_clip_eps", "ppo.value_coef", "ppo.entropy_coef",
                      "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every",
                      "run.memory_limit_gb"]:
-            if _get(self, name) < 0:
-                raise ConfigError(f"{name}: must be >= 0, got {_get(self, name)}")
+            if attrgetter(name)(self) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {attrgetter(name)(self)}")
         n.validate("network")
-        env_overrides(self)
+        env_overrides(self.env, self.env_options)
         if self.curriculum.enabled:
             try:
                 self.curriculum.validate()
@@ -751,15 +752,9 @@ _SUBCONFIGS = {
 }
 
 
-def _get(cfg: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
-
-
 def _positive(cfg: Any, *names: str, where: str = "") -> None:
     for name in names:
-        v = _get(cfg, name)
+        v = getattr(cfg, name)
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             label = f"{where}.{name}" if where else name
             raise ConfigError(f"{label}: must be a positive integer, got {v!r}")

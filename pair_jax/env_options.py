@@ -1,6 +1,6 @@
 """``--env-options KEY=VALUE`` strings, typed by the env's own config class.
 
-``env_overrides(cfg)`` turns ``TrainConfig.env_options`` into the keyword arguments of
+``env_overrides(env, options)`` turns ``TrainConfig.env_options`` into the keyword arguments of
 ``envs_mjx.make(cfg.env, ...)``; a malformed, repeated or unknown key, or a value of
 the wrong type, is a ``ConfigError`` naming ``env_options``.
 """
@@ -29,9 +29,9 @@ def env_config_class(env: str) -> type | None:
     return next((c for c in candidates if dataclasses.is_dataclass(c)), None)
 
 
-def env_overrides(cfg: Any) -> dict[str, Any]:
-    """The env's keyword overrides from ``cfg.env_options`` (a ``TrainConfig``'s ``KEY=VALUE``
-    strings; this module does not import ``pair_jax.config``, which imports it).
+def env_overrides(env: str, options: tuple[str, ...]) -> dict[str, Any]:
+    """The keyword overrides of env ``env`` from ``options`` (a ``TrainConfig``'s
+    ``env_options``: ``KEY=VALUE`` strings).
 
     Values are typed by the field types of the env's config class (int, float, bool,
     str, Literal choices, ``X | None``, tuples as comma-separated values); an env
@@ -39,12 +39,12 @@ def env_overrides(cfg: Any) -> dict[str, Any]:
     ConfigError naming ``env_options`` for a malformed, repeated or unknown key or a
     value of the wrong type.
     """
-    if cfg.env not in envs_mjx.registry:
-        raise ConfigError(f"env: unknown env {cfg.env!r}; known envs: {sorted(envs_mjx.registry)}")
-    klass = env_config_class(cfg.env)
+    if env not in envs_mjx.registry:
+        raise ConfigError(f"env: unknown env {env!r}; known envs: {sorted(envs_mjx.registry)}")
+    klass = env_config_class(env)
     hints = typing.get_type_hints(klass) if klass is not None else {}
     out: dict[str, Any] = {}
-    for item in cfg.env_options:
+    for item in options:
         key, sep, text = item.partition("=")
         key = key.strip()
         if not sep or not key:
@@ -52,7 +52,7 @@ def env_overrides(cfg: Any) -> dict[str, Any]:
         if key in out:
             raise ConfigError(f"env_options: {key!r} is given twice")
         if klass is not None and key not in hints:
-            raise ConfigError(f"env_options: {cfg.env!r} has no option {key!r}; its options: "
+            raise ConfigError(f"env_options: {env!r} has no option {key!r}; its options: "
                               f"{sorted(f.name for f in dataclasses.fields(klass))}")
         try:
             out[key] = _parse_value(text.strip(), hints[key]) if key in hints else _literal(text)

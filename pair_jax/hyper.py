@@ -19,7 +19,7 @@ block branches on whether a setting is given, never on whether it is traced.
 from __future__ import annotations
 
 import dataclasses
-import functools
+from operator import attrgetter
 from typing import Any
 
 from flax import struct
@@ -77,13 +77,9 @@ Hyper = _struct("Hyper", "Every sweepable field (``pair_jax.config.SWEEPABLE``),
                 {**SECTIONS, **{leaf: Any for leaf in _leaves("")}})
 
 
-def _get(cfg: Any, dotted: str) -> Any:
-    return functools.reduce(getattr, dotted.split("."), cfg)
-
-
 def of(cfg: Any) -> Hyper:
     """``cfg``'s (a ``TrainConfig``'s) sweepable settings, as Python numbers."""
-    flat = {s.place: _get(cfg, name) for name, s in SWEEPABLE.items()}
+    flat = {s.place: attrgetter(name)(cfg) for name, s in SWEEPABLE.items()}
     sections = {s: cls(**{p.partition(".")[2]: v for p, v in flat.items()
                           if p.partition(".")[0] == s})
                 for s, cls in SECTIONS.items()}

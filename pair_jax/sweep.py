@@ -78,10 +78,11 @@ def variants(entries: tuple[str, ...]) -> list[dict[str, float]]:
     return [dict(zip(names, combo)) for combo in itertools.product(*(v for _, v in parsed))]
 
 
-def lanes(cfg: Any) -> list[Lane]:
-    """Every lane of ``cfg``'s run, in the order of its state's leading axis."""
-    seeds = range(cfg.run.seed, cfg.run.seed + cfg.run.num_seeds)
-    return [Lane(v, s) for v in range(len(variants(cfg.run.sweep))) for s in seeds]
+def lanes(run: Any) -> list[Lane]:
+    """Every lane of a run (its ``RunConfig``: seeds and sweep), in the order of its
+    state's leading axis."""
+    seeds = range(run.seed, run.seed + run.num_seeds)
+    return [Lane(v, s) for v in range(len(variants(run.sweep))) for s in seeds]
 
 
 def swept_fields(cfg: Any) -> list[str]:
@@ -114,7 +115,7 @@ def variant_lanes(cfg: Any, variant: int | None) -> list[int]:
     ``cfg``'s sweep, in seed order; every lane for None. ``ConfigError`` naming
     ``--variant`` and the valid range when the run has no such variant or no sweep."""
     if variant is None:
-        return list(range(len(lanes(cfg))))
+        return list(range(len(lanes(cfg.run))))
     grid = variants(cfg.run.sweep)
     if len(grid) == 1:
         raise ConfigError(f"--variant {variant}: this run has no sweep (run.sweep is empty), "
@@ -123,7 +124,7 @@ def variant_lanes(cfg: Any, variant: int | None) -> list[int]:
         listed = "; ".join(f"{v}: {label(values)}" for v, values in enumerate(grid))
         raise ConfigError(f"--variant {variant}: out of range; this run's sweep has variants "
                           f"0 to {len(grid) - 1} ({listed})")
-    return [k for k, lane in enumerate(lanes(cfg)) if lane.variant == variant]
+    return [k for k, lane in enumerate(lanes(cfg.run)) if lane.variant == variant]
 
 
 def take_lanes(tree: Any, lanes_: list[int], num_lanes: int) -> Any:
@@ -144,5 +145,5 @@ def one_variant(cfg: Any, state: Any, counters: dict[str, Any], variant: int
     mine = variant_lanes(cfg, variant)
     steps = [int(counters["seed_env_steps"][k]) for k in mine]
     return (variant_config(cfg, variants(cfg.run.sweep)[variant]),
-            take_lanes(state, mine, len(lanes(cfg))),
+            take_lanes(state, mine, len(lanes(cfg.run))),
             {**counters, "seed_env_steps": steps, "env_steps": min(steps)})

@@ -169,10 +169,10 @@ def test_the_toy_relabels_imagines_and_projects(env, fns, rollout):
 
 def test_the_toy_options_and_preset(toy):
     cfg = presets.preset("toy_point", "cpu")
-    opts = env_overrides(config.replace(cfg, env_options=("speed=2", "half=0.5", "impl=jax")))
+    opts = env_overrides(cfg.env, ("speed=2", "half=0.5", "impl=jax"))
     assert opts == {"speed": 2.0, "half": 0.5, "impl": "jax"}
     with pytest.raises(ConfigError, match="has no option 'sped'"):
-        env_overrides(config.replace(cfg, env_options=("sped=2",)))
+        env_overrides(cfg.env, ("sped=2",))
     with pytest.raises(ConfigError, match="substeps"):
         checks.make_env(config.replace(cfg, env_options=("substeps=0",)))
     for scale in ("cpu", "gpu"):

@@ -158,7 +158,7 @@ def test_env_options_are_typed_by_the_env_config():
     c = config.replace(presets.preset("stacking", "cpu"),
                        env_options=("n_cubes=3", "variant=arm", "min_active=none",
                                     "solimp=0.9,0.95,0.001", "shuffle_ids=false"))
-    assert env_options.env_overrides(c) == {"n_cubes": 3, "variant": "arm", "min_active": None,
+    assert env_options.env_overrides(c.env, c.env_options) == {"n_cubes": 3, "variant": "arm", "min_active": None,
                                        "solimp": (0.9, 0.95, 0.001), "shuffle_ids": False}
     for opts, match in [(("n_cubes=x",), "env_options: n_cubes='x'"),
                         (("nope=1",), "'stacking' has no option 'nope'"),
@@ -169,7 +169,7 @@ def test_env_options_are_typed_by_the_env_config():
         with pytest.raises(config.ConfigError, match=match):
             config.replace(c, env_options=opts).validate()
     # the probe env has no config class: Python literals
-    assert env_options.env_overrides(level_cfg()) == {"easy_levels": 3}
+    assert env_options.env_overrides(level_cfg().env, level_cfg().env_options) == {"easy_levels": 3}
 
 
 def test_cli_sets_env_options_and_curriculum():

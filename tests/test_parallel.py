@@ -52,7 +52,7 @@ def test_batch_fields_are_split_the_rest_replicated():
 def test_constrain_outside_a_program_is_the_identity():
     x = {"a": jnp.ones((4, 3)), "b": jnp.ones(())}
     assert sharding.constrain(x) is x
-    mesh = sharding.make_mesh(tiny_pair())
+    mesh = sharding.make_mesh(tiny_pair().parallel)
     with sharding.using(mesh):
         assert sharding.active_mesh() is mesh
         y = jax.jit(lambda t: sharding.constrain(t, axis=1))(x)

@@ -150,7 +150,7 @@ def test_the_cli_sweep_flags_are_the_grid():
     assert sweep.variants(cfg.run.sweep) == [
         {"ppo.intrinsic_alpha": a, "ppo.entropy_coef": e} for a in (0, 0.5) for e in (0, 0.01)]
     cfg.validate()
-    assert [(lane.variant, lane.seed) for lane in sweep.lanes(cfg)] == [(v, 0) for v in range(4)]
+    assert [(lane.variant, lane.seed) for lane in sweep.lanes(cfg.run)] == [(v, 0) for v in range(4)]
     alone = sweep.variant_config(cfg, sweep.variants(cfg.run.sweep)[3])
     assert alone.run.sweep == () and alone.ppo.intrinsic_alpha == 0.5
 

@@ -59,7 +59,7 @@ def test_every_mjx_env_takes_the_backend_options():
 def test_bad_backend_options_are_one_line_naming_the_option():
     cfg = config.replace(config.TrainConfig(env="push"), env_options=("impl=mujoco",))
     with pytest.raises(ConfigError, match="impl"):
-        env_overrides(cfg)
+        env_overrides(cfg.env, cfg.env_options)
     with pytest.raises(ValueError, match="warp_contacts"):
         envs_mjx.make("push", warp_contacts=-1)
     with pytest.raises(ValueError, match="warp_graph_mode"):
@@ -130,11 +130,11 @@ def test_auto_reset_merges_with_the_datas_own_where():
 def test_warp_refuses_several_devices():
     fake = SimpleNamespace(physics=physics.Physics("warp", None, None, 4, 8, 8))
     cfg = config.TrainConfig(env="push")
-    assert trainer_checks.backend_problem(cfg, SimpleNamespace(physics=None)) is None
+    assert trainer_checks.backend_problem(cfg.parallel, SimpleNamespace(physics=None)) is None
     assert trainer_checks.backend_problem(config.replace(
-        cfg, **{"parallel.num_devices": 1}), fake) is None
+        cfg, **{"parallel.num_devices": 1}).parallel, fake) is None
     line = trainer_checks.backend_problem(config.replace(
-        cfg, **{"parallel.num_devices": 2}), fake)
+        cfg, **{"parallel.num_devices": 2}).parallel, fake)
     assert "parallel.num_devices" in line and "impl=warp" in line
 
 

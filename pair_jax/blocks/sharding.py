@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pair_jax.config import TrainConfig
+from pair_jax.config import ParallelConfig
 from pair_jax.errors import ConfigError
 
 
@@ -35,19 +35,19 @@ AXIS = "data"
 
 
 # ---------------------------------------------------------------------- devices
-def devices(cfg: TrainConfig) -> list:
+def devices(parallel: ParallelConfig) -> list:
     """The devices of the run's data axis: the first ``parallel.num_devices`` of
     ``jax.devices()`` (every process's), or all of them."""
     visible = jax.devices()
-    n = cfg.parallel.num_devices or len(visible)
+    n = parallel.num_devices or len(visible)
     if n > len(visible):
         raise ConfigError(f"parallel.num_devices: {n} devices asked for, {len(visible)} visible")
     return visible[:n]
 
 
-def make_mesh(cfg: TrainConfig) -> Mesh:
-    """The run's ``Mesh`` with the one axis ``"data"``."""
-    return Mesh(np.asarray(devices(cfg)), (AXIS,))
+def make_mesh(parallel: ParallelConfig) -> Mesh:
+    """The run's ``Mesh`` with the one axis ``"data"`` (``devices``)."""
+    return Mesh(np.asarray(devices(parallel)), (AXIS,))
 
 
 # -------------------------------------------------------------------- shardings

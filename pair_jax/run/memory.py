@@ -212,7 +212,7 @@ def estimate(cfg: TrainConfig, num_devices: int = 1, trainer=None) -> dict[str, 
         evaluation += _bytes(jax.eval_shape(lambda prm, st: actor.init(prm, st, length),
                                             s.params, eval_state))
     parts[EVAL] = evaluation
-    lanes = len(sweep.lanes(cfg))
+    lanes = len(sweep.lanes(cfg.run))
     return {k: v * lanes // (1 if k in REPLICATED else num_devices)
             for k, v in parts.items()}
 

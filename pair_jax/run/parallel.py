@@ -72,7 +72,7 @@ def problems(cfg: TrainConfig) -> list[str]:
     """The device problems of ``cfg``: more devices asked for than visible, and every
     batch size that the run's devices do not divide (one line each, naming the field)."""
     try:
-        n = len(sharding.devices(cfg))
+        n = len(sharding.devices(cfg.parallel))
     except ConfigError as e:  # more devices asked for than visible
         return [str(e)]
     if n == 1:

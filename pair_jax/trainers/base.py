@@ -73,12 +73,12 @@ class Trainer:
         """seeds of every variant"""
         self.variants = sweep.variants(cfg.run.sweep)
         """``run.sweep``'s variants (``[{}]``: no sweep)"""
-        self.lanes = sweep.lanes(cfg)
+        self.lanes = sweep.lanes(cfg.run)
         """the state's lanes (variant, seed), in the order of its leading axis"""
         self.num_lanes = len(self.lanes)
         self.stacked = self.num_lanes > 1
         """the state has a leading lane axis (several seeds or variants)"""
-        self.mesh = sharding.make_mesh(cfg)
+        self.mesh = sharding.make_mesh(cfg.parallel)
         """the run's devices (one ``data`` axis: ``pair_jax.blocks.sharding``)"""
         self.evaluate = jax.jit(make_evaluate(env, nets, cfg.run.eval_episodes),
                                 static_argnames="task")

@@ -16,7 +16,7 @@ import envs_mjx
 from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
 from pair_jax.blocks import curriculum
-from pair_jax.config import TrainConfig
+from pair_jax.config import NetworkConfig, ParallelConfig, TrainConfig
 from pair_jax.env_options import env_overrides, with_physics_batch
 from pair_jax.errors import ConfigError
 
@@ -24,7 +24,7 @@ from pair_jax.errors import ConfigError
 def make_env(cfg: TrainConfig) -> GoalEnv:
     """The env of ``cfg`` with its ``env_options``; ConfigError naming ``env_options``
     if the env refuses them."""
-    overrides = env_overrides(cfg)  # a ConfigError of its own for malformed options
+    overrides = env_overrides(cfg.env, cfg.env_options)  # a ConfigError of its own for malformed options
     overrides = with_physics_batch(cfg, overrides)  # impl=warp: the pool sized from the batch
     try:
         return envs_mjx.make(cfg.env, **overrides)
@@ -32,9 +32,9 @@ def make_env(cfg: TrainConfig) -> GoalEnv:
         raise ConfigError(f"env_options: {e}") from None
 
 
-def tokens_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+def tokens_problem(network: NetworkConfig, env: GoalEnv) -> str | None:
     """``network.kind = 'tokens'`` needs the env's ``object_tokens``."""
-    if cfg.network.kind != "tokens":
+    if network.kind != "tokens":
         return None
     obs = jax.ShapeDtypeStruct((env.observation_size,), jnp.float32)
     try:
@@ -96,14 +96,14 @@ def reward_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
             "episodes under the sparse reward: use --algo ppo, or the sparse reward")
 
 
-def backend_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+def backend_problem(parallel: ParallelConfig, env: GoalEnv) -> str | None:
     """MuJoCo Warp's call is not partitioned over devices (no ``shard_map`` here): an
     ``impl=warp`` env runs on one device of one process."""
     physics = getattr(env, "physics", None)
     if physics is None or not physics.warp:
         return None
-    devices = cfg.parallel.num_devices or len(jax.devices())
-    if devices > 1 or cfg.parallel.num_processes > 1:
+    devices = parallel.num_devices or len(jax.devices())
+    if devices > 1 or parallel.num_processes > 1:
         return (f"parallel.num_devices: env option impl=warp runs on one device ({devices} "
                 "asked for; MuJoCo Warp's call is not partitioned over devices): set "
                 "--parallel.num-devices 1 or impl=jax")
@@ -112,6 +112,6 @@ def backend_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
 
 def problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     """Every problem of ``cfg`` with ``env`` (empty: it can be built)."""
-    found = [tokens_problem(cfg, env), curriculum_problem(cfg, env), reward_problem(cfg, env),
-             backend_problem(cfg, env)]
+    found = [tokens_problem(cfg.network, env), curriculum_problem(cfg, env),
+             reward_problem(cfg, env), backend_problem(cfg.parallel, env)]
     return [p for p in found if p] + phase_problems(cfg, env)
