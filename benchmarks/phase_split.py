@@ -3,6 +3,9 @@
 Usage (on the GPU machine):
   python benchmarks/phase_split.py --env antmaze            # the GPU preset's phase
   python benchmarks/phase_split.py --env push --reduction   # Push with task reduction on
+  python benchmarks/phase_split.py --from experiments/results/antmaze-fig7/ckpt/pair.seed1.pair
+      # a late phase: the run's config, networks, optimisers and curriculum from its
+      # portable file (fresh env tasks), so the dataset is as large as that run's
 
 Each part is its own jitted program, compiled apart (AOT ``lower().compile()``):
 
@@ -30,6 +33,7 @@ import datetime
 import os
 import sys
 import time
+from typing import Any
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -48,6 +52,25 @@ def phase_config(env: str, scale: str, algo: str = "pair", reduction: bool | Non
     if reduction is not None:
         extra["pair.reduction.enabled"] = reduction
     return (config.replace(cfg, **extra) if extra else cfg).validate()
+
+
+def from_portable(path: str, changes: dict | None = None):
+    """``(cfg, ps0)`` of a one-lane portable file: its config (``changes`` applied) and
+    the state a resume from it starts with (``portable.resume_state``: fresh env tasks);
+    ``ConfigError`` for a file of several lanes (seeds or sweep variants)."""
+    from pair_jax import config
+    from pair_jax.run.build import make_trainer
+    from pair_jax.run.ckpt import portable
+
+    header, leaves = portable.load(path)
+    cfg = config.replace(config.TrainConfig.from_dict(header["config"]),
+                         **{"run.progress": False, "run.resume_from": "", "run.init_from": "",
+                            **(changes or {})}).validate()
+    if cfg.run.num_seeds > 1 or cfg.run.sweep:
+        raise config.ConfigError(f"--from: {path} holds several lanes (run.num_seeds "
+                                 f"{cfg.run.num_seeds}, run.sweep {cfg.run.sweep!r}); "
+                                 "split a one-lane file (pair-jax export --variant/--seed)")
+    return cfg, portable.resume_state(make_trainer(cfg), path, header, leaves)
 
 
 def _chunks(failures, chunk: int):
@@ -137,12 +160,13 @@ def _timed(fn, args: tuple, repeats: int):
 
 
 def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
-                bc_epochs: int | None = None) -> dict:
+                bc_epochs: int | None = None, start: Any = None) -> dict:
     """The split of one phase of ``cfg`` (see the module docstring) as a JSON row.
 
     ``whole_phase``: also compile and time the whole phase (``trainer.program``'s step) once;
     ``bc_epochs``: time the offline step with this many epochs and scale it to the
-    config's ``pair.bc.epochs`` (the epochs cost the same; bounds the benchmark)."""
+    config's ``pair.bc.epochs`` (the epochs cost the same; bounds the benchmark);
+    ``start``: the state the phase starts from (``from_portable``; None: a fresh one)."""
     import jax
     import jax.numpy as jnp
 
@@ -153,7 +177,7 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
 
     trainer = make_trainer(cfg)
     algo = trainer.algo
-    ps0 = trainer.program.init()
+    ps0 = trainer.program.init() if start is None else start
     ps0 = ps0.replace(demos=store_clear(ps0.demos), failures=store_clear(ps0.failures))
     n_online = trainer.online_iterations
     online_steps = n_online * trainer.steps_per_iteration
@@ -276,6 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="timed calls of each part after a warm-up (0: one call, no warm-up)")
     p.add_argument("--whole-phase", action=argparse.BooleanOptionalAction, default=True,
                    help="also compile and time the whole phase once (else: the sum of the parts)")
+    p.add_argument("--from", dest="from_file", default="", metavar="FILE",
+                   help="start from a one-lane portable file (.pair): its config (--env, "
+                        "--scale, --algo, --reduction ignored; --set applies) and state")
     p.add_argument("--bc-epochs", type=int, default=None,
                    help="time the offline step with this many epochs, scaled to the config's")
     p.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results"),
@@ -303,22 +330,31 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks.workers import versions, write_record
     from pair_jax import config
 
+    from pair_jax.run.ckpt import PortableError
+
+    start = None
     try:
-        cfg = phase_config(args.env, args.scale, args.algo, args.reduction, _overrides(args.set))
-    except config.ConfigError as e:
+        if args.from_file:
+            cfg, start = from_portable(args.from_file, _overrides(args.set))
+        else:
+            cfg = phase_config(args.env, args.scale, args.algo, args.reduction,
+                               _overrides(args.set))
+    except (config.ConfigError, PortableError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    row = phase_split(cfg, args.repeats, args.whole_phase, args.bc_epochs)
+    row = phase_split(cfg, args.repeats, args.whole_phase, args.bc_epochs, start)
+    row["from"] = args.from_file
     print_row(row)
     device = jax.devices()[0]
     record = {
         "benchmark": "phase_split", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
         "device": device.device_kind, "platform": device.platform, "versions": versions(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""), "scale": args.scale,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "scale": "the file's" if args.from_file else args.scale,
         "overrides": args.set, "rows": [row],
     }
     if args.out:
-        print("wrote " + write_record(record, args.out, f"phase-split-{args.env}"), flush=True)
+        print("wrote " + write_record(record, args.out, f"phase-split-{cfg.env}"), flush=True)
     return 0
 
 

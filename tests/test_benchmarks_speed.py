@@ -192,6 +192,33 @@ def test_phase_split_without_reduction(tmp_path):
     assert row["reduction_env_steps"] == 0
 
 
+@pytest.mark.slow  # ~60-160 s on a busy 2-core CPU
+def test_phase_split_from_a_portable_file(tmp_path, capsys):
+    """``--from`` starts the phase from a run's portable file: its config, its networks
+    (not a fresh init's); a file of several lanes is refused in one line."""
+    from pair_jax.run import ckpt
+    from pair_jax.run.build import make_trainer
+
+    cfg = phase_split.phase_config("chain", "cpu")
+    state = make_trainer(cfg).program.init()
+    state = state.replace(params=jax.tree.map(lambda x: x + 0.5, state.params))
+    path = str(tmp_path / "run.pair")
+    ckpt.export(path, state, cfg, {"calls": 3, "env_steps": 192, "seed_env_steps": [192]})
+    got, start = phase_split.from_portable(path)
+    assert got.to_dict() == cfg.to_dict()
+    jax.tree.map(np.testing.assert_array_equal, start.params, state.params)
+    assert phase_split.main(["--from", path, "--repeats", "0", "--no-whole-phase",
+                             "--out", str(tmp_path)]) == 0
+    (row,) = _record(tmp_path, "phase-split-chain")["rows"]
+    assert row["from"] == path and row["online_iterations"] == 2
+    two = config.replace(cfg, **{"run.num_seeds": 2})
+    ckpt.export(path, make_trainer(two).program.init(), two, {"calls": 0, "env_steps": 0})
+    capsys.readouterr()
+    assert phase_split.main(["--from", path, "--out", ""]) == 2
+    err = capsys.readouterr().err
+    assert "--from" in err and "several lanes" in err and len(err.strip().splitlines()) == 1
+
+
 def _exact_value(obs):
     """A value of the chain that float rounding cannot change: ``1 - |g - s| / 16`` on the
     integer positions (dyadic, exact in float32, and so are their products and minima)."""
