@@ -306,10 +306,10 @@ def evaluate(run: Run, ts) -> dict[str, Any]:
 
 
 def eval_task_params(trainer: Trainer, probs: Any = None) -> Any:
-    """What an evaluation draws its tasks from: the level probabilities ``probs`` (None:
-    the env's default); under a curriculum's hand-clearance schedule
-    (``trainer.cl_ratio0``) with the relaxation at 0, the task itself, whatever the
-    schedule trains on now (None: the env's default task parameters)."""
+    """The task parameters an evaluation draws from: ``probs`` (level probabilities;
+    None: the env's default). Under a curriculum's hand-clearance schedule
+    (``trainer.cl_ratio0``) the relaxation is appended at 0: the task itself, whatever the
+    schedule trains on now."""
     if trainer.cl_ratio0 is None:
         return probs
     if probs is None:
