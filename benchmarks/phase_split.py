@@ -69,7 +69,9 @@ def from_portable(path: str, changes: dict | None = None):
     if cfg.run.num_seeds > 1 or cfg.run.sweep:
         raise config.ConfigError(f"--from: {path} holds several lanes (run.num_seeds "
                                  f"{cfg.run.num_seeds}, run.sweep {cfg.run.sweep!r}); "
-                                 "split a one-lane file (pair-jax export --variant/--seed)")
+                                 "time a one-lane file (a seeds-apart program's "
+                                 "<run>.seed<k>.pair, or pair-jax export --variant V of a "
+                                 "one-seed sweep)")
     return cfg, portable.resume_state(make_trainer(cfg), path, header, leaves)
 
 
