@@ -661,13 +661,13 @@ class TrainConfig:
             if not lo <= v <= hi:
                 raise ConfigError(f"{name}: {v} is outside [{lo}, {hi}]")
         for name in ["ppo.learning_rate", "ppo.clip_eps", "ppo.max_grad_norm"]:
-            if not attrgetter(name)(self) > 0:
-                raise ConfigError(f"{name}: must be > 0, got {attrgetter(name)(self)}")
+            if not (v := attrgetter(name)(self)) > 0:
+                raise ConfigError(f"{name}: must be > 0, got {v}")
         for name in ["ppo.value_clip_eps", "ppo.value_coef", "ppo.entropy_coef",
                      "ppo.intrinsic_alpha", "run.eval_episodes", "run.eval_every",
                      "run.memory_limit_gb"]:
-            if attrgetter(name)(self) < 0:
-                raise ConfigError(f"{name}: must be >= 0, got {attrgetter(name)(self)}")
+            if (v := attrgetter(name)(self)) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {v}")
         n.validate("network")
         env_overrides(self.env, self.env_options)
         if self.curriculum.enabled:

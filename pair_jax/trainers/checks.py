@@ -24,7 +24,8 @@ from pair_jax.errors import ConfigError
 def make_env(cfg: TrainConfig) -> GoalEnv:
     """The env of ``cfg`` with its ``env_options``; ConfigError naming ``env_options``
     if the env refuses them."""
-    overrides = env_overrides(cfg.env, cfg.env_options)  # a ConfigError of its own for malformed options
+    # a ConfigError of its own for malformed options
+    overrides = env_overrides(cfg.env, cfg.env_options)
     overrides = with_physics_batch(cfg, overrides)  # impl=warp: the pool sized from the batch
     try:
         return envs_mjx.make(cfg.env, **overrides)

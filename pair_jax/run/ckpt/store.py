@@ -219,7 +219,8 @@ class Checkpointer:
                      "Use another run name (run.name) to start a new run, or the same "
                      "settings to resume; the checkpoint was left untouched.")
         want = pack(abstract_state)
-        lacking = [k for k in want if k not in set(meta["arrays"])]
+        saved = set(meta["arrays"])
+        lacking = [k for k in want if k not in saved]
         needed = [k for k in lacking if not may_lack(k)]
         if needed:
             raise CheckpointError(f"checkpoint {where} lacks arrays this run needs: "
