@@ -2,11 +2,12 @@
 
 Every algorithm is an ``Algorithm``: which of the shared blocks (PPO updates, the
 intrinsic reward, relabeling, task reduction, the offline BC phase, the SL loss
-joined to PPO's) it uses. ``resolve(cfg)`` ands an algorithm's switches with the
+joined to PPO's) it uses. ``plan(cfg)`` ands an algorithm's switches with the
 config's own (``pair.relabel.enabled``, ``pair.reduction.enabled``,
 ``pair.keep_dataset``), so a preset can turn a block off for every algorithm (the
 Push preset turns task reduction off, as the paper's Push PAIR does) and the
-ablations turn it off whatever the preset says. ``ppo`` runs the plain PPO trainer
+ablations turn it off whatever the preset says, and works out once the numbers that
+follow from them (a ``Plan``: rounds per phase, phases per call, ...). ``ppo`` runs the plain PPO trainer
 (``pair_jax.trainers.ppo``); every other algorithm runs the phase trainer
 (``pair_jax.trainers.phase``).
 
@@ -121,80 +122,69 @@ ALGORITHMS: dict[str, Algorithm] = {
 """Every algorithm by name (the choices of ``TrainConfig.algo``)."""
 
 
-def resolve(cfg: Any) -> Algorithm:
-    """The switches ``cfg.algo`` runs with under ``cfg`` (a ``TrainConfig``)."""
-    a = ALGORITHMS[cfg.algo]
-    p = cfg.pair
-    return dataclasses.replace(
-        a,
-        relabel=a.relabel and p.relabel.enabled,
-        reduction=a.reduction and p.reduction.enabled,
-        keep_dataset=a.keep_dataset or p.keep_dataset,
-    )
-
-
-def round_size(cfg: Any) -> int:
-    """Transitions per online round: PPO's batch (``config.batch_size``, which imports
-    this module), or AWAC's ``num_envs x pair.awac.unroll_length``."""
-    unroll = cfg.pair.awac.unroll_length if ALGORITHMS[cfg.algo].online == "awac" \
-        else cfg.ppo.unroll_length
-    return cfg.ppo.num_envs * unroll
-
-
-def online_steps(cfg: Any) -> int:
-    """N_online: ``pair.online_steps``, or ``pair.awac.online_steps`` for AWAC online."""
-    return cfg.pair.awac.online_steps if ALGORITHMS[cfg.algo].online == "awac" \
-        else cfg.pair.online_steps
-
-
-def online_iterations(cfg: Any) -> int:
-    """PPO iterations (or collection rounds) per phase: N_online / batch, or 1 for the
-    non-phasic algorithms (sil, sir augment after every iteration)."""
-    return online_steps(cfg) // round_size(cfg) if resolve(cfg).phasic else 1
-
-
 WARM_START_TRANSITIONS = {"awac": 15_000, "dt": 55_000}
 """the warm-start dataset sizes of B.2.1 by offline step (env steps)"""
 
 
-def warm_start_transitions(cfg: Any) -> int:
-    """The warm-start dataset size: ``pair.warm_start.transitions``, or B.2.1's size for
-    the algorithm's offline step (15k for AWAC, 55k for DT and for the others)."""
-    n = cfg.pair.warm_start.transitions
-    return n if n is not None else WARM_START_TRANSITIONS.get(ALGORITHMS[cfg.algo].offline,
-                                                              55_000)
+@dataclass(frozen=True)
+class Plan:
+    """What ``cfg.algo`` runs under one config: its switches and its numbers, worked out
+    once (``plan(cfg)``)."""
+
+    algo: Algorithm
+    """the algorithm's switches anded with the config's (see the module docstring)"""
+    round_size: int
+    """transitions per online round: PPO's batch ``num_envs x unroll_length``, or AWAC's
+    ``num_envs x pair.awac.unroll_length``"""
+    online_steps: int
+    """N_online: ``pair.online_steps``, or ``pair.awac.online_steps`` for AWAC online"""
+    online_iterations: int
+    """PPO iterations (or collection rounds) per phase: N_online / round, or 1 for the
+    non-phasic algorithms (sil, sir augment after every iteration)"""
+    phases_per_call: int
+    """phases fused into one compiled call: 1 for the phasic algorithms, else
+    ``run.iterations_per_call`` (a phase of sil / sir is one PPO iteration)"""
+    warm_start_transitions: int
+    """the warm-start dataset size: ``pair.warm_start.transitions``, or B.2.1's size for
+    the offline step (15k for AWAC, 55k for DT and the others)"""
+    problem: str | None
+    """why ``cfg.algo`` cannot run under the config, naming the field (None: it can)"""
 
 
-def phases_per_call(cfg: Any) -> int:
-    """Phases fused into one compiled call: 1 for the phasic algorithms, else
-    ``run.iterations_per_call`` (a phase of sil / sir is one PPO iteration)."""
-    return 1 if resolve(cfg).phasic else cfg.run.iterations_per_call
-
-
-def validate(cfg: Any, error: type[Exception]) -> None:
-    """Raises ``error`` naming the field when ``cfg.algo`` cannot run under ``cfg``."""
-    a, p = resolve(cfg), cfg.pair
-    if a.phasic and a.online == "awac" and p.awac.online_steps % round_size(cfg):
-        raise error(
-            f"pair.awac.online_steps: N_online = {p.awac.online_steps} is not a multiple of "
-            f"the collection num_envs x pair.awac.unroll_length = {cfg.ppo.num_envs} x "
-            f"{p.awac.unroll_length} = {round_size(cfg)}"
-        )
-    if a.phasic and a.online != "awac" and p.online_steps % round_size(cfg):
-        raise error(
-            f"pair.online_steps: N_online = {p.online_steps} is not a multiple of the PPO "
-            f"batch num_envs x unroll_length = {cfg.ppo.num_envs} x {cfg.ppo.unroll_length} "
-            f"= {round_size(cfg)}"
-        )
-    if p.warm_start.enabled and not a.phasic:
-        raise error(f"pair.warm_start.enabled: algo {cfg.algo!r} has no offline phase to "
-                    "warm-start")
-    if a.online == "awac" and round_size(cfg) > p.awac.replay_capacity:
-        raise error(f"pair.awac.replay_capacity: {p.awac.replay_capacity} is smaller than one "
-                    f"collection round ({round_size(cfg)} transitions)")
-    if cfg.algo == "sir" and not a.reduction:
-        raise error(
-            "pair.reduction.enabled: algo 'sir' imitates reduction data, but task reduction "
-            "is off (the Push preset turns it off, as the paper's Push PAIR does); pass "
-            "--pair.reduction.enabled"
-        )
+def plan(cfg: Any) -> Plan:
+    """The ``Plan`` of ``cfg`` (a ``TrainConfig``): the one reader of the config here."""
+    base, p = ALGORITHMS[cfg.algo], cfg.pair
+    a = dataclasses.replace(
+        base,
+        relabel=base.relabel and p.relabel.enabled,
+        reduction=base.reduction and p.reduction.enabled,
+        keep_dataset=base.keep_dataset or p.keep_dataset,
+    )
+    awac = a.online == "awac"
+    unroll = p.awac.unroll_length if awac else cfg.ppo.unroll_length
+    size = cfg.ppo.num_envs * unroll
+    steps = p.awac.online_steps if awac else p.online_steps
+    problem = None
+    if a.phasic and steps % size:
+        field = "pair.awac.online_steps" if awac else "pair.online_steps"
+        what = "the collection num_envs x pair.awac.unroll_length" if awac else \
+            "the PPO batch num_envs x unroll_length"
+        problem = (f"{field}: N_online = {steps} is not a multiple of {what} = "
+                   f"{cfg.ppo.num_envs} x {unroll} = {size}")
+    elif p.warm_start.enabled and not a.phasic:
+        problem = f"pair.warm_start.enabled: algo {cfg.algo!r} has no offline phase to warm-start"
+    elif awac and size > p.awac.replay_capacity:
+        problem = (f"pair.awac.replay_capacity: {p.awac.replay_capacity} is smaller than one "
+                   f"collection round ({size} transitions)")
+    elif cfg.algo == "sir" and not a.reduction:
+        problem = ("pair.reduction.enabled: algo 'sir' imitates reduction data, but task "
+                   "reduction is off (the Push preset turns it off, as the paper's Push PAIR "
+                   "does); pass --pair.reduction.enabled")
+    ws = p.warm_start.transitions
+    if ws is None:
+        ws = WARM_START_TRANSITIONS.get(a.offline, 55_000)
+    return Plan(
+        algo=a, round_size=size, online_steps=steps,
+        online_iterations=steps // size if a.phasic else 1,
+        phases_per_call=1 if a.phasic else cfg.run.iterations_per_call,
+        warm_start_transitions=ws, problem=problem)

@@ -676,7 +676,7 @@ class TrainConfig:
             except ValueError as e:
                 raise ConfigError(f"curriculum: {e}") from None
         if (self.pair.online_adaptive and not self.curriculum.enabled and self.algo != "ppo"
-                and algorithms.resolve(self).phasic):
+                and algorithms.ALGORITHMS[self.algo].phasic):
             raise ConfigError("pair.online_adaptive: ends the online phase on the "
                               "curriculum's switch_offline, but curriculum.enabled is off")
         if "/" in self.run_name() or self.run_name() in (".", ".."):
@@ -684,7 +684,8 @@ class TrainConfig:
         del r
         if self.algo != "ppo":
             self.pair.validate("pair")
-            algorithms.validate(self, ConfigError)
+            if problem := algorithms.plan(self).problem:
+                raise ConfigError(problem)
         if self.parallel.num_devices < 0:
             raise ConfigError(f"parallel.num_devices: must be >= 0, got {self.parallel.num_devices}")
         self._validate_variants()
@@ -711,7 +712,7 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
     def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+        return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":

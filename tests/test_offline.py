@@ -65,14 +65,15 @@ def test_variants_in_the_algorithm_table():
     awac_cfg = config.replace(push, algo="phasic_awac")
     dt_cfg = config.replace(push, algo="phasic_dt")
     # B.2.1: AWAC switches after 200k samples; DT does PAIR's PPO iterations per phase
-    assert algorithms.online_steps(awac_cfg) == 200 * 1024
-    assert algorithms.online_iterations(awac_cfg) == 200 * 1024 // (1024 * 8) == 25
-    assert algorithms.online_iterations(dt_cfg) == algorithms.online_iterations(
-        config.replace(push, algo="pair")) == 10
-    assert algorithms.warm_start_transitions(awac_cfg) == 15_000
-    assert algorithms.warm_start_transitions(dt_cfg) == 55_000
+    awac_plan, dt_plan = algorithms.plan(awac_cfg), algorithms.plan(dt_cfg)
+    assert awac_plan.online_steps == 200 * 1024
+    assert awac_plan.online_iterations == 200 * 1024 // (1024 * 8) == 25
+    assert dt_plan.online_iterations == algorithms.plan(
+        config.replace(push, algo="pair")).online_iterations == 10
+    assert awac_plan.warm_start_transitions == 15_000
+    assert dt_plan.warm_start_transitions == 55_000
     for c in (awac_cfg, dt_cfg):  # Push: relabeling only, no intrinsic reward for AWAC
-        r = algorithms.resolve(c)
+        r = algorithms.plan(c).algo
         assert r.relabel and not r.reduction and r.phasic
     assert not algorithms.ALGORITHMS[awac_cfg.algo].intrinsic
     assert algorithms.ALGORITHMS[dt_cfg.algo].intrinsic

@@ -72,11 +72,11 @@ def test_presets_follow_table_2():
     push, ant = presets.preset("push", "gpu"), presets.preset("antmaze", "gpu")
     assert push.pair.online_steps == 10 * 2**14 and ant.pair.online_steps == 20 * 2**18
     pair = lambda c: config.replace(c, algo="pair")  # noqa: E731
-    assert algorithms.online_iterations(pair(push)) == 10
-    assert algorithms.online_iterations(pair(ant)) == 20
+    push_plan, ant_plan = algorithms.plan(pair(push)), algorithms.plan(pair(ant))
+    assert push_plan.online_iterations == 10 and ant_plan.online_iterations == 20
     # the paper's Push PAIR relabels only; AntMaze PAIR relabels and reduces
-    assert not algorithms.resolve(pair(push)).reduction and algorithms.resolve(pair(push)).relabel
-    assert algorithms.resolve(pair(ant)).reduction
+    assert not push_plan.algo.reduction and push_plan.algo.relabel
+    assert ant_plan.algo.reduction
     for c in (push, ant, presets.preset("push"), presets.preset("antmaze")):
         assert c.ppo.intrinsic_alpha == 0.5 and c.pair.bc.batch_size == 64
         assert c.pair.bc.epochs == 10 and c.pair.bc.beta == 1.0
@@ -84,7 +84,7 @@ def test_presets_follow_table_2():
             if name != "sir" or c.env == "antmaze":
                 config.replace(c, algo=name).validate()
     sil = config.replace(ant, algo="sil")
-    assert algorithms.ALGORITHMS["sil"].intrinsic and algorithms.phases_per_call(sil) == 4
+    assert algorithms.ALGORITHMS["sil"].intrinsic and algorithms.plan(sil).phases_per_call == 4
     assert not algorithms.ALGORITHMS["pair_no_rint"].intrinsic
     assert config.TrainConfig.from_dict(ant.to_dict()) == ant
 

@@ -313,7 +313,7 @@ def test_presets_validate_and_the_cli_takes_the_env():
     for scale in ("cpu", "gpu"):
         c = presets.preset("pointmaze", scale)
         assert c.env == "pointmaze" and c.algo == "pair" and c.ppo.intrinsic_alpha == 0.5
-        assert algorithms.resolve(c).reduction and algorithms.resolve(c).relabel
+        assert algorithms.plan(c).algo.reduction and algorithms.plan(c).algo.relabel
         for name in algorithms.ALGORITHMS:
             config.replace(c, algo=name).validate()
     assert "pointmaze" not in presets.CPU_SMOKE_PRESETS  # the CPU preset is a real run

@@ -51,7 +51,7 @@ def _nbytes(tree) -> int:
 ])
 def test_dead_fields_follow_keep_dataset(algo, dead):
     cfg = config.replace(presets.preset("push"), algo=algo)
-    algo_ = None if algo == "ppo" else algorithms.resolve(cfg)
+    algo_ = None if algo == "ppo" else algorithms.plan(cfg).algo
     assert compact.dead_fields(types.SimpleNamespace(algo=algo_)) == dead
 
 

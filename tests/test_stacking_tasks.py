@@ -184,11 +184,12 @@ def test_the_curriculum_check_tells_a_relaxation_from_a_missing_level():
     from pair_jax.trainers.checks import curriculum_problem
 
     cfg = presets.preset("stacking", "cpu")  # 2 levels
-    cfg = dataclasses.replace(cfg, curriculum=dataclasses.replace(cfg.curriculum, n_levels=2))
-    assert curriculum_problem(cfg, Stacking(n_cubes=2, cl_ratio=0.5)) is None
-    assert curriculum_problem(cfg, Stacking(n_cubes=2)) is None
+    cur = dataclasses.replace(cfg.curriculum, n_levels=2)
+    assert curriculum_problem(cur, Stacking(n_cubes=2, cl_ratio=0.5), "stacking") is None
+    assert curriculum_problem(cur, Stacking(n_cubes=2), "stacking") is None
     # 3 cubes, no relaxation: 3 probabilities are not 2 levels and a cl_ratio
-    assert "curriculum.n_levels: 2 levels" in curriculum_problem(cfg, Stacking(n_cubes=3))
+    assert "curriculum.n_levels: 2 levels" in curriculum_problem(cur, Stacking(n_cubes=3),
+                                                                 "stacking")
 
 
 # ------------------------------------------------- a tiny run gets successes

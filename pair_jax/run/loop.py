@@ -1,7 +1,7 @@
 """The run: compiled calls in a host loop, evaluation, logs, checkpoints, resume.
 
 ``train(cfg)`` builds the trainer (``make_trainer``) and holds the run directory's lock,
-then goes through four stages, read top to bottom in ``_train``:
+then goes through four stages, read top to bottom in ``train``:
 
 1. ``prepare``: the starting state (the run directory's last checkpoint; else
    ``run.resume_from``'s portable file; else a new state, its networks from
@@ -67,30 +67,24 @@ def train(cfg: TrainConfig, out=None, trainer: Trainer | None = None) -> dict[st
     a driver running one run in stages compiles once.
     """
     out = sys.stdout if out is None else out
-    clock = CompileClock()  # from here: building the trainer traces too
-    try:
-        return _train(cfg, out, trainer, clock)
-    finally:
-        clock.close()
-
-
-def _train(cfg: TrainConfig, out, trainer: Trainer | None, clock: CompileClock) -> dict:
-    trainer = _built(cfg, trainer)
-    run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
-    os.makedirs(run_dir, exist_ok=True)
-    # one writer per run directory (several-process runs: the first process holds it)
-    lock = RunLock(run_dir) if parallel.is_main_process() else contextlib.nullcontext()
-    with lock:
+    with contextlib.ExitStack() as stack:  # closed in reverse: logs, checkpointer, lock, clock
+        clock = CompileClock()  # from here: building the trainer traces too
+        stack.callback(clock.close)
+        if trainer is None:
+            trainer = make_trainer(cfg)
+        elif diffs := config_differences(trainer.cfg.to_dict(), cfg):
+            raise ValueError("train(trainer=...): the trainer was built for another config:\n"
+                             + "\n".join(diffs))
+        run_dir = os.path.join(cfg.run.runs_dir, cfg.run_name())
+        os.makedirs(run_dir, exist_ok=True)
+        if parallel.is_main_process():  # one writer per run directory: the first process
+            stack.enter_context(RunLock(run_dir))
         checkpointer = Checkpointer(os.path.join(run_dir, "checkpoints"), cfg.run.keep_checkpoints)
-        try:
-            run, ts = prepare(cfg, trainer, checkpointer, run_dir, out, clock)
-            try:
-                return run_to_end(run, ts)
-            finally:
-                for tb in run.tbs:
-                    tb.close()
-        finally:
-            checkpointer.close()
+        stack.callback(checkpointer.close)
+        run, ts = prepare(cfg, trainer, checkpointer, run_dir, out, clock)
+        for tb in run.tbs:
+            stack.callback(tb.close)
+        return run_to_end(run, ts)
 
 
 def run_to_end(run: Run, ts) -> dict[str, Any]:
@@ -103,17 +97,6 @@ def run_to_end(run: Run, ts) -> dict[str, Any]:
         last = record(run, call, evals)
         save(run, ts, call)
     return {"state": ts, "metrics": last, "run_dir": run.run_dir, "calls": run.calls}
-
-
-def _built(cfg: TrainConfig, trainer: Trainer | None) -> Trainer:
-    """``trainer``, checked to be one of ``cfg`` (but for resumable fields), or a new one."""
-    if trainer is None:
-        return make_trainer(cfg)
-    diffs = config_differences(trainer.cfg.to_dict(), cfg)
-    if diffs:
-        raise ValueError("train(trainer=...): the trainer was built for another config:\n"
-                         + "\n".join(diffs))
-    return trainer
 
 
 @dataclasses.dataclass
@@ -189,7 +172,7 @@ def prepare(cfg: TrainConfig, trainer: Trainer, checkpointer: Checkpointer, run_
         print(f"[{cfg.run_name()}] resuming from {source} at {int(np.min(ts.env_steps)):,} "
               "env steps (fresh env tasks)", file=out)
     elif step is None:
-        ts, calls = _new_state(cfg, trainer, out), 0
+        ts, calls = _new_state(trainer, cfg.run.init_from, f"[{cfg.run_name()}]", out), 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
         ts, meta = ckpt.restore(checkpointer, step, trainer, cfg)
@@ -213,15 +196,16 @@ def prepare(cfg: TrainConfig, trainer: Trainer, checkpointer: Checkpointer, run_
                      os.path.basename(source)), ts), ts
 
 
-def _new_state(cfg: TrainConfig, trainer: Trainer, out) -> Any:
-    """A new run's state; with ``run.init_from``, its networks are that run's (fresh
-    optimiser state and counters: the parameters alone are replaced)."""
+def _new_state(trainer: Trainer, init_from: str, tag: str, out) -> Any:
+    """A new run's state; with ``init_from`` (``run.init_from``), its networks are that
+    run's (fresh optimiser state and counters: the parameters alone are replaced), said on
+    ``out`` after ``tag``."""
     ts = trainer.program.init()
-    if cfg.run.init_from:
-        params, fresh = load.init_params(ts.params, cfg.run.init_from, trainer.stacked)
+    if init_from:
+        params, fresh = load.init_params(ts.params, init_from, trainer.stacked)
         ts = ts.replace(params=params)
-        kept = f" ({', '.join(fresh)} fresh: {cfg.run.init_from} has none)" if fresh else ""
-        print(f"[{cfg.run_name()}] networks from {cfg.run.init_from}{kept}", file=out)
+        kept = f" ({', '.join(fresh)} fresh: {init_from} has none)" if fresh else ""
+        print(f"{tag} networks from {init_from}{kept}", file=out)
     return ts
 
 

@@ -63,7 +63,7 @@ def divisibility(cfg: TrainConfig, n: int) -> list[tuple[str, int]]:
         caps = cfg.pair.stores
         out += [("pair.stores.demo_capacity", caps.demo_capacity),
                 ("pair.stores.failure_capacity", caps.failure_capacity)]
-        if algorithms.resolve(cfg).reduction:
+        if algorithms.plan(cfg).algo.reduction:
             out.append(("pair.reduction.chunk", cfg.pair.reduction.chunk or caps.failure_capacity))
     return out
 

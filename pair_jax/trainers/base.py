@@ -68,7 +68,9 @@ class Trainer:
             else optimizer
         """PPO's optimiser at the config's numbers: what ``init`` makes its state with
         (given: the online learner's; a step builds its lane's own from ``hp``)"""
-        self.steps_per_iteration = algorithms.round_size(cfg)
+        self.plan = algorithms.plan(cfg)
+        """what the algorithm runs under ``cfg`` (``pair_jax.algorithms.Plan``)"""
+        self.steps_per_iteration = self.plan.round_size
         self.num_seeds = cfg.run.num_seeds
         """seeds of every variant"""
         self.variants = sweep.variants(cfg.run.sweep)

@@ -16,7 +16,9 @@ import envs_mjx
 from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
 from pair_jax.blocks import curriculum
-from pair_jax.config import NetworkConfig, ParallelConfig, TrainConfig
+from pair_jax.algorithms import Plan
+from pair_jax.config import (CurriculumConfig, NetworkConfig, PAIRConfig, ParallelConfig,
+                             TrainConfig)
 from pair_jax.env_options import env_overrides, with_physics_batch
 from pair_jax.errors import ConfigError
 
@@ -45,39 +47,39 @@ def tokens_problem(network: NetworkConfig, env: GoalEnv) -> str | None:
     return None
 
 
-def curriculum_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
-    """The curriculum needs the env's episode levels and one probability per level."""
-    cur = cfg.curriculum
+def curriculum_problem(cur: CurriculumConfig, env: GoalEnv, name: str) -> str | None:
+    """The curriculum needs the env's episode levels and one probability per level (``name``:
+    the env's, for the message)."""
     if not cur.enabled:
         return None
     info = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).info
     if env.episode_level(info) is None:
-        return (f"curriculum.enabled: env {cfg.env!r} has no curriculum levels (its "
+        return (f"curriculum.enabled: env {name!r} has no curriculum levels (its "
                 "episode_level is None)")
     shape = getattr(jax.eval_shape(env.default_task_params), "shape", None)
     relaxed = shape == (cur.n_levels + 1,) and curriculum.initial_cl_ratio(
         cur, np.asarray(env.default_task_params())) is not None
     if shape != (cur.n_levels,) and not relaxed:
-        return (f"curriculum.n_levels: {cur.n_levels} levels, but env {cfg.env!r} takes "
+        return (f"curriculum.n_levels: {cur.n_levels} levels, but env {name!r} takes "
                 f"task_params of shape {shape} (stacking: one probability per cube count, "
                 f"set --curriculum.n-levels to its n_cubes; antmaze: len(goal_radii) + 1)")
     return None
 
 
-def phase_problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
-    """What a phasic algorithm cannot do with this env's episodes."""
-    if algorithms.ALGORITHMS[cfg.algo].trainer != "phase":
+def phase_problems(plan: Plan, pair: PAIRConfig, env: GoalEnv) -> list[str]:
+    """What a phasic algorithm (``plan``, under the ``pair`` settings) cannot do with this
+    env's episodes."""
+    algo = plan.algo
+    if algo.trainer != "phase":
         return []
     out = []
-    algo = algorithms.resolve(cfg)
-    ws = cfg.pair.warm_start
-    if ws.enabled and cfg.pair.stores.demo_capacity * env.episode_length < \
-            algorithms.warm_start_transitions(cfg):
+    capacity = pair.stores.demo_capacity
+    if pair.warm_start.enabled and capacity * env.episode_length < plan.warm_start_transitions:
         out.append(
-            f"pair.warm_start.transitions: {algorithms.warm_start_transitions(cfg)} steps "
-            f"cannot fit pair.stores.demo_capacity = {cfg.pair.stores.demo_capacity} "
-            f"episodes of at most {env.episode_length} steps")
-    horizon = cfg.pair.reduction.horizon
+            f"pair.warm_start.transitions: {plan.warm_start_transitions} steps cannot fit "
+            f"pair.stores.demo_capacity = {capacity} episodes of at most "
+            f"{env.episode_length} steps")
+    horizon = pair.reduction.horizon
     if algo.reduction and horizon not in (None, env.episode_length):
         out.append(f"pair.reduction.horizon: {horizon} != the env's episode_length "
                    f"{env.episode_length} (reduced episodes go into the same dataset)")
@@ -87,14 +89,15 @@ def phase_problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     return out
 
 
-def reward_problem(cfg: TrainConfig, env: GoalEnv) -> str | None:
+def reward_problem(algo: str, env: GoalEnv, name: str) -> str | None:
     """Only PPO learns from a reward that is not the sparse success (``GoalEnv.
     sparse_reward``): the other algorithms store, relabel or reduce episodes under it."""
-    if env.sparse_reward or cfg.algo == "ppo":
+    if env.sparse_reward or algo == "ppo":
         return None
-    return (f"env_options: env {cfg.env!r} with these options rewards more than success (a "
-            f"diagnosis setting, e.g. reward=dense or on_success=continue) and {cfg.algo} stores, relabels or reduces "
-            "episodes under the sparse reward: use --algo ppo, or the sparse reward")
+    return (f"env_options: env {name!r} with these options rewards more than success (a "
+            f"diagnosis setting, e.g. reward=dense or on_success=continue) and {algo} stores, "
+            "relabels or reduces episodes under the sparse reward: use --algo ppo, or the "
+            "sparse reward")
 
 
 def backend_problem(parallel: ParallelConfig, env: GoalEnv) -> str | None:
@@ -113,6 +116,6 @@ def backend_problem(parallel: ParallelConfig, env: GoalEnv) -> str | None:
 
 def problems(cfg: TrainConfig, env: GoalEnv) -> list[str]:
     """Every problem of ``cfg`` with ``env`` (empty: it can be built)."""
-    found = [tokens_problem(cfg.network, env), curriculum_problem(cfg, env),
-             reward_problem(cfg, env), backend_problem(cfg.parallel, env)]
-    return [p for p in found if p] + phase_problems(cfg, env)
+    found = [tokens_problem(cfg.network, env), curriculum_problem(cfg.curriculum, env, cfg.env),
+             reward_problem(cfg.algo, env, cfg.env), backend_problem(cfg.parallel, env)]
+    return [p for p in found if p] + phase_problems(algorithms.plan(cfg), cfg.pair, env)

@@ -176,7 +176,7 @@ def awbc_offline(cfg: TrainConfig, nets: Any, online: Any) -> BCOffline:
     """PAIR's offline step: advantage-weighted BC (plain BC where the algorithm clones
     without weights, e.g. GCSL)."""
     del online  # BC has its own optimiser
-    return BCOffline(nets, cfg.pair.bc, algorithms.resolve(cfg).weighted_bc)
+    return BCOffline(nets, cfg.pair.bc, algorithms.plan(cfg).algo.weighted_bc)
 
 
 class PPOOnline:
@@ -185,7 +185,7 @@ class PPOOnline:
 
     def __init__(self, cfg: TrainConfig, env, nets: Any, optimizer: Any):
         del env  # nothing of its own to initialise
-        algo = algorithms.resolve(cfg)
+        algo = algorithms.plan(cfg).algo
         self.unroll_length = cfg.ppo.unroll_length
         del optimizer  # the learner builds PPO's from each lane's numbers
         self.learner = PPOLearner(nets, cfg.ppo, algo.intrinsic, joint=algo.joint_sl,
@@ -212,8 +212,8 @@ class PhaseTrainer(Trainer):
     def __init__(self, cfg: TrainConfig, env, nets, collect: CollectFn, online: Any,
                  offline: OfflineStep, optimizer: Any = None):
         super().__init__(cfg, env, nets, optimizer)
-        self.algo = algorithms.resolve(cfg)
-        self.online_iterations = algorithms.online_iterations(cfg)
+        self.algo = self.plan.algo
+        self.online_iterations = self.plan.online_iterations
         self.collect_fn = collect
         self.online = online
         self.offline = offline
@@ -266,7 +266,7 @@ class PhaseTrainer(Trainer):
         rng, k_build, k_offline = jax.random.split(ps.rng, 3)
         demos, metrics = warm_start.build(self.env, self.auto_env, self.nets.dist,
                                           store_clear(ps.demos), k_build, cfg.pair.warm_start,
-                                          algorithms.warm_start_transitions(cfg),
+                                          self.plan.warm_start_transitions,
                                           cfg.pair.relabel.strategy)
         ps, _ = self.offline(ps.replace(demos=demos, rng=rng), demos, k_offline, hp)
         if cfg.pair.warm_start.count_samples:
@@ -367,8 +367,8 @@ class PhaseTrainer(Trainer):
         return ps, {**metrics, "online/iterations": count}
 
     def step(self, ps: PhaseState, hp: Hyper):
-        """``algorithms.phases_per_call`` phases: ``(state, metrics of the call)``."""
-        n = algorithms.phases_per_call(self.cfg)
+        """``plan.phases_per_call`` phases: ``(state, metrics of the call)``."""
+        n = self.plan.phases_per_call
         if n == 1:
             ps, metrics = self.phase(ps, hp)
         else:

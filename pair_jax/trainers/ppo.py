@@ -15,7 +15,6 @@ from functools import partial
 
 import jax
 
-from pair_jax import algorithms
 from pair_jax.blocks.curriculum import curriculum_metrics
 from pair_jax.blocks.rollout import Transition, rollout
 from pair_jax.blocks.tree import summarize, values
@@ -39,7 +38,7 @@ class PPOTrainer(Trainer):
         super().__init__(cfg, env, nets)
         self.iteration = Iteration(
             collect=partial(rollout_into, self.auto_env, nets, cfg.ppo.unroll_length),
-            learner=PPOLearner(nets, cfg.ppo, algorithms.ALGORITHMS[cfg.algo].intrinsic),
+            learner=PPOLearner(nets, cfg.ppo, self.plan.algo.intrinsic),
             update_obs_stats=nets.update_obs_stats, curriculum=self.curriculum,
             steps=self.steps_per_iteration)
         """one PPO iteration: ``(state, hp) -> (state, metrics)``"""
