@@ -112,19 +112,17 @@ def run_ours(cfg, iterations) -> tuple[dict, object]:
     brax then trains on)."""
     import jax
 
+    from benchmarks.workers import compile_step
     from pair_jax.run.build import make_trainer
 
     trainer = make_trainer(cfg)
-    program = trainer.program
-    ts = program.init()
-    t0 = time.perf_counter()
-    compiled = program.jit_step.lower(*program.step_args(ts)).compile()
-    compile_s = time.perf_counter() - t0
-    ts = jax.block_until_ready(compiled(*program.step_args(ts)))[0]  # warm-up
+    ts = trainer.program.init()
+    step, compile_s = compile_step(trainer.program, ts)
+    ts = jax.block_until_ready(step(ts))[0]  # warm-up
     times = []
     for _ in range(max(iterations, 1)):
         t0 = time.perf_counter()
-        ts = jax.block_until_ready(compiled(*program.step_args(ts)))[0]
+        ts = jax.block_until_ready(step(ts))[0]
         times.append(time.perf_counter() - t0)
     per_iter = cfg.ppo.num_envs * cfg.ppo.unroll_length
     return {"steps_per_s": per_iter / statistics.median(times), "compile_s": compile_s}, trainer

@@ -172,6 +172,7 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
     import jax
     import jax.numpy as jnp
 
+    from benchmarks.workers import compile_step
     from pair_jax import config
     from pair_jax.blocks import relabel
     from pair_jax.blocks.episodes import store_add, store_clear
@@ -238,12 +239,9 @@ def phase_split(cfg, repeats: int = 2, whole_phase: bool = True,
     measured = None
     phase_compile = None
     if whole_phase:
+        whole, phase_compile = compile_step(trainer.program, ps0)
         t0 = time.perf_counter()
-        program = trainer.program
-        whole = program.jit_step.lower(*program.step_args(ps0)).compile()
-        phase_compile = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        jax.block_until_ready(whole(*program.step_args(ps0)))
+        jax.block_until_ready(whole(ps0))
         measured = time.perf_counter() - t0
     phase_s = measured if measured is not None else total
     ppo_sps = online_steps / parts["online"]["seconds"]

@@ -71,22 +71,20 @@ def bench_point(env: str, algo: str, scale: str, devices: int, envs_per_device: 
     import jax
     import numpy as np
 
+    from benchmarks.workers import compile_step
     from pair_jax.run.build import make_trainer
 
     cfg = point_config(env, algo, scale, devices, envs_per_device, unroll, iterations,
                        minibatches)
     trainer = make_trainer(cfg)
-    program = trainer.program
-    ts = program.init()
-    t0 = time.perf_counter()
-    compiled = program.jit_step.lower(*program.step_args(ts)).compile()
-    compile_s = time.perf_counter() - t0
-    ts = jax.block_until_ready(compiled(*program.step_args(ts)))[0]  # warm-up
+    ts = trainer.program.init()
+    step, compile_s = compile_step(trainer.program, ts)
+    ts = jax.block_until_ready(step(ts))[0]  # warm-up
     times, steps = [], []
     for _ in range(repeats):
         before = int(ts.env_steps)
         t0 = time.perf_counter()
-        ts = jax.block_until_ready(compiled(*program.step_args(ts)))[0]
+        ts = jax.block_until_ready(step(ts))[0]
         times.append(time.perf_counter() - t0)
         steps.append(int(ts.env_steps) - before)
     sps = float(np.sum(steps) / np.sum(times))

@@ -27,7 +27,6 @@ import datetime
 import json
 import os
 import sys
-import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -35,6 +34,7 @@ sys.path.insert(0, ROOT)
 
 from benchmarks.workers import (  # noqa: E402  (after ROOT is on the path)
     bench_config,
+    compile_step,
     parent_process,
     peak_bytes,
     run_worker,
@@ -75,12 +75,9 @@ def bench_point(env_name: str, num_envs: int, unroll: int, iterations: int, mini
     p_first, p_time, _ = timed(physics_jit, state, jax.random.PRNGKey(1), repeats=repeats)
     physics_sps = num_envs * physics_steps / p_time
 
-    program = trainer.program
-    ts = program.init()
-    t0 = time.perf_counter()
-    compiled = program.jit_step.lower(*program.step_args(ts)).compile()
-    compile_s = time.perf_counter() - t0
-    _, e_time, _ = timed(lambda t: compiled(*program.step_args(t))[1], ts, repeats=repeats)
+    ts = trainer.program.init()
+    step, compile_s = compile_step(trainer.program, ts)
+    _, e_time, _ = timed(lambda t: step(t)[1], ts, repeats=repeats)
     e2e_sps = num_envs * unroll * iterations / e_time
     return {
         "env": env_name, "num_envs": num_envs, "unroll_length": unroll,

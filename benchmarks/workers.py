@@ -116,6 +116,15 @@ def bench_config(env_name: str, num_envs: int, unroll: int, iterations: int, min
     return cfg.validate()
 
 
+def compile_step(program, ts):
+    """``(step, compile seconds)``: ``program``'s step compiled ahead of time for states
+    shaped like ``ts`` (so compilation is timed apart from the calls); ``step(ts)`` returns
+    what ``program.jit_step`` does."""
+    t0 = time.perf_counter()
+    compiled = program.jit_step.lower(*program.step_args(ts)).compile()
+    return (lambda t: compiled(*program.step_args(t))), time.perf_counter() - t0
+
+
 def timed(fn, *args, repeats: int):
     """(first-call seconds, median steady seconds, result)."""
     import jax
