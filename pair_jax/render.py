@@ -352,11 +352,10 @@ def load_policy(path: str, variant: int | None = None):
     seeds, a sweep's variants) shows its first lane, or with ``variant`` that variant's
     first seed (``pick_lane``). ``meta["lane"]`` is the lane shown, ``meta["lane_name"]``
     it in words (``""`` for a one-lane run)."""
-    from pair_jax.run.ckpt import load, portable
-    from pair_jax.run.ckpt import CheckpointError
+    from pair_jax.run.ckpt import CheckpointError, load
     from pair_jax.run.loop import lane_name
 
-    if portable.is_portable(path):  # one file from `pair-jax export` / run.export_every
+    if os.path.isfile(path):  # one file from `pair-jax export` / run.export_every
         run_dir, step = path, None
     else:
         run_dir, step = resolve(path)

@@ -185,7 +185,7 @@ def test_a_refused_checkpoint_leaves_no_event_loop_is_closed_behind(tmp_path, mo
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype,
                                                            sharding=a.sharding), state)
     ckpt = Checkpointer(str(tmp_path / "ck"), 1)
-    ckpt.save(1, state, cfg, {"calls": 1, "env_steps": 0})
+    ckpt.save(1, state, cfg.to_dict(), {"calls": 1, "env_steps": 0})
     ckpt.close()
     files = [os.path.join(d, f) for d, _, fs in sorted(os.walk(tmp_path / "ck" / "1" / "state"))
              for f in sorted(fs) if not f.startswith("_") and "manifest" not in f]

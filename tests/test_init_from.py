@@ -121,7 +121,9 @@ def test_a_committed_portable_file_still_loads():
     assert meta["env_steps"] == header["counters"]["env_steps"] > 0
     for p, x in jax.tree_util.tree_flatten_with_path(params)[0]:
         np.testing.assert_array_equal(x, leaves[".params" + jax.tree_util.keystr(p)])
-    assert load.params_leaves(COMMITTED).keys() == {k for k in leaves if k.startswith(".params")}
+    again, fresh = load.init_params(params, COMMITTED, trainer.stacked)  # run.init_from
+    assert fresh == []
+    _same(again, params)
 
 
 def test_a_committed_portable_file_resumes_as_resume_from_does():

@@ -382,7 +382,7 @@ def test_phasic_awac_phase_on_push(awac_push, tmp_path):
     assert "loss/total" not in m and "bc/steps" not in m
     # the whole state (replay buffer included) survives a checkpoint
     ckpt = Checkpointer(str(tmp_path / "ck"), 1)
-    ckpt.save(1, ps, cfg, {"calls": 1, "env_steps": int(ps.env_steps)})
+    ckpt.save(1, ps, cfg.to_dict(), {"calls": 1, "env_steps": int(ps.env_steps)})
     restored, _ = ckpt.restore(1, trainer.program.abstract_state(), cfg)
     ckpt.close()
     for a, b in zip(jax.tree.leaves(ps), jax.tree.leaves(restored), strict=True):

@@ -27,7 +27,7 @@ from pair_jax import algorithms, cli, config, presets
 from pair_jax.blocks import sharding
 from pair_jax.run.ckpt import store
 from pair_jax.run import loop
-from pair_jax.run.ckpt import compact, portable
+from pair_jax.run.ckpt import compact, portable, restore
 from pair_jax.run.build import make_trainer
 from tests.probe_env import LineReach
 from tests.test_offline import TINY_AWAC, TINY_DT
@@ -226,7 +226,7 @@ def test_run_continues_from_a_portable_file_in_a_new_process(tmp_path, capsys):
     # learns as the uninterrupted run of test_train.test_ppo_learns_line_reach must
     trainer = make_trainer(second)
     ckpt = store.Checkpointer(str(run / "checkpoints"), 10)
-    ts, meta = compact.restore_full(ckpt, 5, trainer, second)
+    ts, meta = restore(ckpt, 5, trainer, second)
     ckpt.close()
     after = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1))["success"])
     far = float(trainer.evaluate(ts.params, jax.random.PRNGKey(1), task="far")["success"])

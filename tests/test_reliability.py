@@ -124,6 +124,34 @@ def test_a_step_without_its_files_record_is_refused(run, tmp_path):
         restore_last(cfg, copy)
 
 
+def test_a_step_of_other_arrays_or_format_is_refused(tmp_path, monkeypatch):
+    """Arrays the run needs that the step lacks, or holds with other shapes or dtypes
+    (orbax alone would raise a bare ValueError for a shape and cast a dtype), and another
+    format version are each a ``CheckpointError`` naming them; nothing else is read."""
+    from pair_jax import presets
+
+    cfg = presets.preset("push", "cpu")
+    sds = jax.ShapeDtypeStruct
+    like = {"a": sds((2, 3), np.float32), "b": sds((4,), np.int32)}
+    ckpt_ = store.Checkpointer(str(tmp_path / "ck"), 1)
+    try:
+        ckpt_.save(1, {"a": np.ones((2, 3), np.float32), "b": np.arange(4, dtype=np.int32)},
+                   cfg.to_dict(), {"calls": 1})
+        state, meta = ckpt_.restore(1, like, cfg)
+        np.testing.assert_array_equal(state["b"], np.arange(4))
+        assert meta["calls"] == 1 and meta["arrays"] == ["['a']", "['b']"]
+        for changed, match in [({"a": sds((2, 4), np.float32)}, r"other shapes.*\['a'\]"),
+                               ({"b": sds((4,), np.float32)}, r"or dtypes.*\['b'\]"),
+                               ({"c": sds((1,), np.float32)}, r"lacks arrays.*\['c'\]")]:
+            with pytest.raises(store.CheckpointError, match=match):
+                ckpt_.restore(1, {**like, **changed}, cfg)
+        monkeypatch.setattr(store, "FORMAT_VERSION", store.FORMAT_VERSION + 1)
+        with pytest.raises(store.CheckpointError, match="has format version 2; this pair-jax"):
+            ckpt_.restore(1, like, cfg)
+    finally:
+        ckpt_.close()
+
+
 def test_evaluate_exits_nonzero_on_a_damaged_checkpoint(run, tmp_path, capsys):
     _, run_dir, _ = run
     copy = str(tmp_path / "tiny")

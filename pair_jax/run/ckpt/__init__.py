@@ -24,7 +24,7 @@ from typing import Any
 
 from pair_jax.config import TrainConfig
 from pair_jax.run.ckpt import compact, portable
-from pair_jax.run.ckpt.portable import PortableError
+from pair_jax.run.ckpt.portable import PortableError, export
 from pair_jax.run.ckpt.store import (
     CheckpointError,
     Checkpointer,
@@ -32,25 +32,23 @@ from pair_jax.run.ckpt.store import (
     config_differences,
     damaged_files,
     derived_physics,
+    pack,
 )
 
 
 def save(checkpointer: Checkpointer, step: int, trainer, state: Any, cfg: TrainConfig,
          counters: dict[str, Any]) -> None:
     """Saves full checkpoint ``step`` of ``state`` (``compact.strip``) with ``counters``."""
-    checkpointer.save(step, compact.strip(trainer, state), cfg, counters)
+    checkpointer.save(step, compact.strip(trainer, state), cfg.to_dict(), counters)
 
 
 def restore(checkpointer: Checkpointer, step: int, trainer, cfg: TrainConfig
             ) -> tuple[Any, dict]:
-    """``(state, meta)`` of full checkpoint ``step``, placed like the run's state."""
-    return compact.restore_full(checkpointer, step, trainer, cfg)
-
-
-def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
-           run_dir: str | None = None, logs: dict[str, str] | None = None) -> int:
-    """Writes the portable file of ``state`` (atomically); returns its size in bytes."""
-    return portable.export(path, state, cfg, counters, run_dir, logs)
+    """``(state, meta)`` of full checkpoint ``step``, placed like the run's state; what
+    ``compact.strip`` left out comes back as zeros."""
+    abstract = trainer.program.abstract_state()
+    kept = pack(compact.strip(trainer, abstract))
+    return checkpointer.restore(step, abstract, cfg, lambda name: name not in kept)
 
 
 def verify(path: str) -> list[str]:

@@ -7,6 +7,7 @@ Each loader returns ``meta``: the checkpoint's counters (``calls``, ``env_steps`
 
 from __future__ import annotations
 
+import json
 import os
 from typing import Any
 
@@ -17,17 +18,25 @@ from pair_jax import config
 from pair_jax.config import TrainConfig
 from pair_jax.errors import ConfigError
 from pair_jax.run.build import make_trainer
-from pair_jax.run.ckpt import compact, portable
-from pair_jax.run.ckpt.store import CheckpointError, Checkpointer, read_run_config
+from pair_jax.run.ckpt import portable, restore
+from pair_jax.run.ckpt.store import CheckpointError, Checkpointer
 
 
 def run_config(run_dir: str, **changes) -> TrainConfig:
     """The config of a run directory, its ``runs_dir`` set to where the directory is and
-    ``changes`` (dotted fields) applied; ``ConfigError`` if it has no ``config.json``."""
+    ``changes`` (dotted fields) applied; ``ConfigError`` if it has no ``config.json``,
+    ``CheckpointError`` naming it if it is not a readable config."""
     path = os.path.join(run_dir, "config.json")
     if not os.path.exists(path):
         raise ConfigError(f"{run_dir} is not a run directory (no config.json)")
-    return config.replace(read_run_config(path), **{  # where it started from: not needed
+    try:
+        with open(path) as f:
+            cfg = TrainConfig.from_dict(json.load(f))
+    except (ValueError, TypeError, KeyError) as e:
+        raise CheckpointError(f"{path} is not a readable run config ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0] if str(e) else ''}); restore it "
+                              "from a copy, or start a new run") from None
+    return config.replace(cfg, **{  # where it started from: not needed
         "run.runs_dir": os.path.dirname(os.path.abspath(run_dir)), "run.init_from": "",
         **changes})
 
@@ -42,7 +51,7 @@ def load_state(run_dir: str, step: int | None = None, **changes) -> tuple[Any, A
         step = ckpt.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoint in {run_dir}/checkpoints")
-        state, meta = compact.restore_full(ckpt, step, trainer, cfg)
+        state, meta = restore(ckpt, step, trainer, cfg)
     finally:
         ckpt.close()  # before the interpreter exits (orbax's threads)
     return trainer, state, {**meta, "step": step, "run_dir": os.path.abspath(run_dir)}
@@ -51,7 +60,7 @@ def load_state(run_dir: str, step: int | None = None, **changes) -> tuple[Any, A
 def load_policy(path: str, step: int | None = None, **changes) -> tuple[Any, Any, dict]:
     """``(trainer, params, meta)`` of a portable file or of a run directory's checkpoint
     ``step`` (None: the latest); ``params`` of every lane (a leading lane axis for several)."""
-    if not portable.is_portable(path):
+    if not os.path.isfile(path):
         trainer, state, meta = load_state(path, step, **changes)
         return trainer, state.params, meta
     header, leaves = portable.load(path)
@@ -60,18 +69,8 @@ def load_policy(path: str, step: int | None = None, **changes) -> tuple[Any, Any
                          **{"run.runs_dir": run_dir, "run.init_from": "", **changes})
     trainer = make_trainer(cfg)
     counters = header["counters"]
-    return trainer, portable.params_of(trainer, path, leaves), {
-        **counters, "step": counters.get("calls"), "run_dir": run_dir}
-
-
-def params_leaves(path: str) -> dict[str, np.ndarray]:
-    """The parameter leaves (``.params[...]`` tree paths) of a portable file or a run
-    directory's latest checkpoint, on the host."""
-    if portable.is_portable(path):
-        return {k: v for k, v in portable.load(path)[1].items() if k.startswith(".params")}
-    params = load_policy(path)[1]
-    return {".params" + jax.tree_util.keystr(p): np.asarray(x)
-            for p, x in jax.tree_util.tree_flatten_with_path(params)[0]}
+    params = portable.tree_like(path, leaves, trainer.program.abstract_state().params, ".params")
+    return trainer, params, {**counters, "step": counters.get("calls"), "run_dir": run_dir}
 
 
 def init_params(params: Any, path: str, stacked: bool) -> tuple[Any, list[str]]:
@@ -79,7 +78,11 @@ def init_params(params: Any, path: str, stacked: bool) -> tuple[Any, list[str]]:
     ``path`` (``run.init_from``) also has replaced by that run's; nets only it has are
     ignored. Returns ``(params, the nets kept fresh)``; ``ConfigError`` naming
     ``init_from`` when a net's shapes differ."""
-    source = params_leaves(path)
+    if os.path.isfile(path):
+        source = {k: v for k, v in portable.load(path)[1].items() if k.startswith(".params")}
+    else:  # a run directory's latest checkpoint, on the host
+        source = {".params" + jax.tree_util.keystr(p): np.asarray(x)
+                  for p, x in jax.tree_util.tree_flatten_with_path(load_policy(path)[1])[0]}
     nets = {k.split("]")[0] + "]" for k in source}
     flat, treedef = jax.tree_util.tree_flatten_with_path(params)
     out, fresh = [], set()

@@ -62,7 +62,6 @@ class RunLock:
         if self._f is not None:  # emptied: released cleanly (the file stays: no unlink race)
             self._f.seek(0)
             self._f.truncate()
-            self._f.flush()
             fcntl.flock(self._f, fcntl.LOCK_UN)
             self._f.close()
             self._f = None

@@ -19,6 +19,7 @@ import hashlib
 import io
 import json
 import os
+import pathlib
 import struct
 from functools import partial
 from typing import Any
@@ -54,15 +55,8 @@ def run_file(cfg: TrainConfig) -> str:
     return os.path.join(cfg.run.runs_dir, cfg.run_name(), cfg.run_name() + SUFFIX)
 
 
-def is_portable(path: str) -> bool:
-    """Whether ``path`` is a file (not a run directory): read as a portable checkpoint."""
-    return os.path.isfile(path)
-
-
 def _digest(header: dict, payload: bytes) -> str:
-    h = hashlib.sha256(json.dumps(header, sort_keys=True).encode())
-    h.update(payload)
-    return h.hexdigest()
+    return hashlib.sha256(json.dumps(header, sort_keys=True).encode() + payload).hexdigest()
 
 
 def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
@@ -82,8 +76,7 @@ def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
     data = MAGIC + struct.pack("<Q", len(head)) + head + payload
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
+    pathlib.Path(tmp).write_bytes(data)
     os.replace(tmp, path)
     return len(data)
 
@@ -92,19 +85,16 @@ def load(path: str) -> tuple[dict, dict[str, np.ndarray]]:
     """``(header, leaves)`` of a portable file; ``PortableError`` if it is not one, is
     truncated or corrupted, or has another format version."""
     try:
-        with open(path, "rb") as f:
-            data = f.read()
+        data = pathlib.Path(path).read_bytes()
     except OSError as e:
         raise PortableError(f"portable checkpoint {path}: {e.strerror}") from None
     if not data.startswith(MAGIC):
         raise PortableError(f"{path} is not a pair-jax portable checkpoint (no header)")
     n = len(MAGIC)
-    if len(data) < n + 8:
-        raise PortableError(f"portable checkpoint {path} is truncated")
-    (size,) = struct.unpack("<Q", data[n:n + 8])
     try:
+        (size,) = struct.unpack("<Q", data[n:n + 8])
         header = json.loads(data[n + 8:n + 8 + size])
-    except ValueError:
+    except (struct.error, ValueError):
         raise PortableError(f"portable checkpoint {path} is truncated or corrupted "
                             "(unreadable header)") from None
     if header.get("format_version") != FORMAT_VERSION:
@@ -140,15 +130,26 @@ def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]
         jax.vmap(lambda k: jax.random.fold_in(k, 0x5EED))(rng)
     fresh = sharding.OnMesh(trainer.mesh, partial(program.init_lanes, warm=False),
                             out_shardings=program.state_sharding())(keys, program.values)
-    flat, treedef = jax.tree_util.tree_flatten_with_path(fresh)
-    names = [jax.tree_util.keystr(p) for p, _ in flat]
-    missing = sorted(set(leaves) - set(names))
+    missing = sorted(set(leaves) - {jax.tree_util.keystr(p) for p, _ in
+                                    jax.tree_util.tree_flatten_with_path(fresh)[0]})
     if missing:
         raise PortableError(f"portable checkpoint {path} holds arrays this run lacks: "
                             f"{missing[:5]}")
+    return tree_like(path, leaves, fresh, keep=True)
+
+
+def tree_like(path: str, leaves: dict[str, np.ndarray], like: Any, prefix: str = "",
+              keep: bool = False) -> Any:
+    """``like`` (arrays or shapes) with each leaf that a portable file's ``leaves`` hold
+    (keyed ``prefix`` + its tree path), placed like it; ``PortableError`` naming one of
+    other shape or dtype, or one they lack (unless ``keep``: it stays as in ``like``)."""
+    flat, treedef = jax.tree_util.tree_flatten_with_path(like)
     out = []
-    for k, (_, x) in zip(names, flat, strict=True):
+    for p, x in flat:
+        k = prefix + jax.tree_util.keystr(p)
         v = leaves.get(k)
+        if v is None and not keep:
+            raise PortableError(f"portable checkpoint {path} lacks {k} of shape {x.shape}")
         if v is not None and (v.shape != x.shape or v.dtype != x.dtype):
             raise PortableError(f"portable checkpoint {path}: {k} has shape {v.shape} "
                                 f"{v.dtype}, this run needs {x.shape} {x.dtype}")
@@ -156,35 +157,16 @@ def resume_state(trainer, path: str, header: dict, leaves: dict[str, np.ndarray]
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def params_of(trainer, path: str, leaves: dict[str, np.ndarray]) -> Any:
-    """The parameters of every lane that a portable file's ``leaves`` hold, shaped and
-    placed like ``trainer``'s (``PortableError`` naming the first missing one)."""
-    flat, treedef = jax.tree_util.tree_flatten_with_path(trainer.program.abstract_state().params)
-    values = []
-    for p, a in flat:
-        k = ".params" + jax.tree_util.keystr(p)
-        if k not in leaves or leaves[k].shape != a.shape:
-            raise PortableError(f"portable checkpoint {path} lacks {k} of shape {a.shape}")
-        values.append(place(leaves[k], a))
-    return jax.tree_util.tree_unflatten(treedef, values)
-
-
 def read_logs(run_dir: str) -> dict[str, str]:
     """The run directory's ``LOGS`` that exist, as text."""
-    out = {}
-    for name in LOGS:
-        if os.path.exists(path := os.path.join(run_dir, name)):
-            with open(path) as f:
-                out[name] = f.read()
-    return out
+    return {name: pathlib.Path(run_dir, name).read_text() for name in LOGS
+            if os.path.exists(os.path.join(run_dir, name))}
 
 
 def restore_logs(header: dict, run_dir: str) -> list[str]:
     """Writes the file's logs into ``run_dir`` where it has none; returns their names."""
-    written = []
-    for name, text in header.get("logs", {}).items():
-        if name in LOGS and not os.path.exists(path := os.path.join(run_dir, name)):
-            with open(path, "w") as f:
-                f.write(text)
-            written.append(name)
-    return written
+    logs = {name: text for name, text in header.get("logs", {}).items()
+            if name in LOGS and not os.path.exists(os.path.join(run_dir, name))}
+    for name, text in logs.items():
+        pathlib.Path(run_dir, name).write_text(text)
+    return list(logs)

@@ -8,14 +8,15 @@ digest, so restoring does, before orbax reads anything (a damaged file is named,
 TensorStore error): a step whose files differ from the record, or that has none (its save
 was stopped before it finished), is refused (``CorruptCheckpointError``, naming the older
 steps a resume could use instead); so are another format version, another config (only
-``RESUMABLE_FIELDS`` may differ) and other shapes (``CheckpointError``).
+``RESUMABLE_FIELDS`` may differ) and, by orbax's metadata of the step, arrays it lacks
+(unless ``may_lack``) or holds with other shapes or dtypes (``CheckpointError``).
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
+import pathlib
 from typing import Any, Callable
 
 import jax
@@ -59,15 +60,10 @@ def derived_physics(name: str, kept: tuple[str, ...] = MJX_INTEGRATION) -> bool:
 
 
 # ------------------------------------------------------------------ configs
-def flat_config(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+def flat_config(d: dict[str, Any]) -> dict[str, Any]:
     """A config's nested dict (``TrainConfig.to_dict``) as ``{dotted field: value}``."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(flat_config(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = tuple(v) if isinstance(v, list) else v
-    return out
+    flat = ocp.tree.to_flat_dict(d, sep=".", is_leaf=lambda v: not isinstance(v, dict))
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in flat.items()}
 
 
 def config_differences(saved: dict[str, Any], current: TrainConfig,
@@ -79,7 +75,8 @@ def config_differences(saved: dict[str, Any], current: TrainConfig,
     defaults = flat_config(TrainConfig().to_dict())
     return [f"  {key}: {has} has {va!r}, this run asks for {vb!r}"
             for key in sorted(set(a) | set(b)) if key not in resumable
-            if (va := a.get(key, defaults.get(key, "<missing>"))) != (vb := b.get(key, "<missing>"))]
+            if (va := a.get(key, defaults.get(key, "<missing>")))
+            != (vb := b.get(key, "<missing>"))]
 
 
 def check_config(what: str, saved: dict[str, Any], current: TrainConfig, hint: str,
@@ -93,24 +90,10 @@ def check_config(what: str, saved: dict[str, Any], current: TrainConfig, hint: s
                     + "\n".join(diffs) + f"\n{hint}")
 
 
-def read_run_config(path: str) -> TrainConfig:
-    """The ``TrainConfig`` of a run's ``config.json``; a ``CheckpointError`` naming it."""
-    try:
-        with open(path) as f:
-            return TrainConfig.from_dict(json.load(f))
-    except (ValueError, TypeError, KeyError) as e:
-        raise CheckpointError(f"{path} is not a readable run config ({type(e).__name__}: "
-                              f"{str(e).splitlines()[0] if str(e) else ''}); restore it "
-                              "from a copy, or start a new run") from None
-
-
 # ------------------------------------------------------------------ the files' record
 def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _files(step_dir: str) -> list[str]:
@@ -139,14 +122,11 @@ def damaged_files(step_dir: str) -> list[str]:
     if not os.path.exists(path):
         return [f"file {FILES} (missing: its save was stopped before it finished)"]
     try:
-        with open(path, "rb") as f:
-            lines = f.read().decode("ascii").splitlines(keepends=True)
+        lines = pathlib.Path(path).read_bytes().decode("ascii").splitlines(keepends=True)
         own = hashlib.sha256("".join(lines[:-1]).encode()).hexdigest()
         if not lines or lines[-1] != f"{own}  {FILES}\n":
             raise ValueError("own digest")
         want = dict(reversed(line.rstrip("\n").split("  ", 1)) for line in lines[:-1])
-        if any(len(d) != 64 or set(d) - set("0123456789abcdef") for d in want.values()):
-            raise ValueError("digest")
     except (ValueError, UnicodeDecodeError):
         return [f"file {FILES}"]
     present = set(_files(step_dir))
@@ -161,44 +141,40 @@ class Checkpointer:
 
     def __init__(self, directory: str, keep: int):
         self.directory = os.path.abspath(directory)
-        self._manager = ocp.CheckpointManager(self.directory, options=ocp.CheckpointManagerOptions(
-            max_to_keep=keep, create=True, enable_async_checkpointing=False))
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep, create=True, enable_async_checkpointing=False),
+            item_handlers={"state": ocp.StandardCheckpointHandler(),  # their metadata
+                           "meta": ocp.JsonCheckpointHandler()})
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
-    def all_steps(self) -> list[int]:
-        return sorted(self._manager.all_steps())
-
-    def save(self, step: int, state: Any, config: TrainConfig, counters: dict[str, Any]) -> None:
-        """Saves ``state`` (arrays; empty ones are left out) with the config and counters."""
+    def save(self, step: int, state: Any, config: dict, counters: dict[str, Any]) -> None:
+        """Saves ``state`` (arrays; empty ones left out), ``config`` (its dict) and ``counters``."""
         packed = pack(state)
-        meta = {"format_version": FORMAT_VERSION, "config": config.to_dict(),
-                "arrays": sorted(packed), **counters}
+        meta = {"format_version": FORMAT_VERSION, "config": config, "arrays": sorted(packed),
+                **counters}
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(packed), meta=ocp.args.JsonSave(meta)))
         self._manager.wait_until_finished()
         if jax.process_index() == 0:
             write_files_record(os.path.join(self.directory, str(step)))
 
-    def _corrupt(self, step: int, damaged: list[str]) -> CorruptCheckpointError:
-        where = os.path.join(self.directory, str(step))
-        shown = ", ".join(damaged[:5]) + (f" and {len(damaged) - 5} more" if len(damaged) > 5
-                                          else "")
-        older = [s for s in self.all_steps() if s < step]
-        hint = (f"older checkpoints: {', '.join(map(str, older))}; remove {where} to resume "
-                f"(or evaluate) from checkpoint {older[-1]} instead" if older else
-                "no older checkpoint exists; start a new run (another run.name)")
-        return CorruptCheckpointError(f"checkpoint {where} is damaged: {shown} (checked "
-                                      f"against the digests recorded when it was saved); {hint}")
-
     def meta(self, step: int) -> dict:
-        """The ``meta`` item of step ``step`` (format version checked), its files verified
-        first."""
+        """The ``meta`` item of step ``step``, its files verified and format version checked."""
         where = os.path.join(self.directory, str(step))
         damaged = damaged_files(where)
         if damaged:
-            raise self._corrupt(step, damaged)
+            shown = ", ".join(damaged[:5]) + (f" and {len(damaged) - 5} more"
+                                              if len(damaged) > 5 else "")
+            older = sorted(s for s in self._manager.all_steps() if s < step)
+            hint = (f"older checkpoints: {', '.join(map(str, older))}; remove {where} to "
+                    f"resume (or evaluate) from checkpoint {older[-1]} instead" if older else
+                    "no older checkpoint exists; start a new run (another run.name)")
+            raise CorruptCheckpointError(f"checkpoint {where} is damaged: {shown} (checked "
+                                         "against the digests recorded when it was saved); "
+                                         f"{hint}")
         meta = self._manager.restore(step, args=ocp.args.Composite(
             meta=ocp.args.JsonRestore()))["meta"]
         if meta.get("format_version") != FORMAT_VERSION:
@@ -218,20 +194,17 @@ class Checkpointer:
         check_config(f"checkpoint {where}", meta["config"], config,
                      "Use another run name (run.name) to start a new run, or the same "
                      "settings to resume; the checkpoint was left untouched.")
-        want = pack(abstract_state)
-        saved = set(meta["arrays"])
-        lacking = [k for k in want if k not in saved]
-        needed = [k for k in lacking if not may_lack(k)]
-        if needed:
-            raise CheckpointError(f"checkpoint {where} lacks arrays this run needs: "
-                                  f"{', '.join(needed[:5])}"
-                                  + (f" and {len(needed) - 5} more" if len(needed) > 5 else ""))
-        want = {k: v for k, v in want.items() if k not in lacking}
-        packed = self._manager.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(want)))["state"]
-        shapes = lambda t: jax.tree.map(lambda x: (x.shape, str(x.dtype)), t)  # noqa: E731
-        if shapes(packed) != shapes(want):
-            raise CheckpointError(f"checkpoint {where} holds arrays of other shapes than this run")
+        want, saved = pack(abstract_state), self._manager.item_metadata(step)["state"]
+        needed = [k for k in want if k not in saved and not may_lack(k)]
+        other = [k for k, x in want.items()
+                 if k in saved and (saved[k].shape, saved[k].dtype) != (x.shape, x.dtype)]
+        for names, problem in ((needed, "lacks arrays this run needs"),
+                               (other, "holds arrays of other shapes or dtypes than this run")):
+            if names:
+                raise CheckpointError(f"checkpoint {where} {problem}: {', '.join(names[:5])}"
+                                      + (f" and {len(names) - 5} more" if len(names) > 5 else ""))
+        packed = self._manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(
+            {k: x for k, x in want.items() if k in saved})))["state"]
         return unpack(packed, abstract_state), meta
 
     def close(self) -> None:
