@@ -17,7 +17,8 @@ def versions() -> dict[str, str]:
     import importlib.metadata as md
 
     out = {}
-    for pkg in ["jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax"]:
+    for pkg in ["jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax",
+                "orbax-checkpoint"]:
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:

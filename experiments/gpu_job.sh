@@ -30,7 +30,7 @@ if [ -f .gpucache/jax-cache.tgz ]; then
 fi
 export PYTHONUNBUFFERED=1 XLA_FLAGS="${XLA_FLAGS:---xla_gpu_triton_gemm_any=true}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null
-python3 -c 'import jax; print("jax", jax.__version__, jax.devices())'
+python3 -c 'import importlib.metadata as m, jax; print("jax", jax.__version__, "orbax-checkpoint", m.version("orbax-checkpoint"), jax.devices())'
 python3 experiments/run.py --out "$OUT" "$@" 2>&1 | tee "$OUT/log.txt"
 rc=${PIPESTATUS[0]}
 if [ -n "${SAVE_CACHE:-}" ]; then
