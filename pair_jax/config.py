@@ -329,9 +329,12 @@ class BCConfig:
     max_grad_norm: float | None = swept(0.5)
     """global-norm gradient clipping of the offline phase; None: no clipping (the
     authors' train_from_dataset only measures the norm)"""
+    unroll: int = 1
+    """BC steps per trip of the offline phase's loop: the same steps in the same order,
+    fewer loop trips (a GPU waits for the loop's test each trip) for a longer compile"""
 
     def validate(self, where: str = "bc") -> None:
-        _positive(self, "batch_size", where=where)
+        _positive(self, "batch_size", "unroll", where=where)
         if not isinstance(self.epochs, int) or self.epochs < 0:
             raise ConfigError(f"{where}.epochs: must be an integer >= 0, got {self.epochs!r}")
         for name in ("beta", "learning_rate", "max_grad_norm"):

@@ -211,6 +211,10 @@ def test_phase_split_from_a_portable_file(tmp_path, capsys):
                              "--out", str(tmp_path)]) == 0
     (row,) = _record(tmp_path, "phase-split-chain")["rows"]
     assert row["from"] == path and row["online_iterations"] == 2
+    # QUEUE.md's command: the file's config with a resumable field changed
+    assert phase_split.main(["--from", path, "--repeats", "0", "--no-whole-phase", "--set",
+                             "pair.bc.unroll=2", "--out", str(tmp_path / "unroll2")]) == 0
+    assert _record(tmp_path / "unroll2", "phase-split-chain")["overrides"] == ["pair.bc.unroll=2"]
     two = config.replace(cfg, **{"run.num_seeds": 2})
     ckpt.export(path, make_trainer(two).program.init(), two, {"calls": 0, "env_steps": 0})
     capsys.readouterr()

@@ -190,6 +190,27 @@ def test_offline_bc_trains_only_the_policy(line_nets, weighted):
         assert float(m["bc/weight_mean"]) == float(m["bc/weight_max"]) == 1.0
 
 
+def test_unrolled_offline_bc_takes_the_same_steps(line_nets):
+    # 10 transitions in minibatches of 4: 3 steps an epoch, so unroll 2 leaves one over a
+    # trip each epoch and unroll 4 runs every step in the loop of what is left
+    nets, params = line_nets
+    store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3), (-0.2, 0.0, [2, 2])], 4, 6)
+    run = jax.jit(bc.offline_bc, static_argnums=(0, 1, 6, 7, 8, 9, 10))
+    out = {}
+    for unroll in (1, 2, 4):
+        cfg = config.BCConfig(epochs=5, batch_size=4, learning_rate=1e-2, unroll=unroll)
+        opt = bc.make_bc_optimizer(cfg, BCHyper.of(cfg))
+        out[unroll] = run(nets, opt, params, opt.init(params["policy"]), store,
+                          jax.random.PRNGKey(1), cfg, 0.99, 0.95, True, BCHyper.of(cfg))
+    for unroll in (2, 4):
+        assert int(out[unroll][2]["bc/steps"]) == int(out[1][2]["bc/steps"]) == 15
+        # the same steps in the same order: equal but for the compiler's float rounding
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+                     out[unroll], out[1])
+    with pytest.raises(config.ConfigError, match="bc.unroll"):
+        config.BCConfig(unroll=0).validate()
+
+
 def test_offline_bc_logs_the_floored_fraction_and_may_leave_gradients_unclipped(line_nets):
     nets, params = line_nets
     store = _line_store([(0.0, 0.5, [2] * 5), (0.3, 0.0, [0] * 3)], 4, 6)

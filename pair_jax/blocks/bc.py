@@ -223,7 +223,8 @@ def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore
     Each epoch visits the valid transitions in a fresh random order in minibatches of
     ``cfg.batch_size`` (the last one partial, masked); the number of minibatches
     follows the dataset's size (a ``fori_loop`` with a traced trip count), so an
-    empty or small dataset costs no empty optimiser steps. ``inputs`` gives the
+    empty or small dataset costs no empty optimiser steps; ``cfg.unroll`` steps make one
+    trip of it (the last ``steps % unroll`` a loop of their own). ``inputs`` gives the
     policy's input of flat step indices (default: the stored observations; phasic
     DT passes its contexts). ``hp``: the numbers.
 
@@ -251,8 +252,17 @@ def offline_bc(nets: Networks, optimizer, params, opt_state, demos: EpisodeStore
                                              action[idx], weights[idx], mask, hp)
             return params, opt_state, jax.tree.map(jnp.add, sums, met)
 
-        steps = (count + m - 1) // m
-        params, opt_state, sums = jax.lax.fori_loop(0, steps, step, (*carry, zero))
+        def trip(j, c):  # steps j*u ... j*u + u - 1, one after the other
+            for i in range(u):
+                c = step(j * u + i, c)
+            return c
+
+        steps, u = (count + m - 1) // m, cfg.unroll
+        if u == 1:
+            params, opt_state, sums = jax.lax.fori_loop(0, steps, step, (*carry, zero))
+        else:  # whole trips, then what is left (fewer than u steps) one at a time
+            c = jax.lax.fori_loop(0, steps // u, trip, (*carry, zero))
+            params, opt_state, sums = jax.lax.fori_loop(steps // u * u, steps, step, c)
         return (params, opt_state), (sums, steps)
 
     (params, opt_state), (sums, steps) = jax.lax.scan(

@@ -36,6 +36,7 @@ RESUMABLE_FIELDS = {  # config fields that may change between a run and its resu
     "run.total_env_steps", "run.checkpoint_every", "run.keep_checkpoints",
     "run.eval_episodes", "run.eval_every", "run.progress", "run.runs_dir",
     "run.memory_limit_gb", "run.export_every", "run.resume_from", "run.init_from",
+    "pair.bc.unroll",  # the same BC steps, fewer loop trips
     # a checkpoint written on N devices / processes resumes on M
     "parallel.num_devices", "parallel.distributed", "parallel.coordinator_address",
     "parallel.num_processes", "parallel.process_id",
