@@ -15,8 +15,8 @@ import numpy as np
 import envs_mjx
 from envs_mjx.base import GoalEnv
 from pair_jax import algorithms
-from pair_jax.blocks import curriculum
 from pair_jax.algorithms import Plan
+from pair_jax.blocks import curriculum
 from pair_jax.config import (CurriculumConfig, NetworkConfig, PAIRConfig, ParallelConfig,
                              TrainConfig)
 from pair_jax.env_options import env_overrides, with_physics_batch
