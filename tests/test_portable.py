@@ -181,6 +181,32 @@ def test_damaged_or_foreign_file_is_refused(ppo_file, tmp_path, damage, match):
     _refused(cfg, str(bad), match, root)
 
 
+@pytest.mark.parametrize("change,match", [
+    (lambda s: s.replace(env_steps=np.zeros((3,), np.int32)),
+     r"\.env_steps has shape \(3,\) int32, this run needs \(\) int32"),
+    (lambda s: s.replace(iteration=np.zeros((), np.float32)),
+     r"\.iteration has shape \(\) float32, this run needs \(\) int32"),
+    (lambda s: s.replace(curriculum={"level": np.zeros((), np.int32)}),
+     r"holds arrays this run lacks: \[\"\.curriculum\['level'\]\"\]"),
+])
+def test_file_of_other_arrays_is_refused_naming_them(ppo_file, tmp_path, change, match):
+    """The config check passes (the same config), the arrays do not: the resume names the
+    array and writes nothing."""
+    cfg, _, root = ppo_file
+    state = jax.device_get(make_trainer(cfg).program.init())
+    bad = str(tmp_path / "other.pair")
+    portable.export(bad, change(state), cfg, {"calls": 0, "env_steps": 0, "seed_env_steps": [0]})
+    _refused(cfg, bad, match, root)
+
+
+def test_unreadable_run_config_is_refused_naming_it(tmp_path):
+    from pair_jax.run.ckpt import CheckpointError, load
+
+    (tmp_path / "config.json").write_text('{"algo": "ppo", "ppo": {"num_envs": ')
+    with pytest.raises(CheckpointError, match=r"config\.json is not a readable run config"):
+        load.run_config(str(tmp_path))
+
+
 # ------------------------------------------------------ continue elsewhere (slow)
 DRIVER = """
 import io, json, sys
