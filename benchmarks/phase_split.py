@@ -329,7 +329,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from benchmarks.workers import versions, write_record
     from pair_jax import config
-
     from pair_jax.run.ckpt import PortableError
 
     start = None

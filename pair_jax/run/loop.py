@@ -172,7 +172,7 @@ def prepare(cfg: TrainConfig, trainer: Trainer, checkpointer: Checkpointer, run_
         print(f"[{cfg.run_name()}] resuming from {source} at {int(np.min(ts.env_steps)):,} "
               "env steps (fresh env tasks)", file=out)
     elif step is None:
-        ts, calls = _new_state(trainer, cfg.run.init_from, f"[{cfg.run_name()}]", out), 0
+        ts, calls = _new_state(cfg, trainer, out), 0
         print(f"[{cfg.run_name()}] new run in {run_dir}", file=out)
     else:
         ts, meta = ckpt.restore(checkpointer, step, trainer, cfg)
@@ -196,16 +196,15 @@ def prepare(cfg: TrainConfig, trainer: Trainer, checkpointer: Checkpointer, run_
                      os.path.basename(source)), ts), ts
 
 
-def _new_state(trainer: Trainer, init_from: str, tag: str, out) -> Any:
-    """A new run's state; with ``init_from`` (``run.init_from``), its networks are that
-    run's (fresh optimiser state and counters: the parameters alone are replaced), said on
-    ``out`` after ``tag``."""
+def _new_state(cfg: TrainConfig, trainer: Trainer, out) -> Any:
+    """A new run's state; with ``run.init_from``, its networks are that run's (fresh
+    optimiser state and counters: the parameters alone are replaced)."""
     ts = trainer.program.init()
-    if init_from:
-        params, fresh = load.init_params(ts.params, init_from, trainer.stacked)
+    if cfg.run.init_from:
+        params, fresh = load.init_params(ts.params, cfg.run.init_from, trainer.stacked)
         ts = ts.replace(params=params)
-        kept = f" ({', '.join(fresh)} fresh: {init_from} has none)" if fresh else ""
-        print(f"{tag} networks from {init_from}{kept}", file=out)
+        kept = f" ({', '.join(fresh)} fresh: {cfg.run.init_from} has none)" if fresh else ""
+        print(f"[{cfg.run_name()}] networks from {cfg.run.init_from}{kept}", file=out)
     return ts
 
 

@@ -56,7 +56,9 @@ def run_file(cfg: TrainConfig) -> str:
 
 
 def _digest(header: dict, payload: bytes) -> str:
-    return hashlib.sha256(json.dumps(header, sort_keys=True).encode() + payload).hexdigest()
+    h = hashlib.sha256(json.dumps(header, sort_keys=True).encode())
+    h.update(payload)  # not joined to the header's bytes: no copy of the payload
+    return h.hexdigest()
 
 
 def export(path: str, state: Any, cfg: TrainConfig, counters: dict[str, Any],
