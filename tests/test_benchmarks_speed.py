@@ -31,7 +31,7 @@ from tests.chain_env import ChainEnv
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
-from benchmarks import phase_split, speed, throughput  # noqa: E402
+from benchmarks import bc_loop, phase_split, speed, throughput  # noqa: E402
 from tests import one_lane
 
 
@@ -221,6 +221,44 @@ def test_phase_split_from_a_portable_file(tmp_path, capsys):
     assert phase_split.main(["--from", path, "--out", ""]) == 2
     err = capsys.readouterr().err
     assert "--from" in err and "several lanes" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bc_loop_times_the_offline_step_on_the_transitions_asked_for(tmp_path, capsys):
+    """``bc_loop.py``: the store holds exactly ``--transitions`` valid steps (capped at its
+    size), each unroll takes ceil(transitions / batch) steps of one epoch, and the record
+    carries a row per point; an unroll below 1 is refused in one line."""
+    from pair_jax.blocks.episodes import store_valid_steps
+    from pair_jax.run.build import make_trainer
+
+    trainer = make_trainer(phase_split.phase_config("chain", "cpu"))
+    demos = trainer.init(jax.random.PRNGKey(0), trainer.hp, warm=False).demos
+    for want in (37, 10_000):
+        got = bc_loop.filled_demos(demos, want, jax.random.PRNGKey(1))
+        assert int(jnp.sum(store_valid_steps(got))) == min(want, demos.data.mask.size)
+        assert bool(jnp.all(got.valid == (got.data.length > 0)))
+    assert bc_loop.main(["--env", "chain", "--scale", "cpu", "--transitions", "37",
+                         "--unroll", "1", "3", "--flags", "", "--repeats", "0",
+                         "--in-process", "--out", str(tmp_path)]) == 0
+    rows = _record(tmp_path, "bc-loop-chain")["rows"]
+    assert [r["unroll"] for r in rows] == [1, 3]
+    assert all(r["steps"] == -(-37 // 8) and r["transitions"] == 37 for r in rows)
+    assert all(r["us_per_step"] > 0 and r["fixed_seconds"] > 0 and r["compile_s"] > 0
+               for r in rows)
+    capsys.readouterr()
+    assert bc_loop.main(["--unroll", "0", "--out", ""]) == 2
+    err = capsys.readouterr().err
+    assert "--unroll" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow  # two worker processes of PointMaze's CPU preset, ~40 s
+def test_bc_loop_runs_each_flag_set_in_its_own_worker(tmp_path):
+    assert bc_loop.main(["--env", "pointmaze", "--scale", "cpu", "--transitions", "640",
+                         "--unroll", "2", "--flags", ";--xla_cpu_enable_fast_math=false",
+                         "--repeats", "0", "--out", str(tmp_path)]) == 0
+    rows = _record(tmp_path, "bc-loop-pointmaze")["rows"]
+    assert [r["xla_flags"].endswith("--xla_cpu_enable_fast_math=false") for r in rows] == [
+        False, True]
+    assert [r["steps"] for r in rows] == [10, 10]
 
 
 def _exact_value(obs):
