@@ -30,7 +30,6 @@ import argparse
 import datetime
 import json
 import os
-import statistics
 import sys
 import time
 from functools import partial
@@ -63,21 +62,6 @@ def filled_demos(demos, transitions: int, rng):
     return demos.replace(data=data, valid=data.length > 0)
 
 
-def _median_s(fn, repeats: int) -> tuple[float, object]:
-    """(median seconds of ``repeats`` calls of ``fn()`` after a warm-up, its output);
-    ``repeats`` 0: the first call, no warm-up."""
-    import jax
-
-    if repeats > 0:
-        jax.block_until_ready(fn())
-    times = []
-    for _ in range(max(repeats, 1)):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
-
-
 def measure(spec: dict) -> dict:
     """One point: ``spec`` = env, scale, unroll, transitions, repeats. The offline step is
     compiled once and timed on two datasets, ``transitions`` steps and one minibatch:
@@ -105,7 +89,8 @@ def measure(spec: dict) -> dict:
     timed = {}
     for n in (transitions, batch):
         demos = fill(ps.demos, n, jax.random.PRNGKey(1))
-        seconds, metrics = _median_s(lambda d=demos: offline(ps, d, key), spec["repeats"])
+        _, seconds, metrics = workers.timed(offline, ps, demos, key,
+                                            repeats=max(spec["repeats"], 1))
         timed[n] = (seconds, int(metrics["bc/steps"]))
         del demos
     (seconds, steps), (fixed_s, fixed_steps) = timed[transitions], timed[batch]
@@ -129,8 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "each (an empty set: the flags as they are)")
     p.add_argument("--transitions", type=int, default=5_000_000,
                    help="valid dataset steps (capped at the store's size)")
-    p.add_argument("--repeats", type=int, default=2,
-                   help="timed calls after a warm-up (0: the first call, no warm-up)")
+    p.add_argument("--repeats", type=int, default=2, help="timed calls after a warm-up")
     p.add_argument("--point-timeout", type=float, default=240.0,
                    help="seconds a worker may take before it is dropped")
     p.add_argument("--in-process", action="store_true",

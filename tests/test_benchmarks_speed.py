@@ -237,7 +237,7 @@ def test_bc_loop_times_the_offline_step_on_the_transitions_asked_for(tmp_path, c
         assert int(jnp.sum(store_valid_steps(got))) == min(want, demos.data.mask.size)
         assert bool(jnp.all(got.valid == (got.data.length > 0)))
     assert bc_loop.main(["--env", "chain", "--scale", "cpu", "--transitions", "37",
-                         "--unroll", "1", "3", "--flags", "", "--repeats", "0",
+                         "--unroll", "1", "3", "--flags", "", "--repeats", "1",
                          "--in-process", "--out", str(tmp_path)]) == 0
     rows = _record(tmp_path, "bc-loop-chain")["rows"]
     assert [r["unroll"] for r in rows] == [1, 3]
@@ -254,7 +254,7 @@ def test_bc_loop_times_the_offline_step_on_the_transitions_asked_for(tmp_path, c
 def test_bc_loop_runs_each_flag_set_in_its_own_worker(tmp_path):
     assert bc_loop.main(["--env", "pointmaze", "--scale", "cpu", "--transitions", "640",
                          "--unroll", "2", "--flags", ";--xla_cpu_enable_fast_math=false",
-                         "--repeats", "0", "--out", str(tmp_path)]) == 0
+                         "--repeats", "1", "--out", str(tmp_path)]) == 0
     rows = _record(tmp_path, "bc-loop-pointmaze")["rows"]
     assert [r["xla_flags"].endswith("--xla_cpu_enable_fast_math=false") for r in rows] == [
         False, True]
