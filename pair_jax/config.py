@@ -331,7 +331,7 @@ class BCConfig:
     authors' train_from_dataset only measures the norm)"""
     unroll: int = 1
     """BC steps per trip of the offline phase's loop: the same steps in the same order,
-    fewer loop trips (a GPU waits for the loop's test each trip) for a longer compile"""
+    fewer loop trips (a GPU waits for the loop's test each trip; AntMaze's GPU preset: 8)"""
 
     def validate(self, where: str = "bc") -> None:
         _positive(self, "batch_size", "unroll", where=where)

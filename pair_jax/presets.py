@@ -96,8 +96,12 @@ def _antmaze(scale: str) -> TrainConfig:
     # followed: no BC log-prob floor (pair.py line 23, log_prob_clip_min=-inf; the -14 of
     # their stacking config is 4 heads x -3.5 and does not carry to an 8-D Gaussian).
     # phasic AWAC switches phases as often as PAIR does (B.2.1 says so for Push)
-    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps),
-                               bc=dataclasses.replace(pair.bc, log_prob_floor=None))
+    # On the GPU eight BC steps a trip of the offline loop (the same steps, in the same
+    # order): a late phase's 0.6 million 64-sample steps cost the card a loop test each
+    # trip, and seed 2 of antmaze-fig7 ran its late phases 18% faster per BC step with 8
+    # (H200, 2026-12-24, experiments/results/antmaze.md); the CPU gains nothing from it
+    bc = dataclasses.replace(pair.bc, log_prob_floor=None, unroll=8 if scale == "gpu" else 1)
+    pair = dataclasses.replace(pair, awac=AWACConfig(online_steps=pair.online_steps), bc=bc)
     return TrainConfig(env="antmaze", algo="pair", ppo=ppo, network=net, run=run, pair=pair)
 
 
