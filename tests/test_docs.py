@@ -137,6 +137,10 @@ def check(command: str) -> None:
         elif script.startswith("benchmarks/"):
             module = _load(script, "docs_" + os.path.basename(script)[:-3])
             module.build_parser().parse_args(args[1:])
+        elif script == "experiments/trace.py":  # the files it traces exist
+            ns = _load(script, "docs_trace").build_parser().parse_args(args[1:])
+            for path in ns.paths:
+                assert os.path.exists(os.path.join(ROOT, path)), f"{path} does not exist"
         else:
             raise AssertionError(f"no rule for the script {script}")
     elif program in ("pair-jax", ".venv/bin/pair-jax"):

@@ -1,0 +1,116 @@
+"""Where a policy goes: each episode's achieved goal (AntMaze: the torso's xy) every
+``--every`` steps of the deterministic policy, on a named task or on fresh tasks.
+
+Usage:
+  python experiments/trace.py experiments/results/antmaze-fig7/ckpt/pair.seed2.pair --task hard
+  python experiments/trace.py RUN_OR_FILE [RUN_OR_FILE ...] --episodes 8 --every 25 --csv trace.csv
+
+Each argument is a run directory or a portable file (``pair-jax export``); its first lane
+is traced. What ``pair-jax evaluate`` reports as a number (success, ``ended/travel``),
+this shows as a path: where the episodes go and where they stop. A row per episode and
+step (steps past an episode's end left out) goes to ``--csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def trace(path: str, task: str | None, episodes: int, seed: int = 3):
+    """``(goals [E, G], lengths [E], solved [E], achieved [T + 1, E, G], env_steps)`` of the
+    deterministic policy of ``path``'s first lane: ``achieved[t]`` after ``t`` steps."""
+    import jax
+    import jax.numpy as jnp
+
+    from pair_jax.blocks.evaluate import play, start_states
+    from pair_jax.run.ckpt import load
+
+    trainer, params, meta = load.load_policy(path)
+    env, steps = trainer.env, trainer.env.episode_length
+
+    def run(params, rng):
+        k_reset, k_run = jax.random.split(rng)
+        state = start_states(env, k_reset, episodes, task)
+        solved, length, path = play(env, trainer.nets, params, state, k_run, steps,
+                                    record=lambda s: s.info["achieved_goal"])
+        first = state.info["achieved_goal"][None]
+        return state.info["goal"], length, solved, jnp.concatenate([first, path])
+
+    out = jax.device_get(jax.jit(run)(trainer.seed_state(params, 0), jax.random.PRNGKey(seed)))
+    return (*out, int(meta["env_steps"]))
+
+
+def rows(name: str, goals, lengths, solved, achieved) -> list[dict]:
+    """One row per episode and step up to its end."""
+    out = []
+    for e in range(len(lengths)):
+        for t in range(int(lengths[e]) + 1):
+            out.append({"source": name, "episode": e, "t": t, "solved": int(solved[e]),
+                        "length": int(lengths[e]),
+                        **{f"goal_{i}": float(g) for i, g in enumerate(goals[e])},
+                        **{f"achieved_{i}": float(a) for i, a in enumerate(achieved[t, e])}})
+    return out
+
+
+def print_table(name: str, goals, lengths, solved, achieved, every: int, shown: int,
+                env_steps: int) -> None:
+    shown = min(shown, len(lengths))
+    print(f"{name} at {env_steps:,} env steps: goal {tuple(round(float(g), 2) for g in goals[0])}"
+          f"{'' if (goals == goals[0]).all() else ' (first episode)'}, solved "
+          f"{int(solved.sum())} of {len(solved)}, lengths {[int(n) for n in lengths[:shown]]}")
+    for t in range(0, achieved.shape[0], every):
+        cells = [("(" + ", ".join(f"{float(a):5.1f}" for a in achieved[t, e]) + ")")
+                 if t <= lengths[e] else "ended" for e in range(shown)]
+        print(f"  t={t:4d}  " + "  ".join(f"{c:>14}" for c in cells))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("paths", nargs="+", help="run directories or portable files")
+    p.add_argument("--task", default=None, help="a named task of the env (e.g. 'hard'); "
+                   "default: fresh tasks")
+    p.add_argument("--episodes", type=int, default=8)
+    p.add_argument("--every", type=int, default=50, help="steps between printed positions")
+    p.add_argument("--shown", type=int, default=4, help="episodes printed (all go to --csv)")
+    p.add_argument("--seed", type=int, default=3, help="seed of the starts and the env")
+    p.add_argument("--csv", default="", help="write every step's row here")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for field in ("episodes", "every", "shown"):
+        if getattr(args, field) < 1:
+            print(f"error: --{field} must be >= 1", file=sys.stderr)
+            return 2
+    from pair_jax.errors import ConfigError
+    from pair_jax.run.ckpt import CheckpointError
+
+    table = []
+    for path in args.paths:
+        name = os.path.basename(os.path.normpath(path))
+        try:
+            goals, lengths, solved, achieved, env_steps = trace(path, args.task, args.episodes,
+                                                                args.seed)
+        except (ConfigError, CheckpointError, KeyError) as e:
+            print(f"error: {path}: {e}", file=sys.stderr)
+            return 2
+        print_table(name, goals, lengths, solved, achieved, args.every, args.shown, env_steps)
+        table += rows(name, goals, lengths, solved, achieved)
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(table[0]))
+            writer.writeheader()
+            writer.writerows(table)
+        print(f"wrote {args.csv} ({len(table)} rows)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""experiments/trace.py on the chain probe: the path it prints and writes is the one the
+policy walks (its achieved goal from the start, step by step, cut at each episode's end);
+a bad name or number is refused in one line."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+
+import numpy as np
+import pytest
+
+import envs_mjx
+from pair_jax import config
+from pair_jax.run import ckpt
+from pair_jax.run.build import make_trainer
+from tests.chain_env import ChainEnv
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_spec = importlib.util.spec_from_file_location("experiments_trace",
+                                               os.path.join(ROOT, "experiments", "trace.py"))
+trace = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(trace)
+
+
+@pytest.fixture(scope="module")
+def portable_file(tmp_path_factory):
+    envs_mjx.registry["chain"] = ChainEnv
+    cfg = config.TrainConfig(
+        env="chain", algo="ppo",
+        network=config.NetworkConfig(policy_hidden=(8,), value_hidden=(8,)),
+        ppo=config.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, num_epochs=1),
+        run=config.RunConfig(progress=False)).validate()
+    state = make_trainer(cfg).program.init()
+    path = str(tmp_path_factory.mktemp("trace") / "chain.pair")
+    ckpt.export(path, state, cfg, {"calls": 1, "env_steps": 16, "seed_env_steps": [16]})
+    yield path
+    del envs_mjx.registry["chain"]
+
+
+def test_the_trace_is_the_policys_walk_from_the_start_to_each_end(portable_file, tmp_path,
+                                                                   capsys):
+    goals, lengths, solved, achieved, env_steps = trace.trace(portable_file, "far", 3)
+    env = ChainEnv()
+    assert env_steps == 16 and achieved.shape == (env.episode_length + 1, 3, 1)
+    np.testing.assert_array_equal(goals, np.full((3, 1), env.size - 1.0))
+    np.testing.assert_array_equal(achieved[0], np.zeros((3, 1)))  # the task's start
+    steps = np.abs(np.diff(achieved[..., 0], axis=0))
+    assert set(np.unique(steps)) <= {0.0, 1.0}  # a chain moves one cell a step at most
+    assert trace.main([portable_file, "--task", "far", "--episodes", "3", "--every", "5"]) == 0
+    printed = capsys.readouterr().out
+    assert "chain.pair at 16 env steps: goal (9.0,)" in printed and "t=  20" in printed
+    # fresh tasks: some start at their goal or next to it and end early
+    goals, lengths, solved, achieved, _ = trace.trace(portable_file, None, 16)
+    assert solved.any() and (lengths < env.episode_length).any()
+    out = str(tmp_path / "trace.csv")
+    assert trace.main([portable_file, "--episodes", "16", "--csv", out]) == 0
+    table = list(csv.DictReader(open(out)))
+    assert len(table) == int(np.sum(lengths)) + 16  # steps 0 .. length of each episode
+    for e in range(16):
+        walk = [float(r["achieved_0"]) for r in table if r["episode"] == str(e)]
+        np.testing.assert_array_equal(walk, achieved[: lengths[e] + 1, e, 0])
+        if solved[e]:
+            assert abs(walk[-1] - goals[e, 0]) < 0.5  # the last row is where it succeeded
+
+
+def test_unknown_task_and_bad_numbers_are_one_line(portable_file, capsys):
+    assert trace.main([portable_file, "--task", "nowhere"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "nowhere" in err and "far" in err and len(err.splitlines()) == 1
+    assert trace.main([portable_file, "--every", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--every" in err and len(err.splitlines()) == 1
