@@ -45,6 +45,58 @@ def trace(path: str, task: str | None, episodes: int, seed: int = 3):
     return (*out, int(meta["env_steps"]))
 
 
+def reduce_task(path: str, task: str | None, episodes: int, seed: int = 3) -> dict:
+    """What task reduction makes of the traced tasks (a PAIR-style run's file): the
+    critic's value ``V_s`` of each start for its goal, the CEM's sub-goal and its
+    composed score (``blocks.reduction.search_subgoal``, the run's own settings), and
+    whether the policy's two-segment execution toward it reaches the goal."""
+    import jax
+
+    from pair_jax.blocks import reduction
+    from pair_jax.blocks.evaluate import start_states
+    from pair_jax.errors import ConfigError
+    from pair_jax.run.ckpt import load
+
+    trainer, params, _ = load.load_policy(path)
+    if not hasattr(trainer, "value_fn"):
+        raise ConfigError(f"--reduction: {path} is a {trainer.cfg.algo} run, which has no task "
+                          "reduction; trace a PAIR-style run's file")
+    env, cfg, p = trainer.env, trainer.cfg.pair.reduction, trainer.seed_state(params, 0)
+    value_fn, act_fn = trainer.value_fn(p), trainer.act_fn(p)
+
+    def run(rng):
+        k_reset, k_search = jax.random.split(rng)
+        states = start_states(env, k_reset, episodes, task)
+
+        def one(s, k):
+            k_cem, k_exec = jax.random.split(k)
+            sub, score = reduction.search_subgoal(env, value_fn, s, s.info["goal"], k_cem, cfg,
+                                                  trainer.hp)
+            res = reduction.execute_reduction(env, act_fn, env.snapshot(s), sub, s.info["goal"],
+                                              k_exec, cfg.horizon or env.episode_length)
+            return sub, score, res.reached_subgoal, res.success
+
+        sub, score, reached, success = jax.vmap(one)(states, jax.random.split(k_search, episodes))
+        return {"value": value_fn(states.obs), "subgoal": sub, "score": score,
+                "reached_subgoal": reached, "success": success}
+
+    return jax.device_get(jax.jit(run)(jax.random.PRNGKey(seed)))
+
+
+def print_reduction(red: dict, shown: int) -> None:
+    n = len(red["value"])
+    print(f"  reduction: value of the task {_numbers(red['value'][:shown])}; CEM sub-goals "
+          + " ".join("(" + ", ".join(f"{float(x):.1f}" for x in g) + ")"
+                     for g in red["subgoal"][:shown])
+          + f", composed scores {_numbers(red['score'][:shown])}; sub-goal reached "
+          f"{int(red['reached_subgoal'].sum())} of {n}, goal reached {int(red['success'].sum())}"
+          f" of {n}")
+
+
+def _numbers(xs) -> str:
+    return "[" + ", ".join(f"{float(x):.3f}" for x in xs) + "]"
+
+
 def rows(name: str, goals, lengths, solved, achieved) -> list[dict]:
     """One row per episode and step up to its end."""
     out = []
@@ -80,6 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shown", type=int, default=4, help="episodes printed (all go to --csv)")
     p.add_argument("--seed", type=int, default=3, help="seed of the starts and the env")
     p.add_argument("--csv", default="", help="write every step's row here")
+    p.add_argument("--reduction", action="store_true",
+                   help="also what task reduction makes of these tasks: the critic's value, "
+                        "the CEM's sub-goal and score, the reduced execution (PAIR-style runs)")
     return p
 
 
@@ -102,6 +157,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {path}: {e}", file=sys.stderr)
             return 2
         print_table(name, goals, lengths, solved, achieved, args.every, args.shown, env_steps)
+        if args.reduction:
+            try:
+                print_reduction(reduce_task(path, args.task, args.episodes, args.seed),
+                                args.shown)
+            except ConfigError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
         table += rows(name, goals, lengths, solved, achieved)
     if args.csv:
         with open(args.csv, "w", newline="") as f:

@@ -24,19 +24,33 @@ trace = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(trace)
 
 
-@pytest.fixture(scope="module")
-def portable_file(tmp_path_factory):
-    envs_mjx.registry["chain"] = ChainEnv
+def _export(directory, algo: str) -> str:
     cfg = config.TrainConfig(
-        env="chain", algo="ppo",
+        env="chain", algo=algo,
         network=config.NetworkConfig(policy_hidden=(8,), value_hidden=(8,)),
         ppo=config.PPOConfig(num_envs=4, unroll_length=4, num_minibatches=2, num_epochs=1),
+        pair=config.PAIRConfig(online_steps=16,
+                               stores=config.StoreConfig(demo_capacity=8, failure_capacity=4),
+                               reduction=config.ReductionConfig(
+                                   chunk=4, cem=config.CEMConfig(population=8))),
         run=config.RunConfig(progress=False)).validate()
     state = make_trainer(cfg).program.init()
-    path = str(tmp_path_factory.mktemp("trace") / "chain.pair")
+    path = str(directory / f"chain-{algo}.pair")
     ckpt.export(path, state, cfg, {"calls": 1, "env_steps": 16, "seed_env_steps": [16]})
-    yield path
+    return path
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    envs_mjx.registry["chain"] = ChainEnv
+    directory = tmp_path_factory.mktemp("trace")
+    yield {algo: _export(directory, algo) for algo in ("ppo", "pair")}
     del envs_mjx.registry["chain"]
+
+
+@pytest.fixture(scope="module")
+def portable_file(files):
+    return files["ppo"]
 
 
 def test_the_trace_is_the_policys_walk_from_the_start_to_each_end(portable_file, tmp_path,
@@ -50,7 +64,7 @@ def test_the_trace_is_the_policys_walk_from_the_start_to_each_end(portable_file,
     assert set(np.unique(steps)) <= {0.0, 1.0}  # a chain moves one cell a step at most
     assert trace.main([portable_file, "--task", "far", "--episodes", "3", "--every", "5"]) == 0
     printed = capsys.readouterr().out
-    assert "chain.pair at 16 env steps: goal (9.0,)" in printed and "t=  20" in printed
+    assert "chain-ppo.pair at 16 env steps: goal (9.0,)" in printed and "t=  20" in printed
     # fresh tasks: some start at their goal or next to it and end early
     goals, lengths, solved, achieved, _ = trace.trace(portable_file, None, 16)
     assert solved.any() and (lengths < env.episode_length).any()
@@ -72,3 +86,15 @@ def test_unknown_task_and_bad_numbers_are_one_line(portable_file, capsys):
     assert trace.main([portable_file, "--every", "0"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--every" in err and len(err.splitlines()) == 1
+
+
+def test_reduction_reports_the_cem_subgoal_of_each_traced_task(files, capsys):
+    red = trace.reduce_task(files["pair"], "far", 4)
+    env = ChainEnv()
+    assert red["value"].shape == red["score"].shape == (4,) and red["subgoal"].shape == (4, 1)
+    assert ((red["subgoal"] >= 0) & (red["subgoal"] <= env.size - 1)).all()  # on the chain
+    assert trace.main([files["pair"], "--task", "far", "--episodes", "4", "--reduction"]) == 0
+    assert "reduction: value of the task" in capsys.readouterr().out
+    assert trace.main([files["ppo"], "--task", "far", "--reduction"]) == 2  # no reduction
+    err = capsys.readouterr().err.strip()
+    assert "--reduction" in err and "ppo" in err and len(err.splitlines()) == 1
