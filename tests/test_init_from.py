@@ -27,8 +27,8 @@ from tests.test_portable import probe_cfg
 
 envs_mjx.registry.setdefault("line_reach", LineReach)
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-COMMITTED = os.path.join(ROOT, "experiments", "results", "antmaze-ladder", "ckpt",
-                         "ppo-curriculum.pair")
+COMMITTED = os.path.join(ROOT, "experiments", "results", "antmaze-fig7", "ckpt",
+                         "ppo.seed0.pair")
 
 
 def _same(a, b):
@@ -111,7 +111,7 @@ def test_a_resumed_run_ignores_init_from(source):
 
 
 def test_a_committed_portable_file_still_loads():
-    """A file a GPU run committed (antmaze-ladder's ppo-curriculum) passes ``verify`` and
+    """A file a GPU run committed (antmaze-fig7's PPO seed 0) passes ``verify`` and
     loads with this pair-jax: its config, counters and every lane's parameters."""
     assert ckpt.verify(COMMITTED) == []
     header, leaves = portable.load(COMMITTED)
