@@ -242,7 +242,8 @@ def test_bc_loop_times_the_offline_step_on_the_transitions_asked_for(tmp_path, c
     rows = _record(tmp_path, "bc-loop-chain")["rows"]
     assert [r["unroll"] for r in rows] == [1, 3]
     assert all(r["steps"] == -(-37 // 8) and r["transitions"] == 37 for r in rows)
-    assert all(r["us_per_step"] > 0 and r["fixed_seconds"] > 0 and r["compile_s"] > 0
+    # times are recorded, not judged (a tiny chain's 5 steps can time as fast as its 1)
+    assert all(r["us_per_step"] >= 0 and r["fixed_seconds"] >= 0 and r["compile_s"] > 0
                for r in rows)
     capsys.readouterr()
     assert bc_loop.main(["--unroll", "0", "--out", ""]) == 2
