@@ -21,47 +21,55 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def trace(path: str, task: str | None, episodes: int, seed: int = 3):
+def load(path: str):
+    """``(trainer, params, meta)`` of ``path``'s first lane: what ``trace`` and
+    ``reduce_task`` read (loaded once for both)."""
+    from pair_jax.run.ckpt import load as ckpt_load
+
+    trainer, params, meta = ckpt_load.load_policy(path)
+    return trainer, trainer.seed_state(params, 0), meta
+
+
+def trace(policy, task: str | None, episodes: int, seed: int = 3):
     """``(goals [E, G], lengths [E], solved [E], achieved [T + 1, E, G], env_steps)`` of the
-    deterministic policy of ``path``'s first lane: ``achieved[t]`` after ``t`` steps."""
+    deterministic ``policy`` (``load``): ``achieved[t]`` after ``t`` steps."""
     import jax
     import jax.numpy as jnp
 
     from pair_jax.blocks.evaluate import play, start_states
-    from pair_jax.run.ckpt import load
 
-    trainer, params, meta = load.load_policy(path)
+    trainer, params, meta = policy
     env, steps = trainer.env, trainer.env.episode_length
 
     def run(params, rng):
         k_reset, k_run = jax.random.split(rng)
         state = start_states(env, k_reset, episodes, task)
-        solved, length, path = play(env, trainer.nets, params, state, k_run, steps,
+        solved, length, walk = play(env, trainer.nets, params, state, k_run, steps,
                                     record=lambda s: s.info["achieved_goal"])
         first = state.info["achieved_goal"][None]
-        return state.info["goal"], length, solved, jnp.concatenate([first, path])
+        return state.info["goal"], length, solved, jnp.concatenate([first, walk])
 
-    out = jax.device_get(jax.jit(run)(trainer.seed_state(params, 0), jax.random.PRNGKey(seed)))
+    out = jax.device_get(jax.jit(run)(params, jax.random.PRNGKey(seed)))
     return (*out, int(meta["env_steps"]))
 
 
-def reduce_task(path: str, task: str | None, episodes: int, seed: int = 3) -> dict:
-    """What task reduction makes of the traced tasks (a PAIR-style run's file): the
-    critic's value ``V_s`` of each start for its goal, the CEM's sub-goal and its
-    composed score (``blocks.reduction.search_subgoal``, the run's own settings), and
-    whether the policy's two-segment execution toward it reaches the goal."""
+def reduce_task(policy, task: str | None, episodes: int, seed: int = 3) -> dict:
+    """What task reduction makes of the traced tasks (the same starts as ``trace`` with
+    ``seed``; a PAIR-style run's ``policy``): the critic's value ``V_s`` of each start for
+    its goal, the CEM's sub-goal and its composed score (``blocks.reduction.search_subgoal``,
+    the run's own settings), and whether the policy's two-segment execution toward it
+    reaches the goal."""
     import jax
 
     from pair_jax.blocks import reduction
     from pair_jax.blocks.evaluate import start_states
     from pair_jax.errors import ConfigError
-    from pair_jax.run.ckpt import load
 
-    trainer, params, _ = load.load_policy(path)
+    trainer, p, _ = policy
     if not hasattr(trainer, "value_fn"):
-        raise ConfigError(f"--reduction: {path} is a {trainer.cfg.algo} run, which has no task "
-                          "reduction; trace a PAIR-style run's file")
-    env, cfg, p = trainer.env, trainer.cfg.pair.reduction, trainer.seed_state(params, 0)
+        raise ConfigError(f"--reduction: a {trainer.cfg.algo} run has no task reduction; "
+                          "trace a PAIR-style run's file")
+    env, cfg = trainer.env, trainer.cfg.pair.reduction
     value_fn, act_fn = trainer.value_fn(p), trainer.act_fn(p)
 
     def run(rng):
@@ -151,19 +159,17 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.paths:
         name = os.path.basename(os.path.normpath(path))
         try:
-            goals, lengths, solved, achieved, env_steps = trace(path, args.task, args.episodes,
-                                                                args.seed)
+            policy = load(path)
+            goals, lengths, solved, achieved, env_steps = trace(policy, args.task,
+                                                                args.episodes, args.seed)
+            print_table(name, goals, lengths, solved, achieved, args.every, args.shown,
+                        env_steps)
+            if args.reduction:
+                print_reduction(reduce_task(policy, args.task, args.episodes, args.seed),
+                                args.shown)
         except (ConfigError, CheckpointError, KeyError) as e:
             print(f"error: {path}: {e}", file=sys.stderr)
             return 2
-        print_table(name, goals, lengths, solved, achieved, args.every, args.shown, env_steps)
-        if args.reduction:
-            try:
-                print_reduction(reduce_task(path, args.task, args.episodes, args.seed),
-                                args.shown)
-            except ConfigError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
         table += rows(name, goals, lengths, solved, achieved)
     if args.csv:
         with open(args.csv, "w", newline="") as f:

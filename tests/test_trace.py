@@ -55,7 +55,7 @@ def portable_file(files):
 
 def test_the_trace_is_the_policys_walk_from_the_start_to_each_end(portable_file, tmp_path,
                                                                    capsys):
-    goals, lengths, solved, achieved, env_steps = trace.trace(portable_file, "far", 3)
+    goals, lengths, solved, achieved, env_steps = trace.trace(trace.load(portable_file), "far", 3)
     env = ChainEnv()
     assert env_steps == 16 and achieved.shape == (env.episode_length + 1, 3, 1)
     np.testing.assert_array_equal(goals, np.full((3, 1), env.size - 1.0))
@@ -66,7 +66,7 @@ def test_the_trace_is_the_policys_walk_from_the_start_to_each_end(portable_file,
     printed = capsys.readouterr().out
     assert "chain-ppo.pair at 16 env steps: goal (9.0,)" in printed and "t=  20" in printed
     # fresh tasks: some start at their goal or next to it and end early
-    goals, lengths, solved, achieved, _ = trace.trace(portable_file, None, 16)
+    goals, lengths, solved, achieved, _ = trace.trace(trace.load(portable_file), None, 16)
     assert solved.any() and (lengths < env.episode_length).any()
     out = str(tmp_path / "trace.csv")
     assert trace.main([portable_file, "--episodes", "16", "--csv", out]) == 0
@@ -89,7 +89,7 @@ def test_unknown_task_and_bad_numbers_are_one_line(portable_file, capsys):
 
 
 def test_reduction_reports_the_cem_subgoal_of_each_traced_task(files, capsys):
-    red = trace.reduce_task(files["pair"], "far", 4)
+    red = trace.reduce_task(trace.load(files["pair"]), "far", 4)
     env = ChainEnv()
     assert red["value"].shape == red["score"].shape == (4,) and red["subgoal"].shape == (4, 1)
     assert ((red["subgoal"] >= 0) & (red["subgoal"] <= env.size - 1)).all()  # on the chain
