@@ -141,6 +141,10 @@ def check(command: str) -> None:
             ns = _load(script, "docs_trace").build_parser().parse_args(args[1:])
             for path in ns.paths:
                 assert os.path.exists(os.path.join(ROOT, path)), f"{path} does not exist"
+        elif script == "experiments/collect.py":  # its experiment is the runner's
+            ns = _load(script, "docs_collect").build_parser().parse_args(args[1:])
+            runner = _load("experiments/run.py", "docs_experiments_run")
+            assert ns.experiment in runner.EXPERIMENTS, f"no experiment {ns.experiment}"
         else:
             raise AssertionError(f"no rule for the script {script}")
     elif program in ("pair-jax", ".venv/bin/pair-jax"):
