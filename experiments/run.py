@@ -96,6 +96,9 @@ class Run:
     """further ``pair-jax train`` flags"""
     env_options: tuple[str, ...] = ()
     """``KEY=VALUE`` env options added to the preset's at either scale (``variant=arm``)"""
+    online_factor: float = 1.0
+    """``pair.online_steps`` (N_online) as this multiple of the scale's preset (Fig. 8b's
+    phase lengths: the same ratio at either scale)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,8 +200,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         "antmaze", (Run("pair", "pair"), Run("pair_no_rint", "pair_no_rint"),
                     Run("pair_no_reduction", "pair_no_reduction"),
                     Run("pair_no_relabel", "pair_no_relabel"),
-                    Run("pair-online-x4", "pair", ("--pair.online-steps", str(4 * 20 * 2**18))),
-                    Run("pair-online-x0.25", "pair", ("--pair.online-steps", str(5 * 2**18)))),
+                    Run("pair-online-x4", "pair", online_factor=4),
+                    Run("pair-online-x0.25", "pair", online_factor=0.25)),
         total_env_steps=100_000_000, stage_env_steps=10_000_000,
         stop_success=0.9, stop_after=3, flags=_DISTANCE_CURRICULUM, env_options=_RADII,
         seeds_apart=True,  # as antmaze-fig7's
@@ -283,8 +286,10 @@ def run_config(name: str, exp: Experiment, run: Run, args, extra: list[str]):
     total = args.total_env_steps or (exp.total_env_steps if args.scale == "gpu"
                                      else exp.cpu_total_env_steps)
     added = (*exp.env_options, *run.env_options)
-    options = (("--env-options", *presets.preset(exp.env, args.scale).env_options, *added)
-               if added else ())
+    preset = presets.preset(exp.env, args.scale)
+    options = ("--env-options", *preset.env_options, *added) if added else ()
+    if run.online_factor != 1:
+        options += ("--pair.online-steps", str(round(preset.pair.online_steps * run.online_factor)))
     return cli.parse_train_args([
         "--env", exp.env, "--scale", args.scale, "--algo", run.algo, *exp.flags, *run.flags,
         *options,

@@ -350,6 +350,22 @@ def test_antmaze_groups_form_where_only_sweepable_fields_differ():
         _assert_members_are_variants("antmaze-explore", exp, args, g)
 
 
+def test_fig8_phase_lengths_are_the_presets_times_their_factor_at_either_scale():
+    """Fig. 8b's N_online x4 and x0.25 scale with the preset, so the CPU smoke run trains
+    the same ratios the GPU run does (an absolute count made a CPU phase 2e7 samples)."""
+    from pair_jax import presets
+
+    exp = runner.EXPERIMENTS["antmaze-fig8"]
+    runs = {r.label: r for r in exp.runs}
+    for scale in ("cpu", "gpu"):
+        base = presets.preset("antmaze", scale).pair.online_steps
+        args = _args(scale=scale)
+        got = {label: runner.run_config("antmaze-fig8", exp, runs[label], args, []).pair.online_steps
+               for label in ("pair", "pair-online-x4", "pair-online-x0.25")}
+        assert got == {"pair": base, "pair-online-x4": 4 * base, "pair-online-x0.25": base // 4}
+    assert presets.preset("antmaze", "gpu").pair.online_steps == 20 * 2**18  # Table 2
+
+
 def test_no_group_and_runs_select_the_members():
     groups, _, _ = _plan("stacking-table1", no_group=True)
     labels = [r.label for r in runner.EXPERIMENTS["stacking-table1"].runs]
