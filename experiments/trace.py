@@ -8,7 +8,9 @@ Usage:
 Each argument is a run directory or a portable file (``pair-jax export``); its first lane
 is traced. What ``pair-jax evaluate`` reports as a number (success, ``ended/travel``),
 this shows as a path: where the episodes go and where they stop. A row per episode and
-step (steps past an episode's end left out) goes to ``--csv``.
+step (steps past an episode's end left out) goes to ``--csv``. ``--values X,Y ...`` prints
+the critic's sparse-reward value ``V_s`` of the first traced start toward each goal given
+(the same start, its goal replaced): how far along a route the critic still sees success.
 """
 
 from __future__ import annotations
@@ -91,6 +93,35 @@ def reduce_task(policy, task: str | None, episodes: int, seed: int = 3) -> dict:
     return jax.device_get(jax.jit(run)(jax.random.PRNGKey(seed)))
 
 
+def route_values(policy, task: str | None, goals, seed: int = 3):
+    """The critic's sparse value ``V_s`` of ``trace``'s first start (the same ``seed``)
+    toward each of ``goals [K, G]``, ``[K]`` (``blocks.reduction.with_goal``)."""
+    import jax
+    import jax.numpy as jnp
+
+    from pair_jax.blocks.evaluate import start_states
+    from pair_jax.blocks.reduction import with_goal
+
+    trainer, params, _ = policy
+    env = trainer.env
+
+    def run(rng, goals):
+        k_reset, _ = jax.random.split(rng)
+        first = jax.tree.map(lambda x: x[0], start_states(env, k_reset, 1, task))
+        states = jax.vmap(lambda g: with_goal(env, first, g))(goals)
+        return trainer.nets.values(params, states.obs)[1]
+
+    goals = jnp.asarray(goals, jnp.float32)
+    return jax.device_get(jax.jit(run)(jax.random.PRNGKey(seed), goals))
+
+
+def _goal(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a goal is numbers joined by ',' (3,0)")
+
+
 def print_reduction(red: dict, shown: int) -> None:
     n = len(red["value"])
     print(f"  reduction: value of the task {_numbers(red['value'][:shown])}; CEM sub-goals "
@@ -143,6 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reduction", action="store_true",
                    help="also what task reduction makes of these tasks: the critic's value, "
                         "the CEM's sub-goal and score, the reduced execution (PAIR-style runs)")
+    p.add_argument("--values", nargs="+", type=_goal, default=(), metavar="X,Y",
+                   help="also the critic's value of the first start toward each of these "
+                        "goals (a route's points)")
     return p
 
 
@@ -167,6 +201,15 @@ def main(argv: list[str] | None = None) -> int:
             if args.reduction:
                 print_reduction(reduce_task(policy, args.task, args.episodes, args.seed),
                                 args.shown)
+            if args.values:
+                dims = {len(g) for g in args.values}
+                if dims != {goals.shape[-1]}:
+                    raise ConfigError(f"--values: goals of {goals.shape[-1]} numbers here, "
+                                      f"given {sorted(dims)}")
+                vs = route_values(policy, args.task, args.values, args.seed)
+                print("  values of the first start: " + ", ".join(
+                    f"{float(v):.3f} at ({', '.join(f'{x:g}' for x in g)})"
+                    for g, v in zip(args.values, vs)))
         except (ConfigError, CheckpointError, KeyError) as e:
             print(f"error: {path}: {e}", file=sys.stderr)
             return 2

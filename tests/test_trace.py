@@ -98,3 +98,25 @@ def test_reduction_reports_the_cem_subgoal_of_each_traced_task(files, capsys):
     assert trace.main([files["ppo"], "--task", "far", "--reduction"]) == 2  # no reduction
     err = capsys.readouterr().err.strip()
     assert "--reduction" in err and "ppo" in err and len(err.splitlines()) == 1
+
+
+def test_values_are_the_critics_of_the_first_start_toward_each_goal(files, capsys):
+    import jax
+
+    from pair_jax.blocks.evaluate import start_states
+
+    policy = trace.load(files["pair"])
+    trainer, params, _ = policy
+    k_reset, _ = jax.random.split(jax.random.PRNGKey(3))
+    first = start_states(trainer.env, k_reset, 1, None)
+    own = float(first.info["goal"][0, 0])
+    direct = trainer.nets.values(params, first.obs)[1][0]
+    vs = trace.route_values(policy, None, [(own,), (0.0,), (9.0,)], seed=3)
+    assert vs.shape == (3,)
+    np.testing.assert_allclose(vs[0], direct, rtol=1e-5, atol=1e-6)  # its own goal: as it is
+    assert len(set(np.round(vs, 6))) > 1  # the goal reaches the critic
+    assert trace.main([files["pair"], "--episodes", "2", "--values", "0", "9"]) == 0
+    assert "values of the first start: " in capsys.readouterr().out
+    assert trace.main([files["pair"], "--values", "1,2"]) == 2  # the chain's goal is 1 number
+    err = capsys.readouterr().err.strip()
+    assert "--values" in err and len(err.splitlines()) == 1
