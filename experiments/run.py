@@ -231,6 +231,11 @@ EXPERIMENTS: dict[str, Experiment] = {
         # promising first (experiments/results/antmaze-diagnosis.md)
         "antmaze", (Run("ppo-curriculum", "ppo", _DISTANCE_CURRICULUM, _RADII),
                     Run("pair-curriculum", "pair", _DISTANCE_CURRICULUM, _RADII),
+                    # the authors' code composes the two values by min, the paper by product:
+                    # with a discounted sparse value the product is flat along a route
+                    # (0.99^t1 * 0.99^t2) and the min peaks at its middle (antmaze.md)
+                    Run("pair-curriculum-min", "pair",
+                        (*_DISTANCE_CURRICULUM, "--pair.reduction.composition", "min"), _RADII),
                     Run("ppo-all", "ppo", _DISTANCE_CURRICULUM,
                         (*_RADII, "unhealthy_end=true", "on_success=continue")),
                     Run("pair-curriculum-unhealthy", "pair", _DISTANCE_CURRICULUM,

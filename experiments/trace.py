@@ -55,12 +55,15 @@ def trace(policy, task: str | None, episodes: int, seed: int = 3):
     return (*out, int(meta["env_steps"]))
 
 
-def reduce_task(policy, task: str | None, episodes: int, seed: int = 3) -> dict:
+def reduce_task(policy, task: str | None, episodes: int, seed: int = 3,
+                composition: str | None = None) -> dict:
     """What task reduction makes of the traced tasks (the same starts as ``trace`` with
     ``seed``; a PAIR-style run's ``policy``): the critic's value ``V_s`` of each start for
     its goal, the CEM's sub-goal and its composed score (``blocks.reduction.search_subgoal``,
-    the run's own settings), and whether the policy's two-segment execution toward it
-    reaches the goal."""
+    the run's own settings, ``composition`` in place of the run's if given), and whether
+    the policy's two-segment execution toward it reaches the goal."""
+    import dataclasses
+
     import jax
 
     from pair_jax.blocks import reduction
@@ -72,6 +75,8 @@ def reduce_task(policy, task: str | None, episodes: int, seed: int = 3) -> dict:
         raise ConfigError(f"--reduction: a {trainer.cfg.algo} run has no task reduction; "
                           "trace a PAIR-style run's file")
     env, cfg = trainer.env, trainer.cfg.pair.reduction
+    if composition is not None:
+        cfg = dataclasses.replace(cfg, composition=composition)
     value_fn, act_fn = trainer.value_fn(p), trainer.act_fn(p)
 
     def run(rng):
@@ -174,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reduction", action="store_true",
                    help="also what task reduction makes of these tasks: the critic's value, "
                         "the CEM's sub-goal and score, the reduced execution (PAIR-style runs)")
+    p.add_argument("--composition", choices=("product", "min"), default=None,
+                   help="with --reduction: compose the two values this way instead of the "
+                        "run's (product: the paper's, min: the authors' code)")
     p.add_argument("--values", nargs="+", type=_goal, default=(), metavar="X,Y",
                    help="also the critic's value of the first start toward each of these "
                         "goals (a route's points)")
@@ -199,8 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             print_table(name, goals, lengths, solved, achieved, args.every, args.shown,
                         env_steps)
             if args.reduction:
-                print_reduction(reduce_task(policy, args.task, args.episodes, args.seed),
-                                args.shown)
+                print_reduction(reduce_task(policy, args.task, args.episodes, args.seed,
+                                            args.composition), args.shown)
             if args.values:
                 dims = {len(g) for g in args.values}
                 if dims != {goals.shape[-1]}:

@@ -275,6 +275,24 @@ def test_antmaze_figures_run_every_method_with_the_distance_curriculum(tmp_path)
                 assert not radii and not cfg.curriculum.enabled, (name, run.label)
 
 
+def test_the_min_rung_is_pair_curriculum_but_for_the_composition(tmp_path):
+    """The authors' code composes the reduction's two values by min, the paper by product:
+    the ladder's min rung is its PAIR curriculum rung with only that (and its name) changed."""
+    import dataclasses
+
+    exp = runner.EXPERIMENTS["antmaze-ladder"]
+    by_label = {r.label: r for r in exp.runs}
+    args = _args(scale="gpu", runs_dir=str(tmp_path))
+    base, other = (runner.run_config("antmaze-ladder", exp, by_label[x], args, [])
+                   for x in ("pair-curriculum", "pair-curriculum-min"))
+    assert base.pair.reduction.composition == "product"
+    assert other.pair.reduction.composition == "min"
+    same = dataclasses.replace(other, pair=dataclasses.replace(
+        other.pair, reduction=dataclasses.replace(other.pair.reduction, composition="product")),
+        run=dataclasses.replace(other.run, name=base.run.name))
+    assert same == base
+
+
 @pytest.mark.slow
 def test_antmaze_ladder_rungs_train_end_to_end(tmp_path):
     """The ladder's code paths at CPU scale: PAIR with the curriculum and unhealthy_end,

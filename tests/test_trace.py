@@ -95,6 +95,37 @@ def test_reduction_reports_the_cem_subgoal_of_each_traced_task(files, capsys):
     assert ((red["subgoal"] >= 0) & (red["subgoal"] <= env.size - 1)).all()  # on the chain
     assert trace.main([files["pair"], "--task", "far", "--episodes", "4", "--reduction"]) == 0
     assert "reduction: value of the task" in capsys.readouterr().out
+    # the composition in place of the run's: each score is its sub-goal's composed value
+    # under that composition; one CEM iteration (the default) scores one draw, the same
+    # for both, so the min's best is at least the product's (values clipped to [0, 1])
+    import jax
+
+    from pair_jax.blocks import reduction
+    from pair_jax.blocks.evaluate import start_states
+
+    trainer, params, meta = trace.load(files["pair"])
+    assert trainer.cfg.pair.reduction.cem.iterations == 1
+    k_reset, _ = jax.random.split(jax.random.PRNGKey(3))
+    starts = start_states(trainer.env, k_reset, 4, "far")
+    # the untrained critic's values are below 0, clipped to 0 by both compositions: move
+    # its sparse head's bias so that the start's value is 0.5 (the others vary about it)
+    shift = 0.5 - trainer.value_fn(params)(starts.obs)[0]
+    head = params["value"]["params"]["Dense_1"]
+    params = {**params, "value": {"params": {**params["value"]["params"], "Dense_1": {
+        **head, "bias": head["bias"].at[1].add(shift)}}}}
+    policy = (trainer, params, meta)
+    out = {}
+    for comp in ("product", "min"):
+        out[comp] = red = trace.reduce_task(policy, "far", 4, composition=comp)
+        for e in range(4):
+            s = jax.tree.map(lambda x: x[e], starts)
+            again = reduction.composed_values(trainer.env, trainer.value_fn(params), s,
+                                              red["subgoal"][e][None], comp)
+            np.testing.assert_allclose(red["score"][e], again[0], rtol=1e-5, atol=1e-6)
+    assert (out["min"]["score"] >= out["product"]["score"] - 1e-6).all()
+    assert (out["min"]["score"] > out["product"]["score"]).any()  # values inside (0, 1)
+    assert trace.main([files["pair"], "--task", "far", "--episodes", "4", "--reduction",
+                       "--composition", "min"]) == 0
     assert trace.main([files["ppo"], "--task", "far", "--reduction"]) == 2  # no reduction
     err = capsys.readouterr().err.strip()
     assert "--reduction" in err and "ppo" in err and len(err.splitlines()) == 1
