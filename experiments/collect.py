@@ -8,13 +8,16 @@ Usage:
 ``--root`` (the repository):
 
 - ``ckpt.tgz`` (``tar czf $OUT/ckpt.tgz -C $OUT ckpt``): its ``ckpt/<file>.pair`` into
-  ``experiments/results/<experiment>/ckpt/``, what the chains continue from;
+  ``experiments/results/<experiment>/ckpt/``, what the chains continue from (a
+  ``<file>.pair`` sent on its own, ``pair-jax export -o $OUT/<file>.pair``, too);
 - ``metrics.tgz`` (``<run>.seed<k>/metrics.csv`` and ``levels.csv`` of the run directories):
   ``<run>.seed<k>-metrics.csv`` / ``-levels.csv`` beside them;
 - ``log.txt`` as ``log-<tag>.txt`` and the runner's ``<experiment>.json`` as
   ``<experiment>-<tag>.json`` (the device's own report: its card and versions);
 - ``jax-cache.tgz`` (``SAVE_CACHE=1``) as ``.gpucache/jax-cache.tgz``, to carry next time;
-- ``bc-loop-*.json`` and ``phase-split-*.json`` into ``benchmarks/results/``.
+- ``bc-loop-*.json`` and ``phase-split-*.json`` into ``benchmarks/results/``;
+- ``<experiment>-job.tgz`` (``PACK=1 bash experiments/gpu_job.sh ...``: all of the job's
+  files in one, for a command of several jobs) is unpacked and filed the same way.
 
 The runner's CSV / PNG of the command are not copied: ``--report`` rebuilds them on this
 machine from every portable file of the experiment (``run.py ... --time-budget 0``), so the
@@ -60,12 +63,38 @@ def _write(tar: tarfile.TarFile, member: tarfile.TarInfo, dest: str) -> str:
     return dest
 
 
+def _unpack_job(path: str, into: str) -> None:
+    """``PACK=1``'s ``<experiment>-job.tgz`` into the folder ``into``: its plain files at
+    the top and ``ckpt/<file>`` (anything else refused before a byte is written)."""
+    with tarfile.open(path) as tar:
+        members = []
+        for m in tar.getmembers():
+            parts = [p for p in m.name.split("/") if p not in ("", ".")]
+            if m.isdir() and parts in ([], ["ckpt"]):
+                continue
+            if not (m.isfile() and all(_NAME.match(p) for p in parts)
+                    and (len(parts) == 1 or (len(parts) == 2 and parts[0] == "ckpt"))):
+                raise ValueError(f"{path}: member {m.name!r} is not a plain file <name> or "
+                                 "ckpt/<name>: nothing of it was written")
+            members.append((m, parts))
+        for m, parts in members:
+            _write(tar, m, os.path.join(into, *parts))
+
+
 def collect(files_at: str, experiment: str, tag: str, root: str = ROOT) -> list[str]:
     """File ``files_at``'s files (the module's doc says where); the paths written."""
     if not _NAME.match(tag):
         raise ValueError(f"--tag {tag!r}: letters, digits, '-', '_' and '.' only")
     if not os.path.isdir(files_at):
         raise FileNotFoundError(f"{files_at}: no such folder (the device tool's files_at)")
+    job = os.path.join(files_at, f"{experiment}-job.tgz")
+    if os.path.isfile(job):  # PACK=1: the job's files in one, the cache beside it
+        with tempfile.TemporaryDirectory() as unpacked:
+            _unpack_job(job, unpacked)
+            cache = os.path.join(files_at, "jax-cache.tgz")
+            if os.path.isfile(cache):
+                shutil.copyfile(cache, os.path.join(unpacked, "jax-cache.tgz"))
+            return collect(unpacked, experiment, tag, root)
     results = os.path.join(root, "experiments", "results", experiment)
     written: list[str] = []
     ckpt = os.path.join(files_at, "ckpt.tgz")
@@ -84,6 +113,14 @@ def collect(files_at: str, experiment: str, tag: str, root: str = ROOT) -> list[
             for m, (run, name) in members:
                 stem, ext = os.path.splitext(name)
                 written.append(_write(tar, m, os.path.join(results, f"{run}-{stem}{ext}")))
+    # a portable file sent on its own, or a job's ckpt/ folder (unpacked)
+    for folder in (files_at, os.path.join(files_at, "ckpt")):
+        for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else ():
+            if name.endswith(".pair") and _NAME.match(name):
+                dest = os.path.join(results, "ckpt", name)
+                os.makedirs(os.path.dirname(dest), exist_ok=True)
+                shutil.copyfile(os.path.join(folder, name), dest)
+                written.append(dest)
     copies = {"log.txt": os.path.join(results, f"log-{tag}.txt"),
               f"{experiment}.json": os.path.join(results, f"{experiment}-{tag}.json"),
               "jax-cache.tgz": os.path.join(root, ".gpucache", "jax-cache.tgz")}
