@@ -98,9 +98,9 @@ def reduce_task(policy, task: str | None, episodes: int, seed: int = 3,
     return jax.device_get(jax.jit(run)(jax.random.PRNGKey(seed)))
 
 
-def route_values(policy, task: str | None, goals, seed: int = 3):
-    """The critic's sparse value ``V_s`` of ``trace``'s first start (the same ``seed``)
-    toward each of ``goals [K, G]``, ``[K]`` (``blocks.reduction.with_goal``)."""
+def route_values(policy, task: str | None, goals, episodes: int, seed: int = 3):
+    """The critic's sparse value ``V_s`` of ``trace``'s first start (the same ``episodes``
+    and ``seed``) toward each of ``goals [K, G]``, ``[K]`` (``blocks.reduction.with_goal``)."""
     import jax
     import jax.numpy as jnp
 
@@ -112,7 +112,7 @@ def route_values(policy, task: str | None, goals, seed: int = 3):
 
     def run(rng, goals):
         k_reset, _ = jax.random.split(rng)
-        first = jax.tree.map(lambda x: x[0], start_states(env, k_reset, 1, task))
+        first = jax.tree.map(lambda x: x[0], start_states(env, k_reset, episodes, task))
         states = jax.vmap(lambda g: with_goal(env, first, g))(goals)
         return trainer.nets.values(params, states.obs)[1]
 
@@ -179,7 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reduction", action="store_true",
                    help="also what task reduction makes of these tasks: the critic's value, "
                         "the CEM's sub-goal and score, the reduced execution (PAIR-style runs)")
-    p.add_argument("--composition", choices=("product", "min"), default=None,
+    from pair_jax.config import COMPOSITIONS
+
+    p.add_argument("--composition", choices=COMPOSITIONS, default=None,
                    help="with --reduction: compose the two values this way instead of the "
                         "run's (product: the paper's, min: the authors' code)")
     p.add_argument("--values", nargs="+", type=_goal, default=(), metavar="X,Y",
@@ -214,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
                 if dims != {goals.shape[-1]}:
                     raise ConfigError(f"--values: goals of {goals.shape[-1]} numbers here, "
                                       f"given {sorted(dims)}")
-                vs = route_values(policy, args.task, args.values, args.seed)
+                vs = route_values(policy, args.task, args.values, args.episodes, args.seed)
                 print("  values of the first start: " + ", ".join(
                     f"{float(v):.3f} at ({', '.join(f'{x:g}' for x in g)})"
                     for g, v in zip(args.values, vs)))

@@ -139,10 +139,12 @@ def test_values_are_the_critics_of_the_first_start_toward_each_goal(files, capsy
     policy = trace.load(files["pair"])
     trainer, params, _ = policy
     k_reset, _ = jax.random.split(jax.random.PRNGKey(3))
-    first = start_states(trainer.env, k_reset, 1, None)
-    own = float(first.info["goal"][0, 0])
-    direct = trainer.nets.values(params, first.obs)[1][0]
-    vs = trace.route_values(policy, None, [(own,), (0.0,), (9.0,)], seed=3)
+    starts = start_states(trainer.env, k_reset, 16, None)
+    goals, _, _, achieved, _ = trace.trace(policy, None, 16, seed=3)
+    np.testing.assert_array_equal(achieved[0, 0], starts.info["achieved_goal"][0])
+    own = float(goals[0, 0])  # the first traced task's own goal
+    direct = trainer.nets.values(params, starts.obs)[1][0]
+    vs = trace.route_values(policy, None, [(own,), (0.0,), (9.0,)], 16, seed=3)
     assert vs.shape == (3,)
     np.testing.assert_allclose(vs[0], direct, rtol=1e-5, atol=1e-6)  # its own goal: as it is
     assert len(set(np.round(vs, 6))) > 1  # the goal reaches the critic
