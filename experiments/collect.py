@@ -41,17 +41,18 @@ _NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$")  # no "..", no hidden file
 _BENCH = re.compile(r"^(bc-loop|phase-split)-[A-Za-z0-9_.-]+\.json$")
 
 
-def _members(tar: tarfile.TarFile, depth: int) -> list[tuple[tarfile.TarInfo, list[str]]]:
-    """Every plain file of ``tar`` as ``(member, parts)`` with ``depth`` plain path parts
-    (a leading ``./`` dropped); anything else raises ``ValueError`` naming it."""
+def _members(tar: tarfile.TarFile, allowed, shape: str) -> list[tuple[tarfile.TarInfo, list[str]]]:
+    """Every plain file of ``tar`` as ``(member, parts)``, its path's plain parts (a leading
+    ``./`` dropped) such that ``allowed(parts)``; anything else raises ``ValueError`` naming
+    it and ``shape``, before a byte is written. Folders are skipped."""
     out = []
     for m in tar.getmembers():
         parts = [p for p in m.name.split("/") if p not in ("", ".")]
         if m.isdir():
             continue
-        if not m.isfile() or len(parts) != depth or not all(_NAME.match(p) for p in parts):
-            raise ValueError(f"{tar.name}: member {m.name!r} is not a plain file "
-                             f"<{'/'.join(['name'] * depth)}>: nothing of it was written")
+        if not (m.isfile() and parts and all(_NAME.match(p) for p in parts) and allowed(parts)):
+            raise ValueError(f"{tar.name}: member {m.name!r} is not a plain file {shape}: "
+                             "nothing of it was written")
         out.append((m, parts))
     return out
 
@@ -63,21 +64,18 @@ def _write(tar: tarfile.TarFile, member: tarfile.TarInfo, dest: str) -> str:
     return dest
 
 
+def _copy(src: str, dest: str) -> str:
+    os.makedirs(os.path.dirname(dest), exist_ok=True)
+    shutil.copyfile(src, dest)
+    return dest
+
+
 def _unpack_job(path: str, into: str) -> None:
     """``PACK=1``'s ``<experiment>-job.tgz`` into the folder ``into``: its plain files at
-    the top and ``ckpt/<file>`` (anything else refused before a byte is written)."""
+    the top and ``ckpt/<file>``."""
     with tarfile.open(path) as tar:
-        members = []
-        for m in tar.getmembers():
-            parts = [p for p in m.name.split("/") if p not in ("", ".")]
-            if m.isdir() and parts in ([], ["ckpt"]):
-                continue
-            if not (m.isfile() and all(_NAME.match(p) for p in parts)
-                    and (len(parts) == 1 or (len(parts) == 2 and parts[0] == "ckpt"))):
-                raise ValueError(f"{path}: member {m.name!r} is not a plain file <name> or "
-                                 "ckpt/<name>: nothing of it was written")
-            members.append((m, parts))
-        for m, parts in members:
+        for m, parts in _members(tar, lambda p: len(p) == 1 or (len(p) == 2 and p[0] == "ckpt"),
+                                 "<name> or ckpt/<name>"):
             _write(tar, m, os.path.join(into, *parts))
 
 
@@ -93,47 +91,37 @@ def collect(files_at: str, experiment: str, tag: str, root: str = ROOT) -> list[
             _unpack_job(job, unpacked)
             cache = os.path.join(files_at, "jax-cache.tgz")
             if os.path.isfile(cache):
-                shutil.copyfile(cache, os.path.join(unpacked, "jax-cache.tgz"))
+                _copy(cache, os.path.join(unpacked, "jax-cache.tgz"))
             return collect(unpacked, experiment, tag, root)
     results = os.path.join(root, "experiments", "results", experiment)
     written: list[str] = []
     ckpt = os.path.join(files_at, "ckpt.tgz")
     if os.path.isfile(ckpt):
         with tarfile.open(ckpt) as tar:
-            members = _members(tar, 2)
-            for m, (top, name) in members:
-                if top != "ckpt":
-                    raise ValueError(f"{ckpt}: member {m.name!r} is not under ckpt/")
-            for m, (_, name) in members:
+            for m, (_, name) in _members(tar, lambda p: len(p) == 2 and p[0] == "ckpt",
+                                         "ckpt/<name>"):
                 written.append(_write(tar, m, os.path.join(results, "ckpt", name)))
     metrics = os.path.join(files_at, "metrics.tgz")
     if os.path.isfile(metrics):
         with tarfile.open(metrics) as tar:
-            members = _members(tar, 2)
-            for m, (run, name) in members:
+            for m, (run, name) in _members(tar, lambda p: len(p) == 2, "<run>/<name>"):
                 stem, ext = os.path.splitext(name)
                 written.append(_write(tar, m, os.path.join(results, f"{run}-{stem}{ext}")))
     # a portable file sent on its own, or a job's ckpt/ folder (unpacked)
     for folder in (files_at, os.path.join(files_at, "ckpt")):
         for name in sorted(os.listdir(folder)) if os.path.isdir(folder) else ():
             if name.endswith(".pair") and _NAME.match(name):
-                dest = os.path.join(results, "ckpt", name)
-                os.makedirs(os.path.dirname(dest), exist_ok=True)
-                shutil.copyfile(os.path.join(folder, name), dest)
-                written.append(dest)
+                written.append(_copy(os.path.join(folder, name),
+                                     os.path.join(results, "ckpt", name)))
     copies = {"log.txt": os.path.join(results, f"log-{tag}.txt"),
               f"{experiment}.json": os.path.join(results, f"{experiment}-{tag}.json"),
               "jax-cache.tgz": os.path.join(root, ".gpucache", "jax-cache.tgz")}
     for name in sorted(os.listdir(files_at)):
         if name in copies:
-            dest = copies[name]
+            written.append(_copy(os.path.join(files_at, name), copies[name]))
         elif _BENCH.match(name):
-            dest = os.path.join(root, "benchmarks", "results", name)
-        else:
-            continue
-        os.makedirs(os.path.dirname(dest), exist_ok=True)
-        shutil.copyfile(os.path.join(files_at, name), dest)
-        written.append(dest)
+            written.append(_copy(os.path.join(files_at, name),
+                                 os.path.join(root, "benchmarks", "results", name)))
     return written
 
 

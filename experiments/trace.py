@@ -32,20 +32,30 @@ def load(path: str):
     return trainer, trainer.seed_state(params, 0), meta
 
 
+def _starts(env, rng, episodes: int, task: str | None):
+    """``(start states [E], key)``: what ``trace``, ``reduce_task`` and ``route_values``
+    start from for one ``seed``'s key (the same starts for all three), and the key left."""
+    import jax
+
+    from pair_jax.blocks.evaluate import start_states
+
+    k_reset, rest = jax.random.split(rng)
+    return start_states(env, k_reset, episodes, task), rest
+
+
 def trace(policy, task: str | None, episodes: int, seed: int = 3):
     """``(goals [E, G], lengths [E], solved [E], achieved [T + 1, E, G], env_steps)`` of the
     deterministic ``policy`` (``load``): ``achieved[t]`` after ``t`` steps."""
     import jax
     import jax.numpy as jnp
 
-    from pair_jax.blocks.evaluate import play, start_states
+    from pair_jax.blocks.evaluate import play
 
     trainer, params, meta = policy
     env, steps = trainer.env, trainer.env.episode_length
 
     def run(params, rng):
-        k_reset, k_run = jax.random.split(rng)
-        state = start_states(env, k_reset, episodes, task)
+        state, k_run = _starts(env, rng, episodes, task)
         solved, length, walk = play(env, trainer.nets, params, state, k_run, steps,
                                     record=lambda s: s.info["achieved_goal"])
         first = state.info["achieved_goal"][None]
@@ -67,7 +77,6 @@ def reduce_task(policy, task: str | None, episodes: int, seed: int = 3,
     import jax
 
     from pair_jax.blocks import reduction
-    from pair_jax.blocks.evaluate import start_states
     from pair_jax.errors import ConfigError
 
     trainer, p, _ = policy
@@ -80,8 +89,7 @@ def reduce_task(policy, task: str | None, episodes: int, seed: int = 3,
     value_fn, act_fn = trainer.value_fn(p), trainer.act_fn(p)
 
     def run(rng):
-        k_reset, k_search = jax.random.split(rng)
-        states = start_states(env, k_reset, episodes, task)
+        states, k_search = _starts(env, rng, episodes, task)
 
         def one(s, k):
             k_cem, k_exec = jax.random.split(k)
@@ -104,15 +112,13 @@ def route_values(policy, task: str | None, goals, episodes: int, seed: int = 3):
     import jax
     import jax.numpy as jnp
 
-    from pair_jax.blocks.evaluate import start_states
     from pair_jax.blocks.reduction import with_goal
 
     trainer, params, _ = policy
     env = trainer.env
 
     def run(rng, goals):
-        k_reset, _ = jax.random.split(rng)
-        first = jax.tree.map(lambda x: x[0], start_states(env, k_reset, episodes, task))
+        first = jax.tree.map(lambda x: x[0], _starts(env, rng, episodes, task)[0])
         states = jax.vmap(lambda g: with_goal(env, first, g))(goals)
         return trainer.nets.values(params, states.obs)[1]
 
